@@ -1,0 +1,231 @@
+"""Loss terms of eq. 2, 3, 7-11, one function per term, and the composer :func:`total`.
+
+Every term returns a scalar averaged over pixels (and over the batch), so that weights do not
+depend on the image size. Images are ``B x 3 x H x W`` in [0, 1]; disparities passed to the
+stereo terms are in *pixels* of the image they belong to (see ``geometry``).
+
+Photometric error: the paper uses L1 (``ssim_weight=0``); ``ssim_weight=alpha`` mixes in SSIM as
+monodepth does, ``alpha (1 - SSIM) / 2 + (1 - alpha) |a - b|``.
+Taught in ``01_stereo_geometry`` (eq. 2-3), ``02_ego_motion_warping`` (eq. 7),
+``03_explainability_masks`` (eq. 9, L_reg), ``04_smoothness`` (eq. 10) and ``05_training`` (eq. 11).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+
+from .geometry import check_shape, pose_vec2mat, scale_intrinsics
+from .nets import DepthOutput, PoseMaskOutput, disparity_to_depth_m
+from .warp import inverse_warp, shift_horizontal
+
+__all__ = [
+    "photometric_error", "ssim", "stereo_appearance", "lr_consistency", "temporal_photometric",
+    "mask_regularization", "smoothness", "synthesis", "LossConfig", "total",
+]
+
+
+def ssim(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+    """Per-pixel SSIM of ``B x C x H x W`` images over 3x3 windows (reflect padded), in [-1, 1]."""
+    c1, c2 = 0.01 ** 2, 0.03 ** 2
+    x, y = F.pad(x, (1, 1, 1, 1), mode="reflect"), F.pad(y, (1, 1, 1, 1), mode="reflect")
+    mu_x, mu_y = F.avg_pool2d(x, 3, 1), F.avg_pool2d(y, 3, 1)
+    var_x = F.avg_pool2d(x * x, 3, 1) - mu_x ** 2
+    var_y = F.avg_pool2d(y * y, 3, 1) - mu_y ** 2
+    cov = F.avg_pool2d(x * y, 3, 1) - mu_x * mu_y
+    return ((2 * mu_x * mu_y + c1) * (2 * cov + c2)) / ((mu_x ** 2 + mu_y ** 2 + c1) * (var_x + var_y + c2))
+
+
+def photometric_error(a: torch.Tensor, b: torch.Tensor, ssim_weight: float = 0.0) -> torch.Tensor:
+    """Per-pixel photometric error ``B x 1 x H x W``: mean-over-channels L1, optionally mixed with SSIM."""
+    l1 = (a - b).abs().mean(dim=1, keepdim=True)
+    if ssim_weight <= 0:
+        return l1
+    dssim = ((1 - ssim(a, b)) / 2).clamp(0, 1).mean(dim=1, keepdim=True)
+    return ssim_weight * dssim + (1 - ssim_weight) * l1
+
+
+def stereo_appearance(left: torch.Tensor, right: torch.Tensor, disp_left_px: torch.Tensor,
+                      disp_right_px: torch.Tensor, ssim_weight: float = 0.0,
+                      padding_mode: str = "border") -> torch.Tensor:
+    """Eq. 2, ``L_ap = |I_l - Î_l| + |I_r - Î_r|``.
+
+    ``Î_l`` samples the right image at ``x - d_l``; ``Î_r`` samples the left image at ``x + d_r``.
+    Out-of-view samples repeat the border (``padding_mode="border"``) and are *not* masked out:
+    masking them would let the network escape the loss by pushing disparities out of the image.
+    """
+    check_shape("left", left, ("B", 3, "H", "W"))
+    check_shape("right", right, tuple(left.shape))
+    left_from_right, _ = shift_horizontal(right, -disp_left_px, padding_mode)
+    right_from_left, _ = shift_horizontal(left, disp_right_px, padding_mode)
+    return (photometric_error(left, left_from_right, ssim_weight).mean()
+            + photometric_error(right, right_from_left, ssim_weight).mean())
+
+
+def lr_consistency(disp_left_px: torch.Tensor, disp_right_px: torch.Tensor, padding_mode: str = "border") -> torch.Tensor:
+    """Eq. 3, ``L_lr = |d_l - d̂_l| + |d_r - d̂_r|``, disparities in pixels.
+
+    ``d̂_l`` is the right disparity sampled at ``x - d_l`` (warped onto the left view), ``d̂_r`` the
+    left disparity sampled at ``x + d_r``.
+    """
+    check_shape("disp_left_px", disp_left_px, ("B", 1, "H", "W"))
+    check_shape("disp_right_px", disp_right_px, tuple(disp_left_px.shape))
+    right_on_left, _ = shift_horizontal(disp_right_px, -disp_left_px, padding_mode)
+    left_on_right, _ = shift_horizontal(disp_left_px, disp_right_px, padding_mode)
+    return (disp_left_px - right_on_left).abs().mean() + (disp_right_px - left_on_right).abs().mean()
+
+
+def temporal_photometric(tgt: torch.Tensor, warped_srcs: list[torch.Tensor], mask: torch.Tensor | None = None,
+                         valid: list[torch.Tensor] | None = None, ssim_weight: float = 0.0) -> torch.Tensor:
+    """Eq. 7 (and eq. 9 with ``mask``): ``sum_s mean_p M_s(p) |I_t(p) - Î_s(p)|``.
+
+    ``warped_srcs`` are the sources reconstructed into the target view (``warp.inverse_warp``);
+    ``mask`` is ``B x S x H x W`` (one explainability map per source); ``valid`` optionally restricts
+    each source to the pixels that project inside it.
+    """
+    check_shape("tgt", tgt, ("B", 3, "H", "W"))
+    if mask is not None:
+        check_shape("mask", mask, (tgt.shape[0], len(warped_srcs), tgt.shape[2], tgt.shape[3]))
+    loss = tgt.new_zeros(())
+    for s, warped in enumerate(warped_srcs):
+        err = photometric_error(tgt, warped, ssim_weight)
+        if mask is not None:
+            err = err * mask[:, s:s + 1]
+        if valid is not None:
+            err = err * valid[s]
+        loss = loss + err.mean()
+    return loss
+
+
+def mask_regularization(masks: torch.Tensor) -> torch.Tensor:
+    """``L_reg = -mean ln M``: cross-entropy of the explainability mask towards 1 (SfMLearner).
+
+    Without it, eq. 9 is minimised by ``M = 0`` everywhere (shown in ``03_explainability_masks``).
+    """
+    return -torch.log(masks.clamp(min=1e-6)).mean()
+
+
+def _image_gradients(img: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    return img[..., :, 1:] - img[..., :, :-1], img[..., 1:, :] - img[..., :-1, :]
+
+
+def smoothness(disp: torch.Tensor, img: torch.Tensor, order: int = 2, edge_aware: bool = True,
+               normalize: bool = True) -> torch.Tensor:
+    """Eq. 10: ``|d_xx| e^{-|I_x|} + |d_yy| e^{-|I_y|}``, averaged over pixels.
+
+    ``order=2`` is the paper's second-order term (``order=1``: first-order, as monodepth);
+    ``edge_aware=False`` drops the image weights (SfMLearner). The image gradient is first-order,
+    averaged over colour channels. ``normalize`` divides the disparity by its per-image mean first,
+    so that the term cannot be lowered by shrinking all disparities (monodepth2's choice).
+    """
+    check_shape("disp", disp, ("B", 1, "H", "W"))
+    check_shape("img", img, (disp.shape[0], 3, disp.shape[2], disp.shape[3]))
+    if order not in (1, 2):
+        raise ValueError(f"smoothness: order must be 1 or 2, got {order}")
+    if normalize:
+        disp = disp / (disp.mean(dim=(2, 3), keepdim=True) + 1e-7)
+    dx, dy = _image_gradients(disp)
+    if order == 2:
+        dx, dy = dx[..., :, 1:] - dx[..., :, :-1], dy[..., 1:, :] - dy[..., :-1, :]
+    if edge_aware:
+        ix, iy = _image_gradients(img)
+        wx = torch.exp(-ix.abs().mean(dim=1, keepdim=True))[..., :, : dx.shape[-1]]
+        wy = torch.exp(-iy.abs().mean(dim=1, keepdim=True))[..., : dy.shape[-2], :]
+        dx, dy = dx * wx, dy * wy
+    return dx.abs().mean() + dy.abs().mean()
+
+
+def synthesis(l_vs: torch.Tensor, l_ap: torch.Tensor, l_lr: torch.Tensor, lambda_a: float, lambda_c: float) -> torch.Tensor:
+    """Eq. 8: ``L_syth = L_vs + lambda_a L_ap + lambda_c L_lr``."""
+    return l_vs + lambda_a * l_ap + lambda_c * l_lr
+
+
+@dataclass
+class LossConfig:
+    """Weights and switches of eq. 11. Defaults are the paper's (sec. IV-A) unless noted."""
+
+    lambda_a: float = 0.5          # stereo appearance L_ap (eq. 2)
+    lambda_c: float = 0.5          # left-right consistency L_lr (eq. 3)
+    lambda_s: float = 0.2          # smoothness base weight (eq. 10; sec. IV-A says 0.2)
+    lambda_e: float = 0.2          # mask regularisation L_reg
+    smooth_scale_rule: str = "constant"  # "constant": lambda_s at every scale; "inverse": lambda_s / 2^r (sec. III-C's 0.1/r)
+    smooth_order: int = 2          # 2: the paper's eq. 10; 1: first-order (monodepth)
+    smooth_edge_aware: bool = True  # False: SfMLearner's plain smoothness
+    smooth_normalize: bool = True   # divide disparity by its mean before eq. 10 (not in the paper)
+    ssim_weight: float = 0.0        # 0: the paper's L1; 0.85: monodepth's SSIM + L1 mix
+    use_temporal: bool = True       # eq. 7/9; False gives the stereo-only (monodepth-style) baseline
+    use_stereo: bool = True         # eq. 2-3; False gives the temporal-only (SfMLearner) baseline
+    use_mask: bool = True           # explainability mask in eq. 9 with L_reg
+    scale_mode: str = "upsample"    # "upsample": disparities upsampled to full resolution; "downscale": images and K downscaled
+    padding_mode: str = "border"    # grid_sample padding for both warps
+
+    def __post_init__(self):
+        if self.smooth_scale_rule not in ("constant", "inverse"):
+            raise ValueError(f"LossConfig.smooth_scale_rule: expected 'constant' or 'inverse', got {self.smooth_scale_rule!r}")
+        if self.scale_mode not in ("upsample", "downscale"):
+            raise ValueError(f"LossConfig.scale_mode: expected 'upsample' or 'downscale', got {self.scale_mode!r}")
+        if not (self.use_temporal or self.use_stereo):
+            raise ValueError("LossConfig: at least one of use_temporal and use_stereo must be true")
+
+
+def _resize(x: torch.Tensor, hw: tuple[int, int]) -> torch.Tensor:
+    if tuple(x.shape[-2:]) == tuple(hw):
+        return x
+    return F.interpolate(x, size=hw, mode="bilinear", align_corners=False)
+
+
+def total(batch: dict, depth: DepthOutput, pose: PoseMaskOutput | None, cfg: LossConfig) -> dict[str, torch.Tensor]:
+    """Eq. 11, ``L_final = L_syth + sum lambda_s L_smooth + lambda_e sum L_reg``, summed over 4 scales.
+
+    ``batch`` holds ``tgt`` (left t), ``srcs`` (``B x S x 3 x H x W``, left t-1, t+1), ``right``
+    (right t), ``K`` (``B x 3 x 3`` at H x W) and ``baseline`` (``B``, metres). Disparity consensus: the
+    left disparity drives the stereo warp and, as depth ``f b / d``, the temporal warp.
+    Returns every term by name (each summed over scales, unweighted) and ``"total"`` (weighted).
+    """
+    tgt, right, K = batch["tgt"], batch["right"], batch["K"]
+    srcs = batch["srcs"]
+    baseline = batch["baseline"].reshape(-1)
+    B, _, H, W = tgt.shape
+    zero = tgt.new_zeros(())
+    terms = {k: zero for k in ("vs", "ap", "lr", "smooth", "reg")}
+    weighted_smooth = zero
+    T_src_tgt = None
+    if cfg.use_temporal:
+        if pose is None:
+            raise ValueError("total: use_temporal needs the pose network's output")
+        T_src_tgt = [pose_vec2mat(pose.pose[:, s]) for s in range(srcs.shape[1])]
+    for r, (dl, dr) in enumerate(zip(depth.disp_left, depth.disp_right)):
+        if cfg.scale_mode == "upsample":
+            dl, dr = _resize(dl, (H, W)), _resize(dr, (H, W))
+            h, w, K_r = H, W, K
+            img_l, img_r, img_s = tgt, right, srcs
+        else:
+            h, w = dl.shape[-2:]
+            K_r = scale_intrinsics(K, w / W, h / H)
+            img_l, img_r = _resize(tgt, (h, w)), _resize(right, (h, w))
+            img_s = _resize(srcs.flatten(0, 1), (h, w)).view(B, -1, 3, h, w)
+        dl_px, dr_px = dl * w, dr * w
+        if cfg.use_stereo:
+            terms["ap"] = terms["ap"] + stereo_appearance(img_l, img_r, dl_px, dr_px, cfg.ssim_weight, cfg.padding_mode)
+            terms["lr"] = terms["lr"] + lr_consistency(dl_px, dr_px, cfg.padding_mode)
+        if cfg.use_temporal:
+            depth_m = disparity_to_depth_m(dl, K_r[:, 0, 0], baseline)
+            warped = [inverse_warp(img_s[:, s], depth_m, T, K_r, cfg.padding_mode)[0] for s, T in enumerate(T_src_tgt)]
+            mask = None
+            if cfg.use_mask and pose.masks is not None:
+                mask = _resize(pose.masks[r], (h, w))
+                terms["reg"] = terms["reg"] + mask_regularization(pose.masks[r])
+            terms["vs"] = terms["vs"] + temporal_photometric(img_l, warped, mask, ssim_weight=cfg.ssim_weight)
+        # Smoothness at the scale's own resolution (image resized to it), on the left disparity and
+        # on the right one when the stereo branch trains it.
+        dl_r, dr_r = depth.disp_left[r], depth.disp_right[r]
+        hw_r = tuple(dl_r.shape[-2:])
+        sm = smoothness(dl_r, _resize(tgt, hw_r), cfg.smooth_order, cfg.smooth_edge_aware, cfg.smooth_normalize)
+        if cfg.use_stereo:
+            sm = sm + smoothness(dr_r, _resize(right, hw_r), cfg.smooth_order, cfg.smooth_edge_aware, cfg.smooth_normalize)
+        terms["smooth"] = terms["smooth"] + sm
+        weighted_smooth = weighted_smooth + (cfg.lambda_s if cfg.smooth_scale_rule == "constant" else cfg.lambda_s / 2 ** r) * sm
+    terms["syth"] = synthesis(terms["vs"], terms["ap"], terms["lr"], cfg.lambda_a, cfg.lambda_c)
+    terms["total"] = terms["syth"] + weighted_smooth + cfg.lambda_e * terms["reg"]
+    return terms

@@ -1,0 +1,239 @@
+"""Networks of sec. III-C: the disparity network and the pose + explainability-mask network.
+
+``DepthNet`` is a DispNetS-style encoder-decoder with skip connections that predicts, from the
+left image alone, a left and a right disparity at 4 scales ("disparity consensus": the same left
+disparity drives the stereo warp of eq. 2 and, through ``z = f b / d``, the temporal warp of eq. 7).
+``PoseMaskNet`` predicts the 6-DoF motion target->source for every source frame and, from a decoder
+sharing its first 5 layers, the explainability masks of eq. 9.
+
+Output activation (GUIDE sec. 4): the paper writes "1/sigmoid(x)" for a positive depth, but the
+losses warp with disparities, so the network outputs a *bounded disparity*
+``d = max_disp * sigmoid(x)`` as a fraction of the image width (scale free: multiply by the width of
+a scale to get pixels there). Depth in metres is then ``f b / (d W)`` (:func:`disparity_to_depth_m`).
+The output bias is initialised so that the untrained network predicts ``init_disp`` everywhere
+(a far, nearly fronto-parallel scene) rather than ``max_disp / 2`` (a wall 2-3 m away): from the
+latter, bilinear sampling gives no useful gradient for far regions. Taught in ``05_training``.
+
+Input sizes: any height and width that are multiples of ``2 ** n_levels`` (64 by default). Other
+sizes are padded by replication to the next multiple and the outputs cropped back, so any size works.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+from .geometry import check_shape
+
+__all__ = ["DepthOutput", "PoseMaskOutput", "DepthNet", "PoseMaskNet", "disparity_to_depth_m"]
+
+
+@dataclass
+class DepthOutput:
+    """Disparities as fractions of the image width, 4 scales, full resolution first.
+
+    ``disp_left[i]`` and ``disp_right[i]`` are ``B x 1 x H/2^i x W/2^i``; both are predicted from the
+    left image. The same type is returned in training and evaluation.
+    """
+
+    disp_left: list[torch.Tensor]
+    disp_right: list[torch.Tensor]
+
+
+@dataclass
+class PoseMaskOutput:
+    """``pose``: ``B x (N-1) x 6`` vectors of ``T_src_tgt`` (see ``geometry.pose_vec2mat``), sources in
+    input order; ``masks``: 4 scales (full first) of ``B x (N-1) x h x w`` explainability in (0, 1), or None."""
+
+    pose: torch.Tensor
+    masks: list[torch.Tensor] | None
+
+
+def disparity_to_depth_m(disp_frac: torch.Tensor, focal_px, baseline_m, min_disp_px: float = 1e-3) -> torch.Tensor:
+    """Eq. 1 for network outputs: depth ``f b / (d W)`` in metres, ``d`` a fraction of width ``W``.
+
+    ``focal_px`` is the focal length in pixels *of an image of width W* (any scale: f and W scale
+    together), a number or one value per batch item.
+    """
+    W = disp_frac.shape[-1]
+    f = torch.as_tensor(focal_px, dtype=disp_frac.dtype, device=disp_frac.device).reshape(-1, 1, 1, 1)
+    b = torch.as_tensor(baseline_m, dtype=disp_frac.dtype, device=disp_frac.device).reshape(-1, 1, 1, 1)
+    return f * b / (disp_frac * W).clamp(min=min_disp_px)
+
+
+def _conv_bn(c_in: int, c_out: int, k: int, stride: int = 1) -> nn.Sequential:
+    return nn.Sequential(
+        nn.Conv2d(c_in, c_out, k, stride=stride, padding=k // 2, bias=False),
+        nn.BatchNorm2d(c_out),
+        nn.ReLU(inplace=True),
+    )
+
+
+def _upconv_bn(c_in: int, c_out: int) -> nn.Sequential:
+    """x2 up-sampling: a 4x4 stride-2 transposed convolution (exactly doubles the size)."""
+    return nn.Sequential(
+        nn.ConvTranspose2d(c_in, c_out, 4, stride=2, padding=1, bias=False),
+        nn.BatchNorm2d(c_out),
+        nn.ReLU(inplace=True),
+    )
+
+
+def _gaussian_init(module: nn.Module, std: float) -> None:
+    """Gaussian random initialisation (sec. IV-A), He-scaled per layer unless ``std`` is given."""
+    for m in module.modules():
+        if isinstance(m, (nn.Conv2d, nn.ConvTranspose2d)):
+            fan_in = m.weight[0].numel() if isinstance(m, nn.Conv2d) else m.weight.shape[0] * m.weight[0, 0].numel()
+            nn.init.normal_(m.weight, 0.0, std if std > 0 else math.sqrt(2.0 / fan_in))
+            if m.bias is not None:
+                nn.init.zeros_(m.bias)
+
+
+def _pad_to_multiple(x: torch.Tensor, multiple: int) -> tuple[torch.Tensor, int, int]:
+    H, W = x.shape[-2:]
+    ph, pw = (-H) % multiple, (-W) % multiple
+    if ph or pw:
+        x = F.pad(x, (0, pw, 0, ph), mode="replicate")
+    return x, H, W
+
+
+class DepthNet(nn.Module):
+    """DispNetS-style disparity network (sec. III-C, Fig. 4a): left image -> left and right disparity.
+
+    Args:
+        max_disp: upper bound of the disparity as a fraction of image width (0.3 in monodepth).
+        init_disp: disparity (fraction of width) the untrained network predicts everywhere.
+        base_channels: width of the first encoder stage; stage i has ``base * 2^i`` channels, capped at 512.
+        n_levels: number of stride-2 encoder stages (6: inputs are multiples of 64).
+    """
+
+    def __init__(self, max_disp: float = 0.3, init_disp: float = 0.01, base_channels: int = 32,
+                 n_levels: int = 6, init_std: float = 0.0):
+        super().__init__()
+        if not 0 < init_disp < max_disp:
+            raise ValueError(f"DepthNet: expected 0 < init_disp < max_disp, got init_disp={init_disp}, max_disp={max_disp}")
+        if n_levels < 4:
+            raise ValueError(f"DepthNet: n_levels must be >= 4 (4 output scales), got {n_levels}")
+        self.max_disp, self.n_levels = float(max_disp), int(n_levels)
+        chans = [min(base_channels * 2 ** i, 512) for i in range(n_levels)]
+        kernels = [7, 5] + [3] * (n_levels - 2)
+        self.enc = nn.ModuleList()
+        c_prev = 3
+        for c, k in zip(chans, kernels):
+            self.enc.append(nn.Sequential(_conv_bn(c_prev, c, k, stride=2), _conv_bn(c, c, k)))
+            c_prev = c
+        # Decoder level j (from deepest) up-samples to the resolution of encoder stage n-2-j (or the input).
+        self.up, self.iconv, self.pred = nn.ModuleList(), nn.ModuleList(), nn.ModuleList()
+        dec_chans = [chans[i - 1] if i > 0 else max(base_channels // 2, 8) for i in range(n_levels)][::-1]
+        c_in = chans[-1]
+        for j, c in enumerate(dec_chans):
+            skip = chans[n_levels - 2 - j] if j < n_levels - 1 else 0
+            res_index = n_levels - 1 - j  # output resolution 1/2^res_index
+            with_disp = res_index < 3  # disparities of the coarser scale feed the finer ones
+            self.up.append(_upconv_bn(c_in, c))
+            self.iconv.append(_conv_bn(c + skip + (2 if with_disp else 0), c, 3))
+            if res_index < 4:
+                self.pred.append(nn.Conv2d(c, 2, 3, padding=1))
+            c_in = c
+        _gaussian_init(self, init_std)
+        bias = math.log(init_disp / (max_disp - init_disp))  # sigmoid(bias) * max_disp == init_disp
+        for p in self.pred:
+            nn.init.normal_(p.weight, 0.0, 1e-3)
+            nn.init.constant_(p.bias, bias)
+
+    def forward(self, img: torch.Tensor) -> DepthOutput:
+        check_shape("img", img, ("B", 3, "H", "W"))
+        x, H, W = _pad_to_multiple(img, 2 ** self.n_levels)
+        x = x - 0.45  # centre the [0, 1] input
+        feats = []
+        for stage in self.enc:
+            x = stage(x)
+            feats.append(x)
+        outs: list[torch.Tensor] = []
+        disp = None
+        for j, (up, iconv) in enumerate(zip(self.up, self.iconv)):
+            x = up(x)
+            parts = [x]
+            if j < self.n_levels - 1:
+                parts.append(feats[self.n_levels - 2 - j])
+            if disp is not None:
+                parts.append(F.interpolate(disp, scale_factor=2, mode="bilinear", align_corners=False))
+            x = iconv(torch.cat(parts, dim=1))
+            res_index = self.n_levels - 1 - j
+            if res_index < 4:
+                disp = self.max_disp * torch.sigmoid(self.pred[3 - res_index](x))
+                outs.append(disp)
+        outs = outs[::-1]  # full resolution first
+        cropped = [o[..., : math.ceil(H / 2 ** i), : math.ceil(W / 2 ** i)] for i, o in enumerate(outs)]
+        return DepthOutput([c[:, 0:1] for c in cropped], [c[:, 1:2] for c in cropped])
+
+
+class PoseMaskNet(nn.Module):
+    """Pose and explainability network (sec. III-C, Fig. 4b; SfMLearner's design).
+
+    Input: target and ``N-1`` sources concatenated on channels. Pose: 7 stride-2 convolutions, a 1x1
+    convolution to ``6 (N-1)`` channels and global average pooling, scaled by ``pose_scale`` (0.01 as
+    in SfMLearner, so the untrained network predicts near-identity motion). Mask: 5 transposed
+    convolutions on the first 5 encoder layers (with skips), 4 scales of ``2 (N-1)`` channels with a
+    softmax over each pair; the second channel of each pair is the mask (eq. 9).
+    Inputs: multiples of 32 in height and width (others are padded and cropped back).
+    """
+
+    def __init__(self, n_frames: int = 3, with_mask: bool = True, pose_scale: float = 0.01, init_std: float = 0.0):
+        super().__init__()
+        if n_frames < 2:
+            raise ValueError(f"PoseMaskNet: n_frames must be >= 2, got {n_frames}")
+        self.n_src, self.with_mask, self.pose_scale = n_frames - 1, bool(with_mask), float(pose_scale)
+        chans = [16, 32, 64, 128, 256, 256, 256]
+        kernels = [7, 5, 3, 3, 3, 3, 3]
+        self.enc = nn.ModuleList()
+        c_prev = 3 * n_frames
+        for c, k in zip(chans, kernels):
+            self.enc.append(_conv_bn(c_prev, c, k, stride=2))
+            c_prev = c
+        self.pose_pred = nn.Conv2d(chans[-1], 6 * self.n_src, 1)
+        if self.with_mask:
+            up_chans = [256, 128, 64, 32, 16]
+            self.mask_up = nn.ModuleList()
+            c_in = chans[4]
+            for i, c in enumerate(up_chans):
+                skip = chans[3 - i] if i < 4 else 0
+                self.mask_up.append(nn.ModuleDict({"up": _upconv_bn(c_in, c), "fuse": _conv_bn(c + skip, c, 3)}))
+                c_in = c
+            self.mask_pred = nn.ModuleList([nn.Conv2d(c, 2 * self.n_src, 3, padding=1) for c in up_chans[1:]])
+        _gaussian_init(self, init_std)
+        nn.init.normal_(self.pose_pred.weight, 0.0, 1e-3)
+        if self.with_mask:
+            for p in self.mask_pred:  # start from "everything explainable" (mask ~ 0.88)
+                nn.init.normal_(p.weight, 0.0, 1e-3)
+                p.bias.data.view(self.n_src, 2).copy_(torch.tensor([0.0, 2.0]))
+
+    def forward(self, tgt: torch.Tensor, srcs: torch.Tensor) -> PoseMaskOutput:
+        check_shape("tgt", tgt, ("B", 3, "H", "W"))
+        check_shape("srcs", srcs, (tgt.shape[0], self.n_src, 3, tgt.shape[2], tgt.shape[3]))
+        x = torch.cat([tgt, srcs.flatten(1, 2)], dim=1)
+        x, H, W = _pad_to_multiple(x, 32)  # the mask decoder mirrors 5 stride-2 layers
+        x = x - 0.45
+        feats = []
+        for conv in self.enc:
+            x = conv(x)
+            feats.append(x)
+        pose = self.pose_scale * self.pose_pred(x).mean(dim=(2, 3)).view(-1, self.n_src, 6)
+        masks = None
+        if self.with_mask:
+            x, masks = feats[4], []
+            for i, block in enumerate(self.mask_up):
+                x = block["up"](x)
+                if i < 4:
+                    x = torch.cat([x, feats[3 - i]], dim=1)
+                x = block["fuse"](x)
+                if i >= 1:
+                    logits = self.mask_pred[i - 1](x)
+                    b, _, h, w = logits.shape
+                    prob = torch.softmax(logits.view(b, self.n_src, 2, h, w), dim=2)[:, :, 1]
+                    masks.append(prob)
+            masks = masks[::-1]
+            masks = [m[..., : math.ceil(H / 2 ** i), : math.ceil(W / 2 ** i)] for i, m in enumerate(masks)]
+        return PoseMaskOutput(pose, masks)
