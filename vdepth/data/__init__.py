@@ -1,0 +1,16 @@
+"""Data: the KITTI raw reader (:mod:`.kitti`), training snippets (:mod:`.snippets`), the augmentation of
+sec. IV-A (:mod:`.augment`), and the one-off preparation steps behind ``vdepth prepare``
+(:mod:`.prepare`, :mod:`.download`). Taught in ``00_data_tour``."""
+from .augment import Augment, AugmentParams
+from .kitti import (CalibError, Drive, ImageReadError, KittiCalib, check_split, find_drives, frame_id, get_drive,
+                    left_path, load_gt_depth, load_image, read_calib, read_split, read_velodyne, right_path,
+                    velodyne_to_depth, write_split)
+from .snippets import SnippetDataset, SnippetError, read_static_frames, snippet_motion
+
+__all__ = [
+    "Augment", "AugmentParams",
+    "CalibError", "Drive", "ImageReadError", "KittiCalib", "check_split", "find_drives", "frame_id", "get_drive",
+    "left_path", "load_gt_depth", "load_image", "read_calib", "read_split", "read_velodyne", "right_path",
+    "velodyne_to_depth", "write_split",
+    "SnippetDataset", "SnippetError", "read_static_frames", "snippet_motion",
+]

@@ -1,0 +1,511 @@
+"""KITTI raw reader: calibration, drive discovery, images, Velodyne scans -> depth, split files.
+
+Layout read here (the official KITTI raw one; the synthetic world of ``vdepth.synthetic`` writes
+the same, plus exact depth)::
+
+    ROOT/DATE/calib_cam_to_cam.txt, calib_velo_to_cam.txt
+    ROOT/DATE/DATE_drive_ID_sync/image_02/data/<10-digit id>.png|.jpg    left colour camera
+                                 image_03/data/...                       right colour camera (optional)
+                                 velodyne_points/data/<id>.bin           LiDAR scans (optional)
+                                 depth_02/data/<id>.npy, depth_03/...    exact depth (synthetic only)
+                                 image_02/timestamps.txt                 (optional)
+
+Any drive ID string is accepted (the shared subset has ``0001`` and ``sfnd``). Pixel coordinates
+follow ``vdepth.geometry``: the centre of the top-left pixel is ``(0, 0)``.
+
+The LiDAR ground truth of the evaluation (sec. IV-B) comes from :func:`velodyne_to_depth`.
+Taught in ``00_data_tour``.
+"""
+from __future__ import annotations
+
+import os
+import re
+import tempfile
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Iterable, Sequence
+
+import cv2
+import numpy as np
+import torch
+
+from ..geometry import stereo_baseline
+
+__all__ = [
+    "CalibError",
+    "KittiCalib",
+    "read_calib",
+    "parse_calib_file",
+    "Drive",
+    "find_drives",
+    "get_drive",
+    "frame_id",
+    "left_path",
+    "right_path",
+    "camera_path",
+    "load_image",
+    "ImageReadError",
+    "read_velodyne",
+    "velodyne_to_depth",
+    "load_gt_depth",
+    "SplitEntry",
+    "read_split",
+    "write_split",
+    "check_split",
+    "atomic_write_bytes",
+    "atomic_write_text",
+    "IMAGE_EXTENSIONS",
+]
+
+IMAGE_EXTENSIONS = (".png", ".jpg", ".jpeg")
+CAM_TO_CAM = "calib_cam_to_cam.txt"
+VELO_TO_CAM = "calib_velo_to_cam.txt"
+_DATE_RE = re.compile(r"^\d{4}_\d{2}_\d{2}$")
+_DRIVE_RE = re.compile(r"^(?P<date>\d{4}_\d{2}_\d{2})_drive_(?P<id>.+)_sync$")
+
+# A split entry: ("DATE/DATE_drive_ID_sync", 10-digit frame id, "l" or "r").
+SplitEntry = tuple[str, str, str]
+
+
+# --------------------------------------------------------------------------------------------
+# atomic writes (house rule: write a temporary file in the same folder, then os.replace)
+# --------------------------------------------------------------------------------------------
+
+def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
+    """Write ``data`` to ``path`` so that a killed process leaves either the old file or the new one."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def atomic_write_text(path: str | os.PathLike, text: str) -> None:
+    """:func:`atomic_write_bytes` for UTF-8 text."""
+    atomic_write_bytes(path, text.encode("utf-8"))
+
+
+# --------------------------------------------------------------------------------------------
+# calibration
+# --------------------------------------------------------------------------------------------
+
+class CalibError(ValueError):
+    """A calibration file is missing, lacks a key, or has a malformed line."""
+
+
+@dataclass
+class KittiCalib:
+    """Calibration of one KITTI date folder (all drives of a day share it).
+
+    ``K_02``/``K_03`` are the rectified intrinsics (left 3x3 block of ``P_rect_02``/``P_rect_03``),
+    ``T_cam0_velo`` maps Velodyne points into the *unrectified* camera 0 frame, ``R_rect_00``
+    rectifies camera 0, ``baseline_m`` is the 02-03 baseline (about 0.54 m) and ``image_size_hw``
+    the rectified image size ``(H, W)`` of camera 02 (``S_rect_02``).
+    """
+
+    K_02: np.ndarray
+    K_03: np.ndarray
+    P_rect_02: np.ndarray
+    P_rect_03: np.ndarray
+    R_rect_00: np.ndarray
+    T_cam0_velo: np.ndarray
+    baseline_m: float
+    image_size_hw: tuple[int, int]
+    image_size_hw_03: tuple[int, int] | None = None
+    date_dir: str = ""
+
+    def P_rect(self, cam: int) -> np.ndarray:
+        """``P_rect_02`` or ``P_rect_03`` (3x4) for ``cam`` in {2, 3}."""
+        return {2: self.P_rect_02, 3: self.P_rect_03}[_check_cam(cam)]
+
+    def K(self, cam: int) -> np.ndarray:
+        """``K_02`` or ``K_03`` (3x3) for ``cam`` in {2, 3}."""
+        return {2: self.K_02, 3: self.K_03}[_check_cam(cam)]
+
+    def P_velo_to_image(self, cam: int = 2) -> np.ndarray:
+        """The 3x4 projection ``P_rect_cam @ R_rect_00 @ T_cam0_velo`` of Velodyne points into camera ``cam``."""
+        R = np.eye(4)
+        R[:3, :3] = self.R_rect_00
+        return self.P_rect(cam) @ R @ self.T_cam0_velo
+
+
+def _check_cam(cam: int) -> int:
+    if cam not in (2, 3):
+        raise ValueError(f"cam: expected 2 (left colour camera) or 3 (right colour camera), got {cam!r}")
+    return cam
+
+
+def parse_calib_file(path: str | os.PathLike) -> dict[str, tuple[int, str]]:
+    """Lines ``KEY: values`` of a KITTI calibration file as ``{key: (line number, value text)}``.
+
+    Blank lines are ignored; a line without ``:`` raises :class:`CalibError` naming file and line.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise CalibError(f"{path}: calibration file not found")
+    out: dict[str, tuple[int, str]] = {}
+    with open(path, encoding="utf-8", errors="replace") as f:
+        for lineno, line in enumerate(f, start=1):
+            if not line.strip():
+                continue
+            key, sep, value = line.partition(":")
+            if not sep or not key.strip() or " " in key.strip():
+                raise CalibError(f"{path}, line {lineno}: malformed line {line.strip()!r}, expected 'KEY: values'")
+            out[key.strip()] = (lineno, value.strip())
+    return out
+
+
+def _calib_matrix(path: Path, entries: dict[str, tuple[int, str]], key: str, shape: tuple[int, ...]) -> np.ndarray:
+    n = int(np.prod(shape))
+    if key not in entries:
+        raise CalibError(f"{path}: missing key {key!r} (expected a line '{key}: {n} numbers')")
+    lineno, text = entries[key]
+    try:
+        values = [float(v) for v in text.split()]
+    except ValueError:
+        raise CalibError(f"{path}, line {lineno}: key {key!r} expected {n} numbers, got {text!r}") from None
+    if len(values) != n:
+        raise CalibError(f"{path}, line {lineno}: key {key!r} expected {n} numbers, got {len(values)}")
+    return np.asarray(values, dtype=np.float64).reshape(shape)
+
+
+def _calib_size_hw(path: Path, entries: dict[str, tuple[int, str]], key: str) -> tuple[int, int]:
+    w, h = _calib_matrix(path, entries, key, (2,))
+    if w <= 0 or h <= 0 or w != int(w) or h != int(h):
+        raise CalibError(f"{path}, line {entries[key][0]}: key {key!r} expected two positive integers 'W H', got {w} {h}")
+    return int(h), int(w)
+
+
+def read_calib(date_dir: str | os.PathLike) -> KittiCalib:
+    """Parse ``calib_cam_to_cam.txt`` and ``calib_velo_to_cam.txt`` of a KITTI date folder.
+
+    Needs ``P_rect_02``, ``P_rect_03``, ``R_rect_00``, ``S_rect_02`` (and ``S_rect_03`` if present)
+    from the first file and ``R``, ``T`` from the second. A missing file or key, or a malformed line,
+    raises :class:`CalibError` naming the file, the line and the expected key. Taught in ``00_data_tour``.
+    """
+    date_dir = Path(date_dir)
+    cam_path, velo_path = date_dir / CAM_TO_CAM, date_dir / VELO_TO_CAM
+    cam = parse_calib_file(cam_path)
+    velo = parse_calib_file(velo_path)
+    P2 = _calib_matrix(cam_path, cam, "P_rect_02", (3, 4))
+    P3 = _calib_matrix(cam_path, cam, "P_rect_03", (3, 4))
+    R_rect_00 = _calib_matrix(cam_path, cam, "R_rect_00", (3, 3))
+    size_hw = _calib_size_hw(cam_path, cam, "S_rect_02")
+    size_hw_03 = _calib_size_hw(cam_path, cam, "S_rect_03") if "S_rect_03" in cam else None
+    R = _calib_matrix(velo_path, velo, "R", (3, 3))
+    t = _calib_matrix(velo_path, velo, "T", (3,))
+    T_cam0_velo = np.eye(4)
+    T_cam0_velo[:3, :3] = R
+    T_cam0_velo[:3, 3] = t
+    try:
+        baseline = stereo_baseline(torch.from_numpy(P2), torch.from_numpy(P3))
+    except ValueError as e:
+        raise CalibError(f"{cam_path}: P_rect_02 / P_rect_03 give no valid stereo baseline: {e}") from None
+    return KittiCalib(
+        K_02=P2[:, :3].copy(), K_03=P3[:, :3].copy(), P_rect_02=P2, P_rect_03=P3, R_rect_00=R_rect_00,
+        T_cam0_velo=T_cam0_velo, baseline_m=baseline, image_size_hw=size_hw, image_size_hw_03=size_hw_03,
+        date_dir=str(date_dir),
+    )
+
+
+# --------------------------------------------------------------------------------------------
+# drives
+# --------------------------------------------------------------------------------------------
+
+@dataclass
+class Drive:
+    """One ``DATE/DATE_drive_ID_sync`` folder.
+
+    ``frames``: sorted 10-digit ids of the left images; ``ext_left``/``ext_right``: their file
+    extension; ``has_right``: ``image_03/data`` holds images; ``velodyne_frames``: ids with a
+    ``.bin`` scan; ``gt_depth_frames``: ids with exact depth ``depth_02/data/<id>.npy`` (synthetic).
+    """
+
+    date: str
+    name: str
+    path: str
+    frames: list[str]
+    ext_left: str
+    has_right: bool
+    velodyne_frames: list[str] = field(default_factory=list)
+    gt_depth_frames: list[str] = field(default_factory=list)
+    ext_right: str | None = None
+    right_frames: list[str] = field(default_factory=list)
+    drive_id: str = ""
+
+    @property
+    def rel(self) -> str:
+        """``DATE/DATE_drive_ID_sync``, the drive as split files name it."""
+        return f"{self.date}/{self.name}"
+
+    @property
+    def has_gt(self) -> bool:
+        return bool(self.velodyne_frames or self.gt_depth_frames)
+
+    def __repr__(self) -> str:
+        return (f"Drive({self.rel!r}, {len(self.frames)} frames {self.ext_left}, right={self.has_right}, "
+                f"velodyne={len(self.velodyne_frames)}, gt_depth={len(self.gt_depth_frames)})")
+
+
+def frame_id(frame: str | int) -> str:
+    """A frame number as KITTI's 10-digit id: ``473`` or ``'0000000473'`` -> ``'0000000473'``."""
+    s = str(frame).strip()
+    if not s.isdigit():
+        raise ValueError(f"frame id: expected a non-negative integer, got {frame!r}")
+    return f"{int(s):010d}"
+
+
+def _ids_with_ext(folder: Path, exts: Sequence[str]) -> tuple[list[str], str | None]:
+    """Ids of files ``<10 digits><ext>`` in ``folder`` and their one extension (error if mixed)."""
+    if not folder.is_dir():
+        return [], None
+    ids, seen_ext = [], set()
+    for entry in os.scandir(folder):
+        stem, ext = os.path.splitext(entry.name)
+        if ext.lower() in exts and stem.isdigit() and len(stem) == 10:
+            ids.append(stem)
+            seen_ext.add(ext)
+    if len(seen_ext) > 1:
+        raise ValueError(f"{folder}: frames with mixed extensions {sorted(seen_ext)}; expected one of {list(exts)}")
+    return sorted(ids), (seen_ext.pop() if seen_ext else None)
+
+
+def _make_drive(date: str, path: Path, m: re.Match) -> Drive | None:
+    frames, ext_left = _ids_with_ext(path / "image_02" / "data", IMAGE_EXTENSIONS)
+    if not frames:
+        return None
+    right_frames, ext_right = _ids_with_ext(path / "image_03" / "data", IMAGE_EXTENSIONS)
+    velo, _ = _ids_with_ext(path / "velodyne_points" / "data", (".bin",))
+    depth, _ = _ids_with_ext(path / "depth_02" / "data", (".npy",))
+    return Drive(date=date, name=path.name, path=str(path), frames=frames, ext_left=ext_left,
+                 has_right=bool(right_frames), velodyne_frames=velo, gt_depth_frames=depth,
+                 ext_right=ext_right, right_frames=right_frames, drive_id=m.group("id"))
+
+
+def find_drives(root: str | os.PathLike) -> list[Drive]:
+    """All drives under ``root/DATE/DATE_drive_ID_sync/`` that hold left images, sorted by date and name.
+
+    Any ID string is accepted. Raises ``FileNotFoundError`` if ``root`` does not exist and
+    ``ValueError`` if it holds no drive at all.
+    """
+    root = Path(root)
+    if not root.is_dir():
+        raise FileNotFoundError(f"{root}: KITTI root folder not found")
+    drives = []
+    for date_entry in sorted(os.scandir(root), key=lambda e: e.name):
+        if not (date_entry.is_dir() and _DATE_RE.match(date_entry.name)):
+            continue
+        for drive_entry in sorted(os.scandir(date_entry.path), key=lambda e: e.name):
+            m = _DRIVE_RE.match(drive_entry.name)
+            if drive_entry.is_dir() and m and m.group("date") == date_entry.name:
+                d = _make_drive(date_entry.name, Path(drive_entry.path), m)
+                if d is not None:
+                    drives.append(d)
+    if not drives:
+        raise ValueError(f"{root}: no drives found (expected DATE/DATE_drive_ID_sync/image_02/data/*.png|.jpg)")
+    return drives
+
+
+def get_drive(drives: Iterable[Drive], name: str) -> Drive:
+    """The drive called ``name`` (``DATE_drive_ID_sync``, ``DATE/DATE_drive_ID_sync`` or ``DATE_drive_ID``)."""
+    drives = list(drives)
+    key = name.strip("/").split("/")[-1]
+    for d in drives:
+        if key in (d.name, d.name[: -len("_sync")]):
+            return d
+    raise KeyError(f"drive {name!r} not found; known: {[d.name for d in drives]}")
+
+
+def camera_path(drive: Drive, frame: str | int, cam: int = 2) -> str:
+    """Image path of ``frame`` for camera 2 (left) or 3 (right); the file need not exist."""
+    if _check_cam(cam) == 2:
+        ext = drive.ext_left
+    else:
+        ext = drive.ext_right or drive.ext_left
+    return os.path.join(drive.path, f"image_0{cam}", "data", frame_id(frame) + ext)
+
+
+def left_path(drive: Drive, frame: str | int) -> str:
+    """Path of the left (camera 02) image of ``frame``."""
+    return camera_path(drive, frame, 2)
+
+
+def right_path(drive: Drive, frame: str | int) -> str:
+    """Path of the right (camera 03) image of ``frame``; the file may not exist (see ``drive.has_right``)."""
+    return camera_path(drive, frame, 3)
+
+
+# --------------------------------------------------------------------------------------------
+# images and scans
+# --------------------------------------------------------------------------------------------
+
+class ImageReadError(ValueError):
+    """An image file exists but cannot be decoded."""
+
+
+def read_image_uint8(path: str | os.PathLike) -> np.ndarray:
+    """``H x W x 3`` uint8 RGB; ``FileNotFoundError`` / :class:`ImageReadError` naming the path."""
+    path = os.fspath(path)
+    if not os.path.isfile(path):
+        raise FileNotFoundError(f"{path}: image not found")
+    img = cv2.imread(path, cv2.IMREAD_COLOR)
+    if img is None:
+        raise ImageReadError(f"{path}: cannot decode image (expected a readable .png or .jpg)")
+    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+
+
+def load_image(path: str | os.PathLike) -> np.ndarray:
+    """``H x W x 3`` float32 RGB in [0, 1]; a clear error naming the path if missing or unreadable."""
+    return read_image_uint8(path).astype(np.float32) / 255.0
+
+
+def read_velodyne(path: str | os.PathLike) -> np.ndarray:
+    """A KITTI Velodyne scan: ``N x 4`` float32 (x, y, z in metres in the Velodyne frame, reflectance)."""
+    path = os.fspath(path)
+    if not os.path.isfile(path):
+        raise FileNotFoundError(f"{path}: Velodyne scan not found")
+    raw = np.fromfile(path, dtype="<f4")
+    if raw.size % 4:
+        raise ValueError(f"{path}: Velodyne scan holds {raw.size} float32 values, expected a multiple of 4 (x, y, z, r)")
+    return raw.reshape(-1, 4).astype(np.float32, copy=False)
+
+
+def velodyne_to_depth(points: np.ndarray, calib: KittiCalib, image_size_hw: tuple[int, int] | None = None,
+                      cam: int = 2) -> np.ndarray:
+    """Sparse LiDAR depth ``H x W`` float32 in metres for camera ``cam`` (0 = no ground truth).
+
+    Points are projected with ``P_rect_cam @ R_rect_00 @ T_cam0_velo``; depth is the point's z in
+    the rectified camera frame. Points behind the camera (z <= 0) or outside the image are dropped;
+    where several points fall on one pixel the nearest wins. Pixels are the nearest integer of the
+    projection (pixel centres at integers, as in ``vdepth.geometry``; monodepth2 subtracts a further
+    1 px, a MATLAB-indexing heritage). ``image_size_hw`` defaults to the calibration's size; a
+    different size rescales the projection like ``geometry.scale_intrinsics``. Taught in ``00_data_tour``.
+    """
+    pts = np.asarray(points)
+    if pts.ndim != 2 or pts.shape[1] not in (3, 4):
+        raise ValueError(f"points: expected shape N x 4 (or N x 3), got {' x '.join(map(str, pts.shape))}")
+    H0, W0 = calib.image_size_hw if _check_cam(cam) == 2 or not calib.image_size_hw_03 else calib.image_size_hw_03
+    H, W = (H0, W0) if image_size_hw is None else (int(image_size_hw[0]), int(image_size_hw[1]))
+    P = calib.P_velo_to_image(cam)
+    xyz1 = np.concatenate([pts[:, :3].astype(np.float64), np.ones((len(pts), 1))], axis=1)
+    proj = xyz1 @ P.T
+    z = proj[:, 2]
+    front = z > 0
+    proj, z = proj[front], z[front]
+    u = proj[:, 0] / z
+    v = proj[:, 1] / z
+    if (H, W) != (H0, W0):
+        sx, sy = W / W0, H / H0
+        u = (u + 0.5) * sx - 0.5
+        v = (v + 0.5) * sy - 0.5
+    col = np.floor(u + 0.5).astype(np.int64)
+    row = np.floor(v + 0.5).astype(np.int64)
+    inside = (col >= 0) & (col < W) & (row >= 0) & (row < H)
+    col, row, z = col[inside], row[inside], z[inside]
+    depth = np.zeros((H, W), dtype=np.float32)
+    if len(z):
+        lin = row * W + col
+        order = np.lexsort((z, lin))  # by pixel, then nearest first
+        lin, z = lin[order], z[order]
+        first = np.ones(len(lin), dtype=bool)
+        first[1:] = lin[1:] != lin[:-1]
+        depth.reshape(-1)[lin[first]] = z[first]
+    return depth
+
+
+def load_gt_depth(drive: Drive, frame: str | int, calib: KittiCalib, cam: int = 2) -> np.ndarray | None:
+    """Ground-truth depth ``H x W`` float32 metres (0 = none) of ``frame``, or None if the drive has none.
+
+    The exact depth ``depth_0{cam}/data/<id>.npy`` wins when present (synthetic world); otherwise the
+    Velodyne scan is projected with :func:`velodyne_to_depth` at the calibration's image size.
+    """
+    fid = frame_id(frame)
+    exact = os.path.join(drive.path, f"depth_0{_check_cam(cam)}", "data", fid + ".npy")
+    if os.path.isfile(exact):
+        depth = np.load(exact)
+        if depth.ndim == 3 and depth.shape[0] == 1:
+            depth = depth[0]
+        if depth.ndim != 2:
+            raise ValueError(f"{exact}: expected an H x W depth map, got shape {depth.shape}")
+        return depth.astype(np.float32, copy=False)
+    scan = os.path.join(drive.path, "velodyne_points", "data", fid + ".bin")
+    if os.path.isfile(scan):
+        return velodyne_to_depth(read_velodyne(scan), calib, None, cam=cam)
+    return None
+
+
+# --------------------------------------------------------------------------------------------
+# split files: "DATE/DATE_drive_ID_sync FRAME SIDE" per line (monodepth2 / Eigen format)
+# --------------------------------------------------------------------------------------------
+
+def read_split(path: str | os.PathLike) -> list[SplitEntry]:
+    """Entries ``(drive_rel, frame_id, side)`` of a split file; frame ids come back as 10 digits.
+
+    ``side`` is ``'l'`` (camera 02) or ``'r'`` (camera 03). A malformed line raises ``ValueError``
+    naming the file and the line.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: split file not found")
+    entries = []
+    with open(path, encoding="utf-8") as f:
+        for lineno, line in enumerate(f, start=1):
+            parts = line.split()
+            if not parts:
+                continue
+            if len(parts) != 3 or parts[2] not in ("l", "r") or not parts[1].isdigit() or "/" not in parts[0]:
+                raise ValueError(f"{path}, line {lineno}: malformed entry {line.strip()!r}, "
+                                 f"expected 'DATE/DATE_drive_ID_sync FRAME l|r'")
+            entries.append((parts[0].strip("/"), frame_id(parts[1]), parts[2]))
+    return entries
+
+
+def write_split(path: str | os.PathLike, entries: Iterable[SplitEntry]) -> None:
+    """Write entries in the split format (atomically), frame ids as 10 digits."""
+    lines = []
+    for drive_rel, frame, side in entries:
+        if side not in ("l", "r"):
+            raise ValueError(f"split entry {drive_rel} {frame}: side must be 'l' or 'r', got {side!r}")
+        lines.append(f"{drive_rel} {frame_id(frame)} {side}\n")
+    atomic_write_text(path, "".join(lines))
+
+
+def _existing_image(base_without_ext: str) -> str | None:
+    for ext in IMAGE_EXTENSIONS:
+        if os.path.isfile(base_without_ext + ext):
+            return base_without_ext + ext
+    return None
+
+
+def check_split(root: str | os.PathLike, entries: Iterable[SplitEntry], require_gt: bool = False) -> list[str]:
+    """Image path of every entry under ``root``; one ``FileNotFoundError`` listing every missing one.
+
+    With ``require_gt`` each entry also needs a Velodyne scan or an exact depth file.
+    """
+    root = Path(root)
+    found, missing = [], []
+    for drive_rel, frame, side in entries:
+        cam = 2 if side == "l" else 3
+        fid = frame_id(frame)
+        drive_dir = root / drive_rel
+        base = str(drive_dir / f"image_0{cam}" / "data" / fid)
+        img = _existing_image(base)
+        if img is None:
+            missing.append(base + ".png|.jpg")
+        else:
+            found.append(img)
+        if require_gt:
+            depth = drive_dir / f"depth_0{cam}" / "data" / f"{fid}.npy"
+            scan = drive_dir / "velodyne_points" / "data" / f"{fid}.bin"
+            if not depth.is_file() and not scan.is_file():
+                missing.append(f"{scan} (or {depth})")
+    if missing:
+        raise FileNotFoundError(f"{len(missing)} split entries name missing files under {root}:\n  "
+                                + "\n  ".join(missing))
+    return found
