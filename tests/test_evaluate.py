@@ -1,0 +1,503 @@
+"""Tests of vdepth.evaluate: Eigen metrics (closed forms), crops, flip post-processing (ramp oracle,
+symmetry identities), metric depth at the ground truth's resolution, drive evaluation on a tiny
+KITTI-layout world with exact depth, pose ATE and snippet trajectories, the CLI, and errors."""
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+import torch
+import torch.nn as nn
+
+from vdepth import evaluate as E
+from vdepth.geometry import invert_pose, mat2pose_vec, pose_vec2mat
+from vdepth.nets import DepthNet, DepthOutput, PoseMaskOutput
+
+RNG = np.random.default_rng(0)
+
+
+def sparse_gt(h=60, w=90, density=0.3, seed=0):
+    rng = np.random.default_rng(seed)
+    gt = rng.uniform(2.0, 39.0, size=(h, w))
+    gt[rng.random((h, w)) > density] = 0.0
+    return gt
+
+
+# --------------------------------------------------------------------------------------------
+# depth_metrics
+# --------------------------------------------------------------------------------------------
+
+def test_gt_against_itself_is_exact():
+    gt = sparse_gt()
+    m = E.depth_metrics(gt, gt.copy())
+    for k in ("abs_rel", "sq_rel", "rmse", "rmse_log"):
+        assert m[k] == pytest.approx(0.0, abs=1e-12)
+    assert m["a1"] == m["a2"] == m["a3"] == 1.0
+    assert m["n_images"] == 1 and "ratios" not in m
+
+
+def test_double_prediction_closed_form():
+    gt = sparse_gt(crop_h := 60, 90)
+    m = E.depth_metrics(gt, 2.0 * gt, crop=None)
+    g = gt[gt > 0]
+    assert m["abs_rel"] == pytest.approx(1.0)
+    assert m["sq_rel"] == pytest.approx(np.mean(g))
+    assert m["rmse"] == pytest.approx(np.sqrt(np.mean(g ** 2)))
+    assert m["rmse_log"] == pytest.approx(np.log(2.0))
+    assert m["a1"] == 0.0 and m["a2"] == 0.0 and m["a3"] == 0.0  # 2 > 1.25^3 = 1.953
+    # half the depth: abs_rel 0.5, a3 still 0
+    assert E.depth_metrics(gt, 0.5 * gt, crop=None)["abs_rel"] == pytest.approx(0.5)
+
+
+def test_median_scaling_makes_a_scaled_prediction_exact():
+    gts = [sparse_gt(seed=s) for s in range(3)]
+    preds = [g * f for g, f in zip(gts, (2.0, 0.25, 7.0))]
+    m = E.depth_metrics(gts, preds, median_scaling=True)
+    assert m["abs_rel"] == pytest.approx(0.0, abs=1e-12) and m["a1"] == 1.0
+    assert m["ratios"] == pytest.approx([0.5, 4.0, 1 / 7.0])
+
+
+def test_metrics_are_averaged_per_image_not_per_pixel():
+    gt1 = np.full((40, 40), 10.0)
+    gt2 = np.zeros((40, 40))
+    gt2[20:22, 10:12] = 10.0  # few valid pixels
+    p1, p2 = gt1 * 1.1, gt2 * 1.5
+    m = E.depth_metrics([gt1, gt2], [p1, p2], crop=None)
+    assert m["abs_rel"] == pytest.approx((0.1 + 0.5) / 2)
+    # batch layouts agree with the list
+    for g, p in ((np.stack([gt1, gt2]), np.stack([p1, p2])),
+                 (torch.tensor(np.stack([gt1, gt2]))[:, None], torch.tensor(np.stack([p1, p2]))[:, None])):
+        assert E.depth_metrics(g, p, crop=None)["abs_rel"] == pytest.approx(m["abs_rel"])
+
+
+def test_depth_range_and_clamping():
+    gt = np.array([[0.0, 5.0, 10.0, 90.0]])  # 0 and 90 m are not valid ground truth
+    pred = np.array([[1.0, 5.0, 1000.0, 1.0]])  # 1000 is clamped to 80
+    m = E.image_depth_metrics(gt, pred, crop=None)
+    assert m["n_valid"] == 2
+    assert m["abs_rel"] == pytest.approx((0.0 + 70.0 / 10.0) / 2)
+    # a non-positive prediction is clamped to min_depth, so the metrics stay finite
+    m = E.image_depth_metrics(np.array([[5.0]]), np.array([[-3.0]]), crop=None)
+    assert np.isfinite(m["rmse_log"]) and m["abs_rel"] == pytest.approx(abs(1e-3 - 5.0) / 5.0)
+
+
+def test_crop_masks_match_monodepth2_indices():
+    m = E.crop_mask(375, 1242, "garg")
+    rows, cols = np.where(m)
+    assert (rows.min(), rows.max() + 1, cols.min(), cols.max() + 1) == (153, 371, 44, 1197)
+    m = E.crop_mask(375, 1242, "eigen")
+    rows, cols = np.where(m)
+    assert (rows.min(), rows.max() + 1, cols.min(), cols.max() + 1) == (124, 342, 44, 1197)
+    assert E.crop_mask(10, 20, None).all()
+    assert E.crop_mask(10, 10, (0.5, 1.0, 0.0, 0.5)).sum() == 25
+
+
+def test_crop_excludes_errors_outside_it():
+    gt = np.full((100, 200), 10.0)
+    pred = gt.copy()
+    pred[:30] = 50.0  # the sky rows lie outside the Garg crop
+    assert E.depth_metrics(gt, pred, crop="garg")["abs_rel"] == pytest.approx(0.0)
+    assert E.depth_metrics(gt, pred, crop=None)["abs_rel"] == pytest.approx(0.3 * 4.0)
+
+
+def test_constant_depth_baseline_is_the_median_predictor():
+    gts = [sparse_gt(seed=s) for s in range(2)]
+    ref = []
+    for g in gts:
+        valid = (g > 1e-3) & (g < 80) & E.crop_mask(*g.shape, "garg")
+        ref.append(E.image_depth_metrics(g, np.full_like(g, np.median(g[valid])))["abs_rel"])
+    assert E.constant_depth_baseline(gts)["abs_rel"] == pytest.approx(np.mean(ref))
+
+
+def test_metric_errors():
+    gt = sparse_gt()
+    with pytest.raises(ValueError, match="shape"):
+        E.depth_metrics(gt, gt[:-1])
+    with pytest.raises(ValueError, match="no valid ground-truth"):
+        E.depth_metrics(np.zeros((20, 20)), np.ones((20, 20)))
+    outside = np.zeros((100, 100))
+    outside[:10] = 5.0  # only outside the Garg crop
+    with pytest.raises(ValueError, match=r"image 1\).*no valid"):
+        E.depth_metrics([gt, outside], [gt, outside])
+    with pytest.raises(ValueError, match="2 ground-truth maps but 1"):
+        E.depth_metrics([gt, gt], [gt])
+    bad = gt.copy()
+    bad[gt > 0] = np.nan
+    with pytest.raises(ValueError, match="non-finite"):
+        E.depth_metrics(gt, bad, crop=None)
+    with pytest.raises(ValueError, match="crop"):
+        E.depth_metrics(gt, gt, crop="kitti")
+    with pytest.raises(ValueError, match="N x H x W"):
+        E.depth_metrics(np.zeros((2, 3, 4, 5)), np.zeros((2, 3, 4, 5)))
+
+
+# --------------------------------------------------------------------------------------------
+# predict_disparity and flip post-processing
+# --------------------------------------------------------------------------------------------
+
+class RampNet(nn.Module):
+    """Content-free disparity: ``base`` plus a disocclusion-like ramp on the leftmost ``ramp_cols`` columns."""
+
+    def __init__(self, base=0.05, ramp=0.1, ramp_cols=10):
+        super().__init__()
+        self.dummy = nn.Parameter(torch.zeros(()))
+        self.base, self.ramp, self.ramp_cols = base, ramp, ramp_cols
+        self.seen_training = None
+
+    def forward(self, img):
+        self.seen_training = self.training
+        B, _, H, W = img.shape
+        d = torch.full((B, 1, H, W), self.base, dtype=img.dtype) + 0 * self.dummy
+        k = self.ramp_cols
+        d[..., :k] = d[..., :k] + self.ramp * torch.linspace(1.0, 0.1, k, dtype=img.dtype)
+        return DepthOutput([d], [d])
+
+
+def test_post_processing_variants_on_a_left_ramp():
+    W = 200  # linspace(0, 1, 200): the left mask is exactly 1 on columns 0..9 (5%)
+    net = RampNet(ramp_cols=10).train()
+    img = torch.rand(2, 3, 8, W)
+    left, right = E.flip_blend_masks(W)
+    assert torch.all(left[:10] == 1) and left[10] < 1 and torch.all(left[20:] == 0)
+    assert torch.equal(right, left.flip(0))
+    raw = E.predict_disparity(net, img, "none")
+    assert net.seen_training is False and net.training  # evaluated in eval mode, mode restored
+    ramp = raw[..., :10] - 0.05
+    swapped = E.predict_disparity(net, img, "swapped")
+    assert torch.allclose(swapped, torch.full_like(swapped, 0.05), atol=1e-7)  # ramp removed everywhere
+    paper = E.predict_disparity(net, img, "paper")
+    assert torch.allclose(paper[..., :10] - 0.05, ramp)  # the text keeps the ramp on the left ...
+    assert torch.allclose(paper[..., -10:] - 0.05, ramp.flip(-1))  # ... and adds its mirror on the right
+    assert torch.allclose(paper[..., 10:-10], torch.full_like(paper[..., 10:-10], 0.05))
+    mean = E.predict_disparity(net, img, "mean")
+    assert torch.allclose(mean[..., :10] - 0.05, ramp / 2) and torch.allclose(mean[..., -10:] - 0.05, ramp.flip(-1) / 2)
+    assert not raw.requires_grad and not swapped.requires_grad
+
+
+@pytest.fixture(scope="module")
+def small_net():
+    torch.manual_seed(0)
+    net = DepthNet(base_channels=4, n_levels=4)
+    with torch.no_grad():  # make the output depend on the content (the init is nearly constant)
+        for p in net.pred:
+            p.weight.normal_(0.0, 0.3)
+    return net.eval()
+
+
+def test_flip_identities_with_a_real_network(small_net):
+    img = torch.rand(2, 3, 32, 48)
+    d = small_net(img).disp_left[0]
+    d_fb = small_net(img.flip(-1)).disp_left[0].flip(-1)
+    assert not torch.allclose(d, d_fb, atol=1e-4)  # the network is not flip-equivariant: the test has teeth
+    mean = E.predict_disparity(small_net, img, "mean")
+    assert torch.allclose(mean, 0.5 * (d + d_fb), atol=1e-6)
+    paper, swapped = E.predict_disparity(small_net, img, "paper"), E.predict_disparity(small_net, img, "swapped")
+    assert torch.allclose(0.5 * (paper + swapped), mean, atol=1e-6)
+    # every flip variant is mirror-equivariant: mirroring the input mirrors the result
+    for mode, out in (("mean", mean), ("paper", paper), ("swapped", swapped)):
+        assert torch.allclose(E.predict_disparity(small_net, img.flip(-1), mode), out.flip(-1), atol=1e-6), mode
+    assert not torch.allclose(paper, swapped, atol=1e-4)
+    assert torch.allclose(E.predict_disparity(small_net, img, "none"), d, atol=1e-6)
+
+
+def test_flip_post_processing_of_a_symmetric_image_is_the_mean_and_symmetric(small_net):
+    half = torch.rand(1, 3, 32, 24)
+    img = torch.cat([half, half.flip(-1)], dim=-1)
+    d = small_net(img).disp_left[0]
+    mean = E.predict_disparity(small_net, img, "mean")
+    assert torch.allclose(mean, 0.5 * (d + d.flip(-1)), atol=1e-6)
+    for mode in ("mean", "paper", "swapped"):
+        out = E.predict_disparity(small_net, img, mode)
+        assert torch.allclose(out, out.flip(-1), atol=1e-6), mode
+
+
+def test_predict_disparity_any_size_and_errors(small_net):
+    out = E.predict_disparity(small_net, torch.rand(1, 3, 37, 53), "swapped")
+    assert out.shape == (1, 1, 37, 53) and torch.all(out > 0)
+    with pytest.raises(ValueError, match="images"):
+        E.predict_disparity(small_net, torch.rand(3, 32, 48))
+    with pytest.raises(ValueError, match="post_process"):
+        E.predict_disparity(small_net, torch.rand(1, 3, 32, 48), "flip")
+
+
+def test_disparity_is_resized_before_conversion():
+    disp = torch.tensor([[[[0.1, 0.2]]]], dtype=torch.float64)  # fraction of width, 1 x 2
+    depth = E.disparity_to_gt_depth(disp, (1, 4), focal_px_gt=100.0, baseline_m=0.5)
+    d_up = torch.tensor([0.1, 0.125, 0.175, 0.2], dtype=torch.float64)  # bilinear, align_corners=False
+    assert torch.allclose(depth[0, 0, 0], 100.0 * 0.5 / (d_up * 4))
+    # depth at the GT resolution does not depend on the network's resolution for a constant disparity
+    a = E.disparity_to_gt_depth(torch.full((1, 1, 8, 16), 0.05), (30, 90), 200.0, 0.54)
+    assert torch.allclose(a, torch.full_like(a, 200.0 * 0.54 / (0.05 * 90)))
+
+
+# --------------------------------------------------------------------------------------------
+# a tiny KITTI-layout world with exact depth, and the drive evaluation
+# --------------------------------------------------------------------------------------------
+
+FX, BASELINE, GT_H, GT_W = 100.0, 0.5, 40, 120
+
+
+def _write_calib(date_dir: Path, h=GT_H, w=GT_W, fx=FX, b=BASELINE):
+    date_dir.mkdir(parents=True, exist_ok=True)
+    P2 = [fx, 0, w / 2, 0, 0, fx, h / 2, 0, 0, 0, 1, 0]
+    P3 = [fx, 0, w / 2, -fx * b, 0, fx, h / 2, 0, 0, 0, 1, 0]
+    eye = "1 0 0 0 1 0 0 0 1"
+    (date_dir / "calib_cam_to_cam.txt").write_text(
+        f"S_rect_02: {w} {h}\nP_rect_02: {' '.join(map(str, P2))}\nS_rect_03: {w} {h}\n"
+        f"P_rect_03: {' '.join(map(str, P3))}\nR_rect_00: {eye}\n")
+    (date_dir / "calib_velo_to_cam.txt").write_text(f"R: {eye}\nT: 0 0 0\n")
+
+
+def oracle_disp(level):
+    """The disparity (fraction of width) OracleNet predicts for a uniform image of grey ``level``/255."""
+    return 0.02 + 0.1 * level / 255.0
+
+
+class OracleNet(nn.Module):
+    """Disparity from the image's brightness: exact on uniform images."""
+
+    def __init__(self):
+        super().__init__()
+        self.dummy = nn.Parameter(torch.zeros(()))
+
+    def forward(self, img):
+        d = 0.02 + 0.1 * img.mean(dim=1, keepdim=True) + 0 * self.dummy
+        return DepthOutput([d], [d])
+
+
+def make_world(root: Path, depth_factor=1.0, n_frames=6):
+    """Two drives of uniform grey frames; exact depth = the oracle's depth x ``depth_factor``."""
+    date = "2011_01_01"
+    _write_calib(root / date)
+    levels = {}
+    for k, drive in enumerate(("0001", "0002")):
+        d = root / date / f"{date}_drive_{drive}_sync"
+        for i in range(n_frames):
+            level = 40 + 30 * i + 5 * k
+            fid = f"{i:010d}"
+            for cam in ("02", "03"):
+                p = d / f"image_{cam}" / "data" / f"{fid}.png"
+                p.parent.mkdir(parents=True, exist_ok=True)
+                cv2.imwrite(str(p), np.full((GT_H, GT_W, 3), level, np.uint8))
+            if i % 2 == 0 or drive == "0001":
+                depth = np.full((GT_H, GT_W), FX * BASELINE / (oracle_disp(level) * GT_W) * depth_factor, np.float32)
+                depth[:3] = 0.0  # no ground truth on the top rows
+                dp = d / "depth_02" / "data" / f"{fid}.npy"
+                dp.parent.mkdir(parents=True, exist_ok=True)
+                np.save(dp, depth)
+                if drive == "0001" and i == 1:  # one right-camera ground truth
+                    dp3 = d / "depth_03" / "data" / f"{fid}.npy"
+                    dp3.parent.mkdir(parents=True, exist_ok=True)
+                    np.save(dp3, depth)
+            levels[(drive, fid)] = level
+    return date, levels
+
+
+def test_evaluate_drives_metric_depth_is_exact_with_an_oracle(tmp_path):
+    make_world(tmp_path)
+    res = E.evaluate_drives(OracleNet(), tmp_path, height=16, width=48, post_process="swapped", keep_examples=2)
+    assert res["settings"]["n_frames"] == 6 + 3
+    assert res["mean"]["metric"]["abs_rel"] < 1e-5 and res["mean"]["metric"]["a1"] == 1.0
+    assert res["mean"]["median_scaled"]["abs_rel"] < 1e-5
+    assert res["median_ratio"]["mean"] == pytest.approx(1.0, abs=1e-5)
+    # uniform depth: the GT-median constant is exact too
+    assert res["mean"]["constant_gt_median"]["abs_rel"] < 1e-6
+    assert len(res["examples"]) == 2 and res["examples"][0]["depth"].shape == (GT_H, GT_W)
+    json.dumps({k: v for k, v in res.items() if k != "examples"})  # JSON-ready
+
+
+def test_evaluate_drives_metric_vs_median_scaled(tmp_path):
+    make_world(tmp_path, depth_factor=2.0)  # the prediction is half the true depth
+    res = E.evaluate_drives(OracleNet(), tmp_path, drives=["2011_01_01_drive_0001_sync"], height=16, width=48,
+                            max_frames=4)
+    assert res["settings"]["n_frames"] == 4 and res["settings"]["drives"] == ["2011_01_01_drive_0001_sync"]
+    assert res["mean"]["metric"]["abs_rel"] == pytest.approx(0.5, abs=1e-5)
+    assert res["mean"]["median_scaled"]["abs_rel"] < 1e-5
+    assert res["median_ratio"]["mean"] == pytest.approx(2.0, rel=1e-5)
+    assert [f["frame"] for f in res["frames"]] == ["0000000000", "0000000002", "0000000003", "0000000005"]
+    only = E.evaluate_drives(OracleNet(), tmp_path, height=16, width=48, median_scaling=False, max_frames=2)
+    assert set(only["mean"]) == {"metric", "constant_gt_median"} and "median_ratio" not in only
+
+
+def test_evaluate_drives_with_a_split_file(tmp_path):
+    date, _ = make_world(tmp_path)
+    split = tmp_path / "split.txt"
+    split.write_text(f"{date}/{date}_drive_0002_sync 4 l\n{date}/{date}_drive_0001_sync 1 r\n"
+                     f"{date}/{date}_drive_0001_sync 3 r\n")
+    res = E.evaluate_drives(OracleNet(), tmp_path, split=split, height=16, width=48)
+    assert [(f["drive"][-9:], f["frame"], f["cam"]) for f in res["frames"]] == [
+        ("0002_sync", "0000000004", 2), ("0001_sync", "0000000001", 3)]
+    assert res["settings"]["skipped"] == [f"{date}_drive_0001_sync 0000000003"]  # no right-camera ground truth
+    assert res["mean"]["metric"]["abs_rel"] < 1e-5  # the right camera's focal length and image were used
+    split.write_text(f"{date}/{date}_drive_0002_sync 4 l\n{date}/{date}_drive_0009_sync 1 l\n")
+    with pytest.raises(FileNotFoundError, match="1 of 2 frames"):
+        E.evaluate_drives(OracleNet(), tmp_path, split=split, height=16, width=48)
+
+
+def test_evaluate_drives_errors(tmp_path):
+    make_world(tmp_path)
+    with pytest.raises(FileNotFoundError, match="not found"):
+        E.evaluate_drives(OracleNet(), tmp_path, drives=["nope"], height=16, width=48)
+    with pytest.raises(ValueError, match="post_process"):
+        E.evaluate_drives(OracleNet(), tmp_path, height=16, width=48, post_process="both")
+
+
+# --------------------------------------------------------------------------------------------
+# pose
+# --------------------------------------------------------------------------------------------
+
+def trajectory(n=8, seed=0) -> np.ndarray:
+    """``T_world_cam`` of a camera driving forward with small turns, in an arbitrary world frame."""
+    rng = np.random.default_rng(seed)
+    vec = torch.zeros(n, 6, dtype=torch.float64)
+    vec[:, 2] = torch.arange(n) * 1.0
+    vec[:, 0] = torch.tensor(rng.normal(0, 0.1, n))
+    vec[:, 4] = torch.tensor(np.cumsum(rng.normal(0, 0.05, n)))
+    T = pose_vec2mat(vec)
+    G = pose_vec2mat(torch.tensor([[5.0, -2.0, 3.0, 0.3, -0.2, 1.0]], dtype=torch.float64))
+    return (G @ T).numpy()
+
+
+def test_pose_ate_exact_scaled_and_reframed_is_zero():
+    gt = trajectory(5)
+    assert E.pose_ate(gt, gt) == pytest.approx(0.0, abs=1e-12)
+    rebased = np.linalg.inv(gt[0]) @ gt  # the prediction in its own first frame, at another scale
+    rebased[:, :3, 3] *= 0.37
+    assert E.pose_ate(rebased, gt) == pytest.approx(0.0, abs=1e-10)
+
+
+def test_pose_ate_known_error():
+    N = 5
+    gt = np.tile(np.eye(4), (N, 1, 1))
+    gt[:, 2, 3] = np.arange(N)  # straight along z
+    e = np.array([0.0, 0.1, -0.2, 0.3, 0.0])
+    pred = gt.copy()
+    pred[:, 0, 3] = e  # lateral errors, the first frame exact
+    A, Ee = np.sum(np.arange(N) ** 2.0), np.sum(e ** 2)
+    s = A / (A + Ee)  # least-squares scale
+    expected = np.sqrt((s - 1) ** 2 * A + s ** 2 * Ee) / N  # SfMLearner: sqrt(sum |err|^2) / N
+    assert E.pose_ate(pred, gt) == pytest.approx(expected, rel=1e-12)
+    assert E.pose_ate(pred, gt) > 0.01
+    m = E.mean_pose_ate([pred, gt], [gt, gt])
+    assert m["mean"] == pytest.approx(expected / 2) and m["n"] == 2
+    with pytest.raises(ValueError, match="same number"):
+        E.pose_ate(pred[:4], gt)
+    with pytest.raises(ValueError, match="N x 4 x 4"):
+        E.pose_ate(np.eye(4), np.eye(4))
+
+
+class OraclePoseNet(nn.Module):
+    """Exact ``T_src_tgt`` pose vectors, reading each frame's index from its grey level (index * 10 / 255)."""
+
+    def __init__(self, T_world_cam: np.ndarray, n_frames=3):
+        super().__init__()
+        self.n_src = n_frames - 1
+        self.T = torch.tensor(T_world_cam)
+        self.dummy = nn.Parameter(torch.zeros(()))
+
+    def _index(self, img):
+        return int(round(float(img.mean()) * 255.0 / 10.0))
+
+    def forward(self, tgt, srcs):
+        poses = []
+        for b in range(tgt.shape[0]):
+            t = self._index(tgt[b])
+            row = [invert_pose(self.T[self._index(s)][None])[0] @ self.T[t] for s in srcs[b]]
+            poses.append(mat2pose_vec(torch.stack(row)))
+        return PoseMaskOutput(torch.stack(poses).float(), None)
+
+
+@pytest.mark.parametrize("n_frames", [3, 5])
+def test_snippet_trajectory_from_exact_relative_poses(n_frames):
+    T = trajectory(5)
+    frames = torch.stack([torch.full((3, 8, 8), i * 10 / 255.0) for i in range(5)])
+    net = OraclePoseNet(T, n_frames)
+    T_0_i = E.predict_snippet_trajectory(net, frames).numpy()
+    expected = np.linalg.inv(T[0]) @ T
+    assert np.allclose(T_0_i, expected, atol=1e-5)
+    assert E.pose_ate(T_0_i, T) < 1e-5
+
+
+def test_evaluate_pose_on_a_world_with_poses(tmp_path):
+    date = "2011_01_01"
+    _write_calib(tmp_path / date)
+    T = trajectory(7, seed=1)
+    d = tmp_path / date / f"{date}_drive_0001_sync"
+    for i in range(7):
+        p = d / "image_02" / "data" / f"{i:010d}.png"
+        p.parent.mkdir(parents=True, exist_ok=True)
+        cv2.imwrite(str(p), np.full((GT_H, GT_W, 3), i * 10, np.uint8))
+    np.savetxt(d / "poses_02.txt", T[:, :3, :4].reshape(7, 12))
+    assert np.allclose(E.read_poses(d / "poses_02.txt"), T)
+    res = E.evaluate_pose(OraclePoseNet(T), tmp_path, height=16, width=48, snippet_length=5, stride=1)
+    assert res["n"] == 3 and res["mean"] < 1e-5
+    (d / "poses_02.txt").write_text("1 2 3\n")
+    with pytest.raises(ValueError, match="12 floats"):
+        E.read_poses(d / "poses_02.txt")
+
+
+# --------------------------------------------------------------------------------------------
+# reporting and CLI
+# --------------------------------------------------------------------------------------------
+
+def test_format_table_and_atomic_json(tmp_path):
+    mean = {"metric": dict.fromkeys(E.METRIC_NAMES, 0.5), "constant_gt_median": dict.fromkeys(E.METRIC_NAMES, 0.25)}
+    text = E.format_table(mean)
+    assert "Abs Rel" in text and "metric (no scaling)" in text and "0.250" in text
+    assert E.format_table(mean, markdown=True).startswith("| ")
+    out = tmp_path / "sub" / "r.json"
+    E.write_json_atomic({"a": 1}, out)
+    assert json.loads(out.read_text()) == {"a": 1} and os.listdir(out.parent) == ["r.json"]
+
+
+def _checkpoint(tmp_path, root, **data):
+    net = DepthNet(base_channels=4, n_levels=4)
+    ckpt = tmp_path / "ckpt.pt"
+    cfg = {"data": {"root": str(root), "height": 16, "width": 48, **data}, "model": {"base_channels": 4, "n_levels": 4}}
+    torch.save({"config": cfg, "depth_net": net.state_dict(), "pose_net": None}, ckpt)
+    return ckpt
+
+
+def test_cli_writes_json(tmp_path, capsys):
+    pytest.importorskip("vdepth.train")
+    from vdepth import cli
+
+    make_world(tmp_path / "world")
+    ckpt = _checkpoint(tmp_path, tmp_path / "world")
+    out = tmp_path / "res.json"
+    rc = cli.main(["evaluate", "--checkpoint", str(ckpt), "--data", str(tmp_path / "world"), "--max-frames", "3",
+                   "--device", "cpu", "--out", str(out)])
+    assert rc == 0
+    printed = capsys.readouterr().out
+    assert "metric (no scaling)" in printed and "median-scaled" in printed and "constant = GT median" in printed
+    res = json.loads(out.read_text())
+    assert res["settings"]["n_frames"] == 3 and res["settings"]["height"] == 16
+    assert set(res["mean"]) == {"metric", "median_scaled", "constant_gt_median"}
+    rc = cli.main(["evaluate", "--checkpoint", str(tmp_path / "missing.pt"), "--data", str(tmp_path / "world")])
+    assert rc == 2
+
+
+# --------------------------------------------------------------------------------------------
+# real data (the KITTI subset's LiDAR clip)
+# --------------------------------------------------------------------------------------------
+
+@pytest.mark.kitti
+@pytest.mark.skipif(not os.environ.get("VDEPTH_KITTI_ROOT"), reason="VDEPTH_KITTI_ROOT is not set (real KITTI subset)")
+def test_lidar_clip_constant_baseline_and_self_evaluation():
+    from vdepth.data import kitti
+
+    root = os.environ["VDEPTH_KITTI_ROOT"]
+    drives = [d for d in kitti.find_drives(root) if d.velodyne_frames]
+    if not drives:
+        pytest.skip(f"no drive with Velodyne scans under {root}")
+    d = drives[0]
+    calib = kitti.read_calib(Path(d.path).parent)
+    gts = [kitti.load_gt_depth(d, f, calib) for f in d.velodyne_frames]
+    self_eval = E.depth_metrics(gts, gts)
+    assert self_eval["abs_rel"] == 0.0 and self_eval["a1"] == 1.0
+    base = E.constant_depth_baseline(gts)
+    assert 0.25 < base["abs_rel"] < 0.45  # about 0.35 on the sfnd clip
