@@ -1,0 +1,285 @@
+"""Colour maps and figures for reports and notebooks (the only vdepth module importing matplotlib).
+
+Colourisers return ``H x W x 3`` uint8 RGB arrays (write them with OpenCV after ``[..., ::-1]``,
+show them with ``imshow``). Figures are ``matplotlib.figure.Figure`` objects built without pyplot
+(no global state, no GUI backend): save them with :func:`save_figure`; in a notebook ``display(fig)``
+shows them once pyplot or ``%matplotlib inline`` is active. Used in ``06_evaluation`` and the demo report.
+"""
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+import torch
+from matplotlib import colormaps
+from matplotlib.figure import Figure
+
+__all__ = [
+    "colorize",
+    "colorize_disparity",
+    "colorize_depth",
+    "colorize_error",
+    "abs_rel_error_map",
+    "splat_sparse_depth",
+    "depth_panels",
+    "plot_depth_panels",
+    "read_train_log",
+    "plot_loss_curves",
+    "save_figure",
+]
+
+
+def _as_map(x, name: str) -> np.ndarray:
+    if isinstance(x, torch.Tensor):
+        x = x.detach().cpu().numpy()
+    arr = np.asarray(x, dtype=np.float64)
+    while arr.ndim > 2 and arr.shape[0] == 1:  # drop leading batch / channel dims of size 1
+        arr = arr[0]
+    if arr.ndim != 2:
+        raise ValueError(f"{name}: expected an H x W map (or 1 x H x W, 1 x 1 x H x W), got shape {np.shape(x)}")
+    return arr
+
+
+def colorize(values, vmin: float, vmax: float, cmap: str = "magma", invalid=None,
+             invalid_rgb: Sequence[int] = (0, 0, 0)) -> np.ndarray:
+    """``H x W`` values -> ``H x W x 3`` uint8 through ``cmap`` on ``[vmin, vmax]`` (clipped).
+
+    ``invalid`` (bool ``H x W``) pixels, and non-finite values, get ``invalid_rgb``.
+    """
+    v = _as_map(values, "values")
+    if not vmax > vmin:
+        vmax = vmin + 1e-6
+    bad = ~np.isfinite(v)
+    if invalid is not None:
+        bad |= np.asarray(invalid, dtype=bool)
+    t = np.clip((np.nan_to_num(v, nan=vmin) - vmin) / (vmax - vmin), 0.0, 1.0)
+    rgb = (colormaps[cmap](t)[..., :3] * 255.0 + 0.5).astype(np.uint8)
+    rgb[bad] = np.asarray(invalid_rgb, dtype=np.uint8)
+    return rgb
+
+
+def colorize_disparity(disp, vmax: float | None = None, percentile: float = 95.0, cmap: str = "magma") -> np.ndarray:
+    """Disparity (any unit) -> uint8 RGB, 0 dark, near (large disparity) bright.
+
+    ``vmax`` defaults to the ``percentile``-th percentile of the map (monodepth2's display rule), so
+    a few saturated pixels do not wash the rest out.
+    """
+    d = _as_map(disp, "disp")
+    finite = d[np.isfinite(d)]
+    if vmax is None:
+        vmax = float(np.percentile(finite, percentile)) if finite.size else 1.0
+    return colorize(d, 0.0, vmax if vmax > 0 else 1.0, cmap)
+
+
+def colorize_depth(depth, vmin: float | None = None, vmax: float | None = None, cmap: str = "magma",
+                   invalid_rgb: Sequence[int] = (0, 0, 0)) -> np.ndarray:
+    """Depth in metres -> uint8 RGB, near bright, far dark, colours linear in inverse depth.
+
+    Pixels with depth <= 0 or non-finite (no ground truth) get ``invalid_rgb``. ``vmin``/``vmax``
+    (metres) default to the 5th / 95th percentiles of the valid depths; pass the same values to
+    colour a prediction and its ground truth alike.
+    """
+    z = _as_map(depth, "depth")
+    valid = np.isfinite(z) & (z > 0)
+    if vmin is None or vmax is None:
+        vals = z[valid]
+        lo, hi = (np.percentile(vals, [5, 95]) if vals.size else (1.0, 80.0))
+        vmin = float(lo) if vmin is None else vmin
+        vmax = float(hi) if vmax is None else vmax
+    vmin = max(float(vmin), 1e-6)
+    vmax = max(float(vmax), vmin * (1 + 1e-6))
+    inv = np.where(valid, 1.0 / np.where(valid, z, 1.0), np.nan)
+    return colorize(inv, 1.0 / vmax, 1.0 / vmin, cmap, invalid=~valid, invalid_rgb=invalid_rgb)
+
+
+def abs_rel_error_map(gt, pred, min_depth: float = 1e-3, max_depth: float = 80.0) -> np.ndarray:
+    """Per-pixel ``|pred - gt| / gt`` where the ground truth is valid, NaN elsewhere."""
+    g, p = _as_map(gt, "gt"), _as_map(pred, "pred")
+    if g.shape != p.shape:
+        raise ValueError(f"abs_rel_error_map: gt {g.shape} and pred {p.shape} must have one shape")
+    valid = np.isfinite(g) & (g > min_depth) & (g < max_depth)
+    p = np.clip(p, min_depth, max_depth)
+    return np.where(valid, np.abs(p - np.where(valid, g, 1.0)) / np.where(valid, g, 1.0), np.nan)
+
+
+def colorize_error(error, vmax: float = 0.5, cmap: str = "RdYlGn_r", invalid_rgb: Sequence[int] = (0, 0, 0)) -> np.ndarray:
+    """Relative error (e.g. :func:`abs_rel_error_map`) -> uint8 RGB: green 0, yellow ``vmax/2``, red ``>= vmax``; NaN -> ``invalid_rgb``."""
+    e = _as_map(error, "error")
+    return colorize(e, 0.0, vmax, cmap, invalid=~np.isfinite(e), invalid_rgb=invalid_rgb)
+
+
+def splat_sparse_depth(depth, radius: int = 1) -> np.ndarray:
+    """Sparse depth (LiDAR, 0 = none) with every point grown to a ``(2 r + 1)^2`` square for display.
+
+    Where grown points overlap the nearer one wins (a max filter on inverse depth). Dense maps
+    pass through unchanged apart from their empty pixels.
+    """
+    import cv2
+
+    z = _as_map(depth, "depth").astype(np.float32)
+    if radius <= 0:
+        return z
+    valid = np.isfinite(z) & (z > 0)
+    inv = np.where(valid, 1.0 / np.where(valid, z, 1.0), 0.0).astype(np.float32)
+    inv = cv2.dilate(inv, np.ones((2 * radius + 1, 2 * radius + 1), np.uint8))
+    return np.where(inv > 0, 1.0 / np.maximum(inv, 1e-12), 0.0).astype(np.float32)
+
+
+def _as_rgb_image(image) -> np.ndarray:
+    if isinstance(image, torch.Tensor):
+        image = image.detach().cpu().numpy()
+    im = np.asarray(image)
+    if im.ndim == 4 and im.shape[0] == 1:
+        im = im[0]
+    if im.ndim == 3 and im.shape[0] == 3 and im.shape[-1] != 3:
+        im = np.transpose(im, (1, 2, 0))
+    if im.ndim != 3 or im.shape[-1] != 3:
+        raise ValueError(f"image: expected H x W x 3 or 3 x H x W, got shape {np.shape(image)}")
+    if im.dtype != np.uint8:
+        im = (np.clip(im, 0.0, 1.0) * 255.0 + 0.5).astype(np.uint8)
+    return im
+
+
+def _resize_rgb(rgb: np.ndarray, hw: tuple[int, int]) -> np.ndarray:
+    import cv2
+
+    if rgb.shape[:2] == tuple(hw):
+        return rgb
+    return cv2.resize(rgb, (hw[1], hw[0]), interpolation=cv2.INTER_AREA)
+
+
+def depth_panels(image, pred_depth, gt_depth=None, vmin: float | None = None, vmax: float | None = None,
+                 error_vmax: float = 0.5, splat_radius: int = 1) -> dict[str, np.ndarray]:
+    """The report's panels as uint8 RGB arrays at the prediction's resolution.
+
+    ``{"input", "prediction", "ground truth", "abs rel error"}`` (the last two only with
+    ``gt_depth``, which must have ``pred_depth``'s shape: evaluate at the GT resolution). Depths
+    share one colour scale (``vmin``/``vmax`` default to the ground truth's 5th-95th percentiles);
+    sparse LiDAR points are grown by ``splat_radius`` pixels to be visible.
+    """
+    pred = _as_map(pred_depth, "pred_depth")
+    panels = {"input": _resize_rgb(_as_rgb_image(image), pred.shape)}
+    if gt_depth is not None:
+        gt = _as_map(gt_depth, "gt_depth")
+        if gt.shape != pred.shape:
+            raise ValueError(f"depth_panels: gt_depth {gt.shape} and pred_depth {pred.shape} must have one shape")
+        vals = gt[np.isfinite(gt) & (gt > 0)]
+        if vals.size and (vmin is None or vmax is None):
+            lo, hi = np.percentile(vals, [5, 95])
+            vmin = float(lo) if vmin is None else vmin
+            vmax = float(hi) if vmax is None else vmax
+    panels["prediction"] = colorize_depth(pred, vmin, vmax)
+    if gt_depth is not None:
+        gt_shown = splat_sparse_depth(gt, splat_radius)
+        panels["ground truth"] = colorize_depth(gt_shown, vmin, vmax)
+        # error of the prediction against the (grown) ground truth, where there is ground truth
+        panels["abs rel error"] = colorize_error(abs_rel_error_map(gt_shown, pred), error_vmax)
+    return panels
+
+
+def plot_depth_panels(rows: Sequence[dict], titles: Sequence[str] | None = None, panel_width: float = 3.2,
+                      dpi: int = 80) -> Figure:
+    """A figure of one row per example, one column per panel (input / prediction / GT / error).
+
+    ``rows``: dicts of ``image``, ``pred_depth`` and optionally ``gt_depth`` (the keyword arguments
+    of :func:`depth_panels`), e.g. the ``examples`` of ``evaluate_drives`` mapped as
+    ``dict(image=e["image"], pred_depth=e["depth"], gt_depth=e["gt"])``.
+    """
+    if not rows:
+        raise ValueError("plot_depth_panels: no rows given")
+    all_panels = [depth_panels(**r) for r in rows]
+    n_cols = max(len(p) for p in all_panels)
+    h, w = next(iter(all_panels[0].values())).shape[:2]
+    fig = Figure(figsize=(panel_width * n_cols, panel_width * h / w * len(rows) + 0.4 * len(rows)), dpi=dpi)
+    axes = fig.subplots(len(rows), n_cols, squeeze=False)
+    for i, panels in enumerate(all_panels):
+        for j in range(n_cols):
+            ax = axes[i, j]
+            ax.set_axis_off()
+            if j < len(panels):
+                name, img = list(panels.items())[j]
+                ax.imshow(img)
+                label = name if titles is None or j else f"{titles[i]}: {name}"
+                ax.set_title(label, fontsize=8)
+    fig.tight_layout()
+    return fig
+
+
+def read_train_log(path) -> list[dict]:
+    """Records of a JSON-lines training log (one dict a line; blank lines skipped)."""
+    path = Path(path)
+    records = []
+    with open(path) as fh:
+        for n, line in enumerate(fh, 1):
+            if line.strip():
+                try:
+                    records.append(json.loads(line))
+                except json.JSONDecodeError as exc:
+                    raise ValueError(f"{path}:{n}: not a JSON record ({exc.msg})") from exc
+    return records
+
+
+_X_KEYS = ("step", "iteration", "global_step", "epoch")
+_SKIP_KEYS = {"step", "iteration", "global_step", "epoch", "time", "wall_s", "elapsed_s", "lr", "seconds", "kind",
+              "n", "n_frames", "n_images", "samples_per_s", "steps_per_s"}
+
+
+def plot_loss_curves(log, keys: Sequence[str] | None = None, x_key: str | None = None, log_y: bool = True,
+                     dpi: int = 80, figsize=(6.0, 3.2)) -> Figure:
+    """Loss curves from a training log (a ``train_log.jsonl`` path or its records).
+
+    Plots every numeric field (or only ``keys``) against ``x_key`` (default: the first of step /
+    iteration / global_step / epoch present, else the record index). Records with a ``"kind"``
+    (``vdepth.train`` writes ``"train"`` and ``"val"``) give one curve per kind and field, labelled
+    ``kind/field``; validation curves (kind ``val`` or a field starting with ``val``) are dashed with
+    markers. Records missing a field are skipped for that curve.
+    """
+    records = read_train_log(log) if isinstance(log, (str, os.PathLike)) else list(log)
+    if not records:
+        raise ValueError("plot_loss_curves: the log has no records")
+    if x_key is None:
+        x_key = next((k for k in _X_KEYS if any(k in r for r in records)), None)
+    series: dict[tuple[str, str], list[tuple[float, float]]] = {}
+    for i, r in enumerate(records):
+        kind = str(r.get("kind", ""))
+        for k, v in r.items():
+            if (keys is not None and k not in keys) or (keys is None and k in _SKIP_KEYS):
+                continue
+            if isinstance(v, (int, float)) and not isinstance(v, bool) and np.isfinite(v):
+                series.setdefault((kind, k), []).append((r.get(x_key, i) if x_key else i, float(v)))
+    if not series:
+        raise ValueError(f"plot_loss_curves: no numeric field to plot (asked for {list(keys) if keys else 'all'})")
+    fig = Figure(figsize=figsize, dpi=dpi)
+    ax = fig.subplots()
+    for (kind, k), pts in series.items():
+        xs, ys = zip(*pts)
+        is_val = kind == "val" or k.startswith("val")
+        ax.plot(xs, ys, "--o" if is_val else "-", markersize=3, linewidth=1.2, label=f"{kind}/{k}" if kind else k)
+    if log_y and all(y > 0 for pts in series.values() for _, y in pts):
+        ax.set_yscale("log")
+    ax.set_xlabel(x_key or "record")
+    ax.set_ylabel("value")
+    ax.grid(True, alpha=0.3)
+    ax.legend(fontsize=6, ncol=2)
+    fig.tight_layout()
+    return fig
+
+
+def save_figure(fig: Figure, path, dpi: int | None = None) -> Path:
+    """Save ``fig`` atomically (temporary file in the same folder, then ``os.replace``); returns the path."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=path.suffix, dir=path.parent)
+    os.close(fd)
+    try:
+        fig.savefig(tmp, dpi=dpi or fig.dpi, bbox_inches="tight")
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+    return path
