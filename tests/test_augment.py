@@ -1,0 +1,135 @@
+"""vdepth.data.augment: the flip that swaps cameras and mirrors cx, the shared colour draw (sec. IV-A)."""
+from __future__ import annotations
+
+import pytest
+import torch
+
+from vdepth.data.augment import Augment, AugmentParams
+from vdepth.warp import shift_horizontal
+
+H, W = 6, 10
+
+
+def make_item(gt: bool = False, seed: int = 0) -> dict:
+    g = torch.Generator().manual_seed(seed)
+    item = {
+        "tgt": torch.rand(3, H, W, generator=g),
+        "srcs": torch.rand(2, 3, H, W, generator=g),
+        "right": torch.rand(3, H, W, generator=g),
+        "srcs_right": torch.rand(2, 3, H, W, generator=g),
+        "K": torch.tensor([[5.0, 0.0, 3.2], [0.0, 5.0, 2.6], [0.0, 0.0, 1.0]]),
+        "baseline": torch.tensor(0.54),
+        "focal": torch.tensor(5.0),
+    }
+    if gt:
+        item["gt_depth"] = torch.rand(1, 12, 20, generator=g)
+        item["gt_depth_right"] = torch.rand(1, 12, 20, generator=g)
+    return item
+
+
+FLIP = AugmentParams(flip=True, color=False, gamma=1.0, brightness=1.0, channel_gains=(1.0, 1.0, 1.0))
+NONE = AugmentParams(flip=False, color=False, gamma=1.0, brightness=1.0, channel_gains=(1.0, 1.0, 1.0))
+
+
+def test_flip_swaps_cameras_and_mirrors_cx():
+    item = make_item(gt=True)
+    out = Augment().apply(item, FLIP)
+    assert torch.equal(out["tgt"], item["right"].flip(-1))
+    assert torch.equal(out["right"], item["tgt"].flip(-1))
+    assert torch.equal(out["srcs"], item["srcs_right"].flip(-1))
+    assert torch.equal(out["gt_depth"], item["gt_depth_right"].flip(-1))
+    assert out["K"][0, 2] == pytest.approx(W - 1 - 3.2)
+    assert torch.equal(out["K"][1], item["K"][1]) and out["K"][0, 0] == item["K"][0, 0]
+    assert out["baseline"] == item["baseline"] and out["focal"] == item["focal"]
+    assert "srcs_right" not in out and "gt_depth_right" not in out
+    assert item["K"][0, 2] == pytest.approx(3.2)  # input untouched
+
+
+def test_flip_keeps_a_valid_stereo_pair_with_positive_disparity():
+    # right view of a scene at constant disparity d: left(x) = right(x - d)
+    d = 2
+    scene = torch.rand(1, 3, H, W + d)
+    left, right = scene[..., :W], scene[..., d:]
+    item = {**make_item(), "tgt": left[0].clone(), "right": right[0].clone()}
+    disp = torch.full((1, 1, H, W), float(d))
+    warped, valid = shift_horizontal(item["right"][None], -disp)  # left from right: sample right at x - d
+    m = valid.bool().expand_as(warped)
+    assert torch.allclose(warped[m], item["tgt"][None][m], atol=1e-6)
+    out = Augment().apply(item, FLIP)
+    warped, valid = shift_horizontal(out["right"][None], -disp)
+    m = valid.bool().expand_as(warped)
+    assert m.sum() > 0 and torch.allclose(warped[m], out["tgt"][None][m], atol=1e-6)
+
+
+def test_mirrored_cx_projects_mirrored_points():
+    K = make_item()["K"]
+    out = Augment().apply(make_item(), FLIP)
+    X = torch.tensor([[0.7, -0.2, 3.0], [-1.1, 0.4, 5.0]])
+    u = (K @ X.T).T
+    u = u[:, 0] / u[:, 2]
+    Xm = X * torch.tensor([-1.0, 1.0, 1.0])  # the mirrored world
+    um = (out["K"] @ Xm.T).T
+    assert torch.allclose(um[:, 0] / um[:, 2], (W - 1) - u, atol=1e-5)
+
+
+def test_colour_formula_and_shared_draw():
+    item = make_item()
+    p = AugmentParams(flip=False, color=True, gamma=1.15, brightness=1.3, channel_gains=(0.85, 1.0, 1.1))
+    out = Augment().apply(item, p)
+    gains = torch.tensor(p.channel_gains).view(3, 1, 1)
+    for key in ("tgt", "srcs", "right"):
+        ref = (item[key] ** 1.15 * 1.3 * gains).clamp(0, 1)
+        assert torch.allclose(out[key], ref, atol=1e-6), key
+    assert out["tgt"].max() <= 1.0 and out["tgt"].min() >= 0.0 and out["tgt"].dtype == torch.float32
+    assert torch.equal(out["K"], item["K"])
+
+
+def test_draw_ranges_probabilities_and_seed():
+    aug = Augment()
+    g = torch.Generator().manual_seed(3)
+    draws = [aug.draw(g) for _ in range(2000)]
+    flips = sum(d.flip for d in draws) / len(draws)
+    colours = sum(d.color for d in draws) / len(draws)
+    assert 0.45 < flips < 0.55 and 0.45 < colours < 0.55
+    assert all(0.8 <= d.gamma <= 1.2 and 0.5 <= d.brightness <= 2.0 for d in draws)
+    assert all(0.8 <= c <= 1.2 for d in draws for c in d.channel_gains)
+    assert min(d.brightness for d in draws) < 0.55 and max(d.brightness for d in draws) > 1.95
+    again = [aug.draw(torch.Generator().manual_seed(3)) for _ in range(1)]
+    assert again[0] == draws[0]
+    # the generator advances by the same amount whatever the coins: fixed-length draws
+    g1, g2 = torch.Generator().manual_seed(5), torch.Generator().manual_seed(5)
+    Augment(flip_prob=0.0, color_prob=0.0).draw(g1)
+    Augment(flip_prob=1.0, color_prob=1.0).draw(g2)
+    assert torch.equal(torch.rand(3, generator=g1), torch.rand(3, generator=g2))
+
+
+def test_call_reproducible_and_never_flips_at_zero():
+    item = make_item()
+    a = Augment()(item, torch.Generator().manual_seed(11))
+    b = Augment()(item, torch.Generator().manual_seed(11))
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    no_flip = Augment(flip_prob=0.0, color_prob=0.0)
+    assert not no_flip.needs_right_sources and Augment().needs_right_sources
+    for s in range(20):
+        out = no_flip(item, torch.Generator().manual_seed(s))
+        assert torch.equal(out["tgt"], item["tgt"]) and "srcs_right" not in out
+    assert set(Augment().apply(item, NONE)) == set(item) - {"srcs_right"}
+
+
+def test_augment_errors():
+    with pytest.raises(ValueError, match="flip_prob"):
+        Augment(flip_prob=1.5)
+    with pytest.raises(ValueError, match="gamma"):
+        Augment(gamma=(1.2, 0.8))
+    item = make_item()
+    del item["srcs_right"]
+    with pytest.raises(KeyError, match="srcs_right"):
+        Augment().apply(item, FLIP)
+    item = make_item(gt=True)
+    del item["gt_depth_right"]
+    with pytest.raises(KeyError, match="gt_depth_right"):
+        Augment().apply(item, FLIP)
+    item = make_item()
+    item["right"] = torch.rand(3, H, W + 1)
+    with pytest.raises(ValueError, match="right"):
+        Augment().apply(item, NONE)

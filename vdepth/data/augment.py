@@ -1,0 +1,157 @@
+"""Training augmentation of sec. IV-A: stereo-aware horizontal flip and one colour draw per snippet.
+
+Flip (probability 0.5): every image is mirrored and the two cameras swap roles, so the mirrored
+right image becomes the new left (target) view and the mirrored left image the new right one; a
+mirrored stereo pair is again a rectified pair with the same positive baseline. The temporal
+sources follow the target's camera: the dataset supplies the right camera's neighbours as
+``"srcs_right"`` for that purpose (and ``"gt_depth_right"`` when it has ground truth). The
+principal point is mirrored, ``cx' = W - 1 - cx`` (pixel centres at integers, ``vdepth.geometry``).
+
+Colour (probability 0.5), as in monodepth [10]: ``I' = clip((I ** gamma) * brightness * c_k, 0, 1)``
+with ``gamma ~ U[0.8, 1.2]``, ``brightness ~ U[0.5, 2.0]``, ``c_k ~ U[0.8, 1.2]`` per colour channel,
+one draw shared by every frame of the snippet.
+
+Every call consumes exactly seven uniform numbers from the generator, so a seed fixes the whole
+sequence of draws whatever the coins show. Taught in ``00_data_tour``.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from ..geometry import check_shape
+
+__all__ = ["Augment", "AugmentParams"]
+
+_IMAGE_KEYS = ("tgt", "srcs", "right", "srcs_right")
+
+
+@dataclass(frozen=True)
+class AugmentParams:
+    """One draw: whether to flip, whether to recolour, and the colour parameters."""
+
+    flip: bool
+    color: bool
+    gamma: float
+    brightness: float
+    channel_gains: tuple[float, float, float]
+
+
+def _uniform(u: torch.Tensor, lo_hi: tuple[float, float]) -> float:
+    lo, hi = lo_hi
+    return float(lo + (hi - lo) * u)
+
+
+def _check_range(name: str, r: tuple[float, float]) -> tuple[float, float]:
+    lo, hi = (float(x) for x in r)
+    if not (0 < lo <= hi):
+        raise ValueError(f"Augment {name}: expected a range (lo, hi) with 0 < lo <= hi, got {r!r}")
+    return lo, hi
+
+
+# CPU tensors go through numpy: single-threaded numpy is far faster than torch's thread pool on
+# small images when the cores are shared (measured 4 ms vs 140 ms per snippet on this 2-core box).
+def _hflip(t: torch.Tensor) -> torch.Tensor:
+    """Mirror the last (width) axis."""
+    if t.device.type == "cpu":
+        return torch.from_numpy(np.ascontiguousarray(t.numpy()[..., ::-1]))
+    return t.flip(-1)
+
+
+def _recolour(img: torch.Tensor, p: AugmentParams) -> torch.Tensor:
+    """``clip(img ** gamma * brightness * gain_c, 0, 1)`` for a ``... x 3 x H x W`` image."""
+    if img.device.type == "cpu":
+        x = np.maximum(img.numpy(), 0.0)
+        dt = x.dtype
+        np.power(x, dt.type(p.gamma), out=x)
+        x *= (np.asarray(p.channel_gains, dtype=dt) * dt.type(p.brightness)).reshape(3, 1, 1)
+        np.clip(x, 0.0, 1.0, out=x)
+        return torch.from_numpy(x)
+    gains = torch.tensor(p.channel_gains, dtype=img.dtype, device=img.device).view(3, 1, 1)
+    return (img.clamp(min=0.0) ** p.gamma * (p.brightness * gains)).clamp(0.0, 1.0)
+
+
+class Augment:
+    """Sec. IV-A augmentation; call it on a :class:`~vdepth.data.snippets.SnippetDataset` item.
+
+    ``aug(item, generator)`` returns a new dict (the input is not modified) with the contract's keys
+    ``tgt``, ``srcs``, ``right``, ``K``, ``baseline``, ``focal`` (+ ``gt_depth``); ``srcs_right`` and
+    ``gt_depth_right`` are consumed. ``aug.draw(generator)`` and ``aug.apply(item, params)`` split
+    the two steps, for tests and notebooks.
+    """
+
+    def __init__(self, flip_prob: float = 0.5, color_prob: float = 0.5, gamma=(0.8, 1.2),
+                 brightness=(0.5, 2.0), color=(0.8, 1.2)):
+        for name, p in (("flip_prob", flip_prob), ("color_prob", color_prob)):
+            if not 0.0 <= float(p) <= 1.0:
+                raise ValueError(f"Augment {name}: expected a probability in [0, 1], got {p!r}")
+        self.flip_prob = float(flip_prob)
+        self.color_prob = float(color_prob)
+        self.gamma = _check_range("gamma", gamma)
+        self.brightness = _check_range("brightness", brightness)
+        self.color = _check_range("color", color)
+
+    @property
+    def needs_right_sources(self) -> bool:
+        """True when a flip can happen, i.e. the dataset must load the right camera's neighbours."""
+        return self.flip_prob > 0
+
+    def __repr__(self) -> str:
+        return (f"Augment(flip_prob={self.flip_prob}, color_prob={self.color_prob}, gamma={self.gamma}, "
+                f"brightness={self.brightness}, color={self.color})")
+
+    def draw(self, generator: torch.Generator | None = None) -> AugmentParams:
+        """Draw one set of parameters: always seven uniforms, in the order flip, colour, gamma, brightness, r, g, b."""
+        u = torch.rand(7, generator=generator, dtype=torch.float64)
+        return AugmentParams(
+            flip=bool(u[0] < self.flip_prob),
+            color=bool(u[1] < self.color_prob),
+            gamma=_uniform(u[2], self.gamma),
+            brightness=_uniform(u[3], self.brightness),
+            channel_gains=tuple(_uniform(x, self.color) for x in u[4:7]),
+        )
+
+    def __call__(self, item: dict, generator: torch.Generator | None = None) -> dict:
+        return self.apply(item, self.draw(generator))
+
+    def apply(self, item: dict, params: AugmentParams) -> dict:
+        """Apply ``params`` to ``item``: flip + swap cameras (and mirror cx), then recolour all frames."""
+        for key in ("tgt", "srcs", "right", "K"):
+            if key not in item:
+                raise KeyError(f"Augment: item lacks {key!r} (expected a SnippetDataset item)")
+        check_shape("tgt", item["tgt"], (3, "H", "W"))
+        check_shape("srcs", item["srcs"], ("N", 3, *item["tgt"].shape[1:]))
+        check_shape("right", item["right"], (3, *item["tgt"].shape[1:]))
+        check_shape("K", item["K"], (3, 3))
+        out = dict(item)
+        if params.flip:
+            out = self._flip_swap(out)
+        out.pop("srcs_right", None)
+        out.pop("gt_depth_right", None)
+        if params.color:
+            for key in ("tgt", "srcs", "right"):
+                out[key] = _recolour(out[key], params)
+        return out
+
+    @staticmethod
+    def _flip_swap(item: dict) -> dict:
+        if "srcs_right" not in item:
+            raise KeyError("Augment: a flip swaps the cameras, so the item needs 'srcs_right' (the right camera's "
+                           "neighbours); build the SnippetDataset with augment=... so it loads them")
+        check_shape("srcs_right", item["srcs_right"], tuple(item["srcs"].shape))
+        W = item["tgt"].shape[-1]
+        out = dict(item)
+        out["tgt"] = _hflip(item["right"])
+        out["right"] = _hflip(item["tgt"])
+        out["srcs"] = _hflip(item["srcs_right"])
+        K = item["K"].clone()
+        K[0, 2] = (W - 1) - K[0, 2]
+        out["K"] = K
+        if "gt_depth" in item:
+            if "gt_depth_right" not in item:
+                raise KeyError("Augment: a flip makes the right camera the target, so an item with 'gt_depth' "
+                               "needs 'gt_depth_right'")
+            out["gt_depth"] = _hflip(item["gt_depth_right"])
+        return out
