@@ -1,0 +1,330 @@
+"""vdepth.train: config loading and its errors, presets, fit() on tiny data, checkpoints, exact resume,
+non-finite losses, signals and time budgets, the CLI.
+
+Networks are tiny (base_channels 4, 64 x 128 images) so every test runs in seconds on 2 cores.
+"""
+from __future__ import annotations
+
+import json
+import os
+import signal
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from torch.utils.data import Dataset
+
+from vdepth import train
+from vdepth.losses import LossConfig
+from vdepth.nets import DepthNet
+
+REPO = Path(__file__).resolve().parents[1]
+H, W = 64, 128
+
+
+class FakeSnippets(Dataset):
+    """SnippetDataset-shaped items of a textured plane seen by a rig moving forward.
+
+    The right view is the left shifted by a constant disparity, the sources by a small zoom-like shift;
+    not a physically exact scene, but the losses and their gradients are those of real items.
+    ``nan_from``: items with index >= it hold a NaN pixel (to test the non-finite handling);
+    ``on_item``: called with the index before an item is returned (to send signals mid-run).
+    """
+
+    def __init__(self, n: int = 8, seed: int = 0, nan_from: int | None = None, on_item=None, with_gt: bool = False):
+        self.n, self.seed, self.nan_from, self.on_item, self.with_gt = n, seed, nan_from, on_item, with_gt
+
+    def __len__(self) -> int:
+        return self.n
+
+    def __getitem__(self, i: int) -> dict:
+        if self.on_item is not None:
+            self.on_item(i)
+        g = torch.Generator().manual_seed(self.seed * 1000 + i)
+        base = torch.nn.functional.interpolate(torch.rand(1, 3, H // 8, W // 8 + 4, generator=g), size=(H, W + 32),
+                                               mode="bilinear", align_corners=False)[0]
+        tgt = base[:, :, 8:8 + W]
+        right = base[:, :, 11:11 + W]  # disparity 3 px
+        srcs = torch.stack([base[:, :, 7:7 + W], base[:, :, 9:9 + W]])
+        K = torch.tensor([[100.0, 0.0, W / 2 - 0.5], [0.0, 100.0, H / 2 - 0.5], [0.0, 0.0, 1.0]])
+        item = {"tgt": tgt.clone(), "srcs": srcs.clone(), "right": right.clone(), "K": K,
+                "baseline": torch.tensor(0.5), "focal": torch.tensor(100.0)}
+        if self.with_gt:
+            item["gt_depth"] = torch.full((1, 2 * H, 2 * W), 100.0 * 0.5 / 3.0)
+        if self.nan_from is not None and i >= self.nan_from:
+            item["tgt"][0, 0, 0] = float("nan")
+        return item
+
+
+def tiny_config(out_dir, **overrides) -> train.Config:
+    sets = [
+        f"runtime.out_dir={out_dir}", "data.height=64", "data.width=128", "model.base_channels=4",
+        "runtime.num_threads=1", "runtime.progress=false", "runtime.log_every=1", "optim.batch_size=2",
+        "optim.lr=1e-3", "optim.epochs=2", "runtime.val_at_start=false",
+    ]
+    sets += [f"{k}={v}" for k, v in overrides.items()]
+    return train.load_config(None, sets)
+
+
+def read_log(path) -> list[dict]:
+    return [json.loads(line) for line in Path(path).read_text().splitlines() if line.strip()]
+
+
+# ------------------------------------------------------------------------------------ config
+
+def test_defaults_are_the_papers():
+    cfg = train.Config()
+    assert (cfg.optim.lr, cfg.optim.lr_decay_every_epochs, cfg.optim.lr_decay_factor) == (1e-4, 10, 0.5)
+    assert (cfg.optim.epochs, cfg.optim.batch_size, cfg.data.snippet_length) == (80, 4, 3)
+    assert isinstance(cfg.loss, LossConfig)
+    assert (cfg.loss.lambda_s, cfg.loss.lambda_e, cfg.loss.lambda_a, cfg.loss.lambda_c) == (0.2, 0.2, 0.5, 0.5)
+
+
+def test_every_default_has_a_comment():
+    """The house style: one comment per default in the config dataclasses."""
+    src = (REPO / "vdepth" / "train.py").read_text().splitlines()
+    for cls in (train.DataConfig, train.ModelConfig, train.OptimConfig, train.RuntimeConfig):
+        for f in train.dataclasses.fields(cls):
+            lines = [ln for ln in src if ln.strip().startswith(f"{f.name}:")]
+            assert lines and "#" in lines[0], f"{cls.__name__}.{f.name} has no comment"
+
+
+def test_paper_preset(monkeypatch):
+    monkeypatch.setenv("VDEPTH_SPLITS_DIR", "/splits")
+    cfg = train.load_config(REPO / "configs" / "paper_kitti.toml")
+    assert (cfg.data.width, cfg.data.height, cfg.optim.batch_size, cfg.optim.epochs) == (512, 256, 4, 80)
+    assert (cfg.optim.lr, cfg.optim.lr_decay_every_epochs, cfg.optim.lr_decay_factor) == (1e-4, 10, 0.5)
+    assert (cfg.loss.lambda_s, cfg.loss.lambda_e, cfg.loss.lambda_a, cfg.loss.lambda_c) == (0.2, 0.2, 0.5, 0.5)
+    assert cfg.loss.use_temporal and cfg.loss.use_stereo and cfg.loss.use_mask and cfg.loss.ssim_weight == 0
+    assert "eigen_zhou_train_files.txt" in cfg.data.train_split and "VDEPTH_SPLITS_DIR" in cfg.data.train_split
+
+
+@pytest.mark.parametrize("name", ["paper_kitti", "kitti_subset_cpu", "synthetic_cpu"])
+def test_presets_load_and_round_trip(name, tmp_path):
+    cfg = train.load_config(REPO / "configs" / f"{name}.toml")
+    path = tmp_path / "again.toml"
+    path.write_text(train.config_to_toml(cfg))
+    assert train.load_config(path) == cfg
+
+
+def test_overrides_parse_values_and_find_sections():
+    cfg = train.load_config(None, ["batch_size=8", "optim.lr=2e-4", "data.train_drives=['a', 'b']",
+                                   "optim.max_steps=none", "runtime.out_dir=123", "use_mask=false",
+                                   "optim.grad_clip=1"])
+    assert cfg.optim.batch_size == 8 and cfg.optim.lr == 2e-4 and cfg.data.train_drives == ["a", "b"]
+    assert cfg.optim.max_steps is None and cfg.runtime.out_dir == "123" and cfg.loss.use_mask is False
+    assert cfg.optim.grad_clip == 1.0 and isinstance(cfg.optim.grad_clip, float)
+    assert cfg.optim.time_budget_s is None
+
+
+def test_config_errors_name_file_field_and_type(tmp_path):
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[optim]\nlr = 'fast'\n")
+    with pytest.raises(train.ConfigError, match=r"bad\.toml.*optim\.lr.*expected float"):
+        train.load_config(bad)
+    bad.write_text("[optim]\nbatchsize = 3\n")
+    with pytest.raises(train.ConfigError, match=r"bad\.toml.*unknown field.*'batchsize'.*batch_size"):
+        train.load_config(bad)
+    bad.write_text("[optimizer]\nlr = 1.0\n")
+    with pytest.raises(train.ConfigError, match=r"unknown section 'optimizer'"):
+        train.load_config(bad)
+    bad.write_text("[loss]\nscale_mode = 'sideways'\n")
+    with pytest.raises(train.ConfigError, match=r"bad\.toml.*\[loss\].*scale_mode"):
+        train.load_config(bad)
+    bad.write_text("[data\n")
+    with pytest.raises(train.ConfigError, match="not valid TOML"):
+        train.load_config(bad)
+    with pytest.raises(train.ConfigError, match=r"override 'optim.batch_size=2.5'.*expected int"):
+        train.load_config(None, ["optim.batch_size=2.5"])
+    with pytest.raises(train.ConfigError, match=r"expected bool"):
+        train.load_config(None, ["runtime.progress=1"])
+    with pytest.raises(train.ConfigError, match=r"unknown field 'btch_size'.*batch_size"):
+        train.load_config(None, ["btch_size=2"])
+    with pytest.raises(train.ConfigError, match="expected section.key=value"):
+        train.load_config(None, ["batch_size"])
+    with pytest.raises(train.ConfigError, match="config file not found"):
+        train.load_config(tmp_path / "missing.toml")
+
+
+def test_unset_environment_variable_is_a_clear_error(monkeypatch, tmp_path):
+    monkeypatch.delenv("VDEPTH_NOT_SET", raising=False)
+    cfg = tiny_config(tmp_path, **{"data.root": "$VDEPTH_NOT_SET/x"})
+    with pytest.raises(train.ConfigError, match=r"data\.root.*not set"):
+        train.build_datasets(cfg)
+
+
+# ------------------------------------------------------------------------------------ fit
+
+def test_fit_logs_checkpoints_and_samples(tmp_path):
+    cfg = tiny_config(tmp_path, **{"runtime.val_at_start": "true"})
+    result = train.fit(cfg, train_dataset=FakeSnippets(8), val_dataset=FakeSnippets(2, seed=1, with_gt=True))
+    assert result["status"] == "completed" and result["step"] == 8 and result["epoch"] == 2
+    records = read_log(result["log_path"])
+    tr = [r for r in records if r["kind"] == "train"]
+    val = [r for r in records if r["kind"] == "val"]
+    assert [r["step"] for r in tr] == list(range(1, 9))
+    for key in ("vs", "ap", "lr", "smooth", "reg", "syth", "total", "learning_rate", "samples_per_s", "seconds", "epoch"):
+        assert key in tr[0], key
+    assert len(val) == 3  # before training and after each of 2 epochs
+    assert all(np.isfinite(v["photometric"]) and v["photometric"] > 0 for v in val)
+    assert {"photo_temporal", "photo_stereo", "loss"} <= set(val[-1])
+    ckpt = torch.load(result["checkpoints"]["last"], weights_only=True)
+    for key in ("config", "depth_net", "pose_net", "optimizer", "scheduler", "epoch", "step", "rng", "best_metric"):
+        assert key in ckpt, key
+    assert ckpt["step"] == 8 and ckpt["epoch"] == 2 and set(ckpt["rng"]) >= {"python", "numpy", "torch", "sampler"}
+    assert Path(result["checkpoints"]["best"]).is_file() and result["best_metric"] is not None
+    assert sorted(p.name for p in (tmp_path / "samples").glob("*.png"))
+    assert not list(tmp_path.glob(".*tmp*"))  # atomic writes leave no temporaries
+    net, cfg2 = train.load_depth_net(result["checkpoints"]["last"])
+    assert isinstance(net, DepthNet) and not net.training and cfg2 == cfg
+    sd = {k: v for k, v in ckpt["depth_net"].items()}
+    assert all(torch.equal(v, sd[k]) for k, v in net.state_dict().items())
+
+
+def test_learning_rate_halves_every_epoch_setting(tmp_path):
+    cfg = tiny_config(tmp_path, **{"optim.epochs": 3, "optim.lr_decay_every_epochs": 1})
+    result = train.fit(cfg, train_dataset=FakeSnippets(4))
+    lrs = {r["epoch"]: r["learning_rate"] for r in read_log(result["log_path"]) if r["kind"] == "train"}
+    assert lrs == pytest.approx({0: 1e-3, 1: 5e-4, 2: 2.5e-4})
+
+
+def test_training_lowers_the_loss(tmp_path):
+    """A real signal: 30 steps on one repeated snippet lower its loss."""
+    cfg = tiny_config(tmp_path, **{"optim.epochs": 15, "optim.lr": 2e-3})
+    result = train.fit(cfg, train_dataset=FakeSnippets(2))
+    tr = [r["total"] for r in read_log(result["log_path"]) if r["kind"] == "train"]
+    assert np.mean(tr[-5:]) < 0.9 * np.mean(tr[:3])
+
+
+def _weights(path):
+    ckpt = torch.load(path, weights_only=True)
+    return {**{f"d.{k}": v for k, v in ckpt["depth_net"].items()}, **{f"p.{k}": v for k, v in ckpt["pose_net"].items()}}
+
+
+def test_resume_gives_the_same_weights(tmp_path):
+    """8 steps straight == 3 steps, stop, resume for 5 more (mid-epoch, across an epoch and lr boundary)."""
+    common = {"optim.epochs": 2, "optim.lr_decay_every_epochs": 1, "data.augment": "true"}
+    straight = train.fit(tiny_config(tmp_path / "a", **common), train_dataset=FakeSnippets(8))
+    first = train.fit(tiny_config(tmp_path / "b", **common, **{"optim.max_steps": 3}), train_dataset=FakeSnippets(8))
+    assert first["status"] == "max_steps" and first["step"] == 3
+    torch.manual_seed(1234)  # the resumed run must not depend on the caller's RNG
+    second = train.fit(tiny_config(tmp_path / "b", **common), resume="last", train_dataset=FakeSnippets(8))
+    assert second["status"] == "completed" and second["step"] == 8
+    a, b = _weights(straight["checkpoints"]["last"]), _weights(second["checkpoints"]["last"])
+    assert a.keys() == b.keys()
+    diffs = {k: (a[k].double() - b[k].double()).abs().max().item() for k in a if a[k].is_floating_point()}
+    assert max(diffs.values()) == 0.0, max(diffs.items(), key=lambda kv: kv[1])
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    steps = [r["step"] for r in read_log(second["log_path"]) if r["kind"] == "train"]
+    assert steps == list(range(1, 9))  # the resumed log continues the first one
+
+
+def test_nonfinite_steps_are_skipped_then_stop_the_run(tmp_path):
+    cfg = tiny_config(tmp_path, **{"optim.max_nonfinite": 3, "optim.epochs": 3})
+    ds = FakeSnippets(8, nan_from=4)  # the order is shuffled: some steps are finite, then 3 in a row are not
+    with pytest.raises(train.NonFiniteLossError, match=r"3 steps in a row.*non-finite terms: .*total"):
+        train.fit(cfg, train_dataset=ds)
+    records = read_log(tmp_path / "train_log.jsonl")
+    bad = [r for r in records if r["kind"] == "nonfinite"]
+    assert len(bad) >= 3 and all("total" in r["terms"] for r in bad)
+    ckpt = torch.load(tmp_path / "last.pt", weights_only=True)
+    assert all(torch.isfinite(v).all() for v in ckpt["depth_net"].values() if v.is_floating_point())
+
+
+def test_sigint_saves_a_checkpoint_and_stops(tmp_path):
+    calls = []
+
+    def on_item(i):
+        calls.append(i)
+        if len(calls) == 2:  # call 1 reads the sample image; call 2 is the first training item
+            os.kill(os.getpid(), signal.SIGINT)
+
+    cfg = tiny_config(tmp_path, **{"optim.epochs": 5})
+    result = train.fit(cfg, train_dataset=FakeSnippets(8, on_item=on_item))
+    assert result["status"] == "signal:SIGINT" and result["step"] == 1
+    assert torch.load(tmp_path / "last.pt", weights_only=True)["step"] == 1
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # handler restored
+
+
+def test_time_budget_stops_cleanly(tmp_path):
+    cfg = tiny_config(tmp_path, **{"optim.time_budget_s": 0.0, "optim.epochs": 5})
+    result = train.fit(cfg, train_dataset=FakeSnippets(8), val_dataset=FakeSnippets(2))
+    assert result["status"] == "time_budget" and result["step"] == 1
+    assert result["final_metrics"] and Path(result["checkpoints"]["last"]).is_file()
+
+
+def _reference_step(cfg, ds, micro_batches):
+    """One training step written out by hand: the oracle for fit()'s loop (order, chunks, loss, Adam)."""
+    from torch.utils.data import default_collate
+    from torch.utils.data.distributed import DistributedSampler
+    from vdepth.losses import total
+
+    torch.manual_seed(cfg.runtime.seed)
+    depth_net, pose_net = train.build_models(cfg)
+    params = list(depth_net.parameters()) + list(pose_net.parameters())
+    opt = torch.optim.Adam(params, lr=cfg.optim.lr)
+    sampler = DistributedSampler(range(len(ds)), num_replicas=1, rank=0, shuffle=True, seed=cfg.runtime.seed,
+                                 drop_last=True)
+    sampler.set_epoch(0)
+    batch = default_collate([ds[i] for i in list(sampler)[: cfg.optim.batch_size]])
+    for c in range(micro_batches):
+        chunk = {k: v[c::micro_batches] for k, v in batch.items()}
+        loss = total(chunk, depth_net(chunk["tgt"]), pose_net(chunk["tgt"], chunk["srcs"]), cfg.loss)["total"]
+        (loss / micro_batches).backward()
+    opt.step()
+    return {**{f"d.{k}": v for k, v in depth_net.state_dict().items()},
+            **{f"p.{k}": v for k, v in pose_net.state_dict().items()}}
+
+
+@pytest.mark.parametrize("micro_batches", [1, 2])
+def test_one_step_matches_a_hand_written_step(tmp_path, micro_batches):
+    """fit() == Adam on eq. 11 over DistributedSampler's first batch; micro-batches are strided chunks
+    (items c, c+m, ...) whose gradients are averaged, each with its own batch-norm statistics."""
+    cfg = tiny_config(tmp_path, **{"optim.batch_size": 4, "optim.micro_batches": micro_batches,
+                                   "optim.max_steps": 1, "optim.epochs": 1})
+    ds = FakeSnippets(8)
+    result = train.fit(cfg, train_dataset=ds)
+    got, want = _weights(result["checkpoints"]["last"]), _reference_step(cfg, ds, micro_batches)
+    params = [k for k in want if want[k].is_floating_point() and "running" not in k]
+    assert max((got[k] - want[k]).abs().max().item() for k in params) < 1e-6
+    other = _reference_step(cfg, ds, 3 - micro_batches)  # the other chunking gives other weights (batch norm)
+    assert max((got[k] - other[k]).abs().max().item() for k in params) > 1e-5
+    with pytest.raises(train.ConfigError, match="divisible"):
+        train.fit(tiny_config(tmp_path, **{"optim.micro_batches": 3}), train_dataset=FakeSnippets(4))
+
+
+def test_dataset_smaller_than_batch_is_a_clear_error(tmp_path):
+    with pytest.raises(ValueError, match="fewer than the global batch"):
+        train.fit(tiny_config(tmp_path, **{"optim.batch_size": 4}), train_dataset=FakeSnippets(3))
+
+
+def test_stereo_only_and_temporal_only(tmp_path):
+    r1 = train.fit(tiny_config(tmp_path / "s", **{"loss.use_temporal": "false", "optim.epochs": 1}),
+                   train_dataset=FakeSnippets(4), val_dataset=FakeSnippets(2))
+    assert torch.load(r1["checkpoints"]["last"], weights_only=True)["pose_net"] is None
+    assert "photo_temporal" not in r1["final_metrics"] and "photo_stereo" in r1["final_metrics"]
+    r2 = train.fit(tiny_config(tmp_path / "t", **{"loss.use_stereo": "false", "loss.use_mask": "false",
+                                                   "optim.epochs": 1}),
+                   train_dataset=FakeSnippets(4), val_dataset=FakeSnippets(2))
+    ckpt = torch.load(r2["checkpoints"]["last"], weights_only=True)
+    assert not any(k.startswith("mask") for k in ckpt["pose_net"])
+
+
+# ------------------------------------------------------------------------------------ CLI
+
+def test_cli_print_config(capsys):
+    import argparse
+
+    parser = argparse.ArgumentParser()
+    train.add_cli_arguments(parser)
+    args = parser.parse_args(["--config", str(REPO / "configs" / "synthetic_cpu.toml"), "--set", "optim.lr=3e-4",
+                              "batch_size=2", "--out", "/tmp/x", "--print-config"])
+    assert train.run_cli(args) == 0
+    out = capsys.readouterr().out
+    assert "lr = 0.0003" in out and "batch_size = 2" in out and 'out_dir = "/tmp/x"' in out
+
+
+def test_cli_bad_override_exits_2(capsys):
+    assert train.main(["--config", str(REPO / "configs" / "synthetic_cpu.toml"), "--set", "optim.lr=fast"]) == 2
+    assert "optim.lr" in capsys.readouterr().err
