@@ -454,11 +454,14 @@ def test_format_table_and_atomic_json(tmp_path):
     assert json.loads(out.read_text()) == {"a": 1} and os.listdir(out.parent) == ["r.json"]
 
 
-def _checkpoint(tmp_path, root, **data):
-    net = DepthNet(base_channels=4, n_levels=4)
+def _checkpoint(tmp_path, root):
+    from vdepth.train import build_models, config_from_dict
+
+    cfg = {"data": {"root": str(root), "height": 16, "width": 48}, "model": {"base_channels": 4, "n_levels": 4}}
+    depth_net, pose_net = build_models(config_from_dict(cfg))
     ckpt = tmp_path / "ckpt.pt"
-    cfg = {"data": {"root": str(root), "height": 16, "width": 48, **data}, "model": {"base_channels": 4, "n_levels": 4}}
-    torch.save({"config": cfg, "depth_net": net.state_dict(), "pose_net": None}, ckpt)
+    torch.save({"config": cfg, "depth_net": depth_net.state_dict(),
+                "pose_net": None if pose_net is None else pose_net.state_dict()}, ckpt)
     return ckpt
 
 
@@ -466,19 +469,32 @@ def test_cli_writes_json(tmp_path, capsys):
     pytest.importorskip("vdepth.train")
     from vdepth import cli
 
-    make_world(tmp_path / "world")
+    date, _ = make_world(tmp_path / "world")
+    drive_dir = tmp_path / "world" / date / f"{date}_drive_0001_sync"
+    np.savetxt(drive_dir / "poses_02.txt", trajectory(6)[:, :3, :4].reshape(6, 12))
     ckpt = _checkpoint(tmp_path, tmp_path / "world")
     out = tmp_path / "res.json"
     rc = cli.main(["evaluate", "--checkpoint", str(ckpt), "--data", str(tmp_path / "world"), "--max-frames", "3",
-                   "--device", "cpu", "--out", str(out)])
+                   "--device", "cpu", "--pose", "--out", str(out)])
     assert rc == 0
     printed = capsys.readouterr().out
     assert "metric (no scaling)" in printed and "median-scaled" in printed and "constant = GT median" in printed
+    assert "pose ATE" in printed
     res = json.loads(out.read_text())
     assert res["settings"]["n_frames"] == 3 and res["settings"]["height"] == 16
     assert set(res["mean"]) == {"metric", "median_scaled", "constant_gt_median"}
+    assert res["pose"]["n"] == 1 and res["pose"]["mean"] > 0
     rc = cli.main(["evaluate", "--checkpoint", str(tmp_path / "missing.pt"), "--data", str(tmp_path / "world")])
     assert rc == 2
+
+
+def test_resolve_split(tmp_path, monkeypatch):
+    (tmp_path / "eigen_test_files.txt").write_text("")
+    monkeypatch.setenv("VDEPTH_SPLITS_DIR", str(tmp_path))
+    assert E.resolve_split("eigen") == tmp_path / "eigen_test_files.txt"
+    assert E.resolve_split(tmp_path / "eigen_test_files.txt") == tmp_path / "eigen_test_files.txt"
+    with pytest.raises(FileNotFoundError, match="VDEPTH_SPLITS_DIR"):
+        E.resolve_split("zhou")
 
 
 # --------------------------------------------------------------------------------------------
@@ -501,3 +517,21 @@ def test_lidar_clip_constant_baseline_and_self_evaluation():
     assert self_eval["abs_rel"] == 0.0 and self_eval["a1"] == 1.0
     base = E.constant_depth_baseline(gts)
     assert 0.25 < base["abs_rel"] < 0.45  # about 0.35 on the sfnd clip
+
+
+@pytest.mark.kitti
+@pytest.mark.skipif(not (os.environ.get("VDEPTH_KITTI_ROOT") and os.environ.get("VDEPTH_SPLITS_DIR")),
+                    reason="VDEPTH_KITTI_ROOT / VDEPTH_SPLITS_DIR are not set (real KITTI and split lists)")
+def test_eigen_split_needs_the_full_dataset():
+    from vdepth.data import kitti
+
+    root = os.environ["VDEPTH_KITTI_ROOT"]
+    entries = kitti.read_split(E.resolve_split("eigen"))
+    assert len(entries) == 697
+    try:
+        kitti.check_split(root, entries)
+    except FileNotFoundError:
+        with pytest.raises(FileNotFoundError, match="of 697 frames are not under"):
+            E.evaluate_drives(OracleNet(), root, split="eigen", height=16, width=48)
+    else:
+        pytest.skip("the full Eigen test split is present: evaluated by vdepth evaluate --split eigen, not by a unit test")

@@ -54,6 +54,7 @@ __all__ = [
     "predict_disparity",
     "disparity_to_gt_depth",
     "resize_image",
+    "resolve_split",
     "evaluate_drives",
     "read_poses",
     "pose_ate",
@@ -291,12 +292,13 @@ def disparity_to_gt_depth(disp_frac: torch.Tensor, gt_hw: tuple[int, int], focal
 
 
 def resize_image(image: np.ndarray, height: int, width: int) -> np.ndarray:
-    """``H x W x 3`` float image resized to ``height x width`` (area interpolation when shrinking)."""
+    """``H x W x 3`` image (uint8 or float) resized to ``height x width``: area interpolation when
+    shrinking, bilinear otherwise (the rule of ``vdepth.data.snippets.resize_image``)."""
     import cv2
 
     if image.shape[:2] == (height, width):
         return image
-    shrink = height < image.shape[0] and width < image.shape[1]
+    shrink = height <= image.shape[0] and width <= image.shape[1]
     return cv2.resize(image, (int(width), int(height)), interpolation=cv2.INTER_AREA if shrink else cv2.INTER_LINEAR)
 
 
@@ -320,6 +322,21 @@ def _gt_frames(drive) -> list[str]:
     return sorted(ids)
 
 
+def resolve_split(split) -> Path:
+    """A split file path; a bare name (``"eigen"``, ``"eigen_test_files.txt"``) that is not a file here is
+    looked up in ``$VDEPTH_SPLITS_DIR`` (``eigen`` -> ``eigen_test_files.txt``, the 697 Eigen test frames)."""
+    path = Path(split)
+    if path.is_file() or os.sep in str(split):
+        return path
+    splits_dir = os.environ.get("VDEPTH_SPLITS_DIR")
+    if splits_dir:
+        for name in (str(split), f"{split}.txt", f"{split}_test_files.txt"):
+            if (Path(splits_dir) / name).is_file():
+                return Path(splits_dir) / name
+    raise FileNotFoundError(f"split {split!r}: not a file, and not found in VDEPTH_SPLITS_DIR={splits_dir!r} "
+                            f"(as {split}, {split}.txt or {split}_test_files.txt)")
+
+
 def _evaluation_entries(root, drives, split, max_frames):
     """List of ``(Drive, frame_id, cam)`` (cam 2 left, 3 right) to evaluate, from a split file or from the drives with GT."""
     from .data import kitti
@@ -329,7 +346,7 @@ def _evaluation_entries(root, drives, split, max_frames):
     by_rel = {f"{d.date}/{d.name}": d for d in found}
     entries = []
     if split is not None:
-        split_entries = kitti.read_split(split) if isinstance(split, (str, os.PathLike)) else list(split)
+        split_entries = kitti.read_split(resolve_split(split)) if isinstance(split, (str, os.PathLike)) else list(split)
         missing = []
         for drive_rel, frame, side in split_entries:
             if side not in ("l", "r"):
@@ -414,7 +431,9 @@ def evaluate_drives(depth_net: torch.nn.Module, root, drives: Sequence[str] | No
     frames_out, examples, skipped = [], [], []
 
     def flush(batch):
-        imgs = _image_tensor([resize_image(b["image"], height, width) for b in batch], device, dtype)
+        # resized as uint8, then scaled to [0, 1]: exactly what SnippetDataset feeds the network in training
+        imgs = _image_tensor([resize_image(b["image"], height, width).astype(np.float32) / 255.0 for b in batch],
+                             device, dtype)
         disp = predict_disparity(depth_net, imgs, post_process)
         for b, d in zip(batch, disp):
             gt = b["gt"]
@@ -427,7 +446,7 @@ def evaluate_drives(depth_net: torch.nn.Module, root, drives: Sequence[str] | No
             rec["constant_gt_median"] = image_depth_metrics(gt, np.ones_like(gt), min_depth, max_depth, crop, True)
             frames_out.append(rec)
             if len(examples) < keep_examples:
-                examples.append({"drive": b["drive"], "frame": b["frame"], "image": b["image"],
+                examples.append({"drive": b["drive"], "frame": b["frame"], "image": b["image"].astype(np.float32) / 255.0,
                                  "disp": d[0].float().cpu().numpy(), "depth": depth, "gt": gt})
 
     iterator = entries
@@ -445,7 +464,7 @@ def evaluate_drives(depth_net: torch.nn.Module, root, drives: Sequence[str] | No
             skipped.append(f"{drive.name} {frame}")
             continue
         gt = np.asarray(gt, dtype=np.float32)
-        image = kitti.load_image(kitti.camera_path(drive, frame, cam))
+        image = kitti.read_image_uint8(kitti.camera_path(drive, frame, cam))
         size_hw = calib.image_size_hw if cam == 2 or not calib.image_size_hw_03 else calib.image_size_hw_03
         # focal length in pixels of the ground truth's resolution (the calibration's, unless resized)
         focal = float(calib.K(cam)[0, 0]) * gt.shape[1] / float(size_hw[1])
@@ -679,7 +698,9 @@ def add_cli_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--checkpoint", required=True, help="checkpoint (.pt) written by vdepth train")
     parser.add_argument("--data", required=True, help="KITTI-layout root (real KITTI raw or the synthetic world)")
     parser.add_argument("--drives", nargs="+", default=None, help="drive names to evaluate (default: all with ground truth)")
-    parser.add_argument("--split", default=None, help="split file of 'date/drive frame side' lines (e.g. eigen_test_files.txt)")
+    parser.add_argument("--split", default=None,
+                        help="split file of 'date/drive frame side' lines, or a name in $VDEPTH_SPLITS_DIR "
+                             "('eigen' = eigen_test_files.txt, the 697 Eigen test frames; needs the full KITTI raw)")
     parser.add_argument("--post-process", choices=POST_PROCESS_MODES, default=DEFAULT_POST_PROCESS,
                         help=f"flip post-processing (sec. IV-B; default {DEFAULT_POST_PROCESS})")
     parser.add_argument("--median-scaling", action="store_true",
@@ -691,6 +712,8 @@ def add_cli_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--min-depth", type=float, default=1e-3)
     parser.add_argument("--max-depth", type=float, default=80.0)
     parser.add_argument("--max-frames", type=int, default=None, help="evaluate at most this many frames (evenly spaced)")
+    parser.add_argument("--pose", action="store_true",
+                        help="also report the pose network's ATE on 5-frame snippets of drives with poses_02.txt (synthetic world)")
     parser.add_argument("--device", default=None, help="torch device (default: cuda if available, else cpu)")
     parser.add_argument("--out", default=None, help="write the results as JSON here")
 
@@ -727,6 +750,19 @@ def run_cli(args: argparse.Namespace) -> int:
     if "median_ratio" in result:
         r = result["median_ratio"]
         print(f"median-scaling ratio: {r['mean']:.3f} +- {r['std']:.3f} (1.0 = metric scale)")
+    if args.pose:
+        from .train import build_models, load_checkpoint
+
+        state = load_checkpoint(ckpt).get("pose_net")
+        _, pose_net = build_models(config)
+        if state is None or pose_net is None:
+            print("vdepth evaluate: --pose: the checkpoint has no pose network", file=sys.stderr)
+            return 2
+        pose_net.load_state_dict(state)
+        result["pose"] = evaluate_pose(pose_net.to(device), args.data, drives=args.drives, height=int(height),
+                                       width=int(width), snippet_length=5, max_snippets=args.max_frames)
+        p = result["pose"]
+        print(f"pose ATE (5-frame snippets, scale-aligned): {p['mean']:.4f} +- {p['std']:.4f} over {p['n']} snippets")
     if args.out:
         write_json_atomic(result, args.out)
         print(f"wrote {args.out}")
