@@ -17,7 +17,6 @@ from vdepth import evaluate as E
 from vdepth.geometry import invert_pose, mat2pose_vec, pose_vec2mat
 from vdepth.nets import DepthNet, DepthOutput, PoseMaskOutput
 
-RNG = np.random.default_rng(0)
 
 
 def sparse_gt(h=60, w=90, density=0.3, seed=0):
@@ -41,7 +40,7 @@ def test_gt_against_itself_is_exact():
 
 
 def test_double_prediction_closed_form():
-    gt = sparse_gt(crop_h := 60, 90)
+    gt = sparse_gt(60, 90)
     m = E.depth_metrics(gt, 2.0 * gt, crop=None)
     g = gt[gt > 0]
     assert m["abs_rel"] == pytest.approx(1.0)
@@ -486,6 +485,8 @@ def test_cli_writes_json(tmp_path, capsys):
     assert res["pose"]["n"] == 1 and res["pose"]["mean"] > 0
     rc = cli.main(["evaluate", "--checkpoint", str(tmp_path / "missing.pt"), "--data", str(tmp_path / "world")])
     assert rc == 2
+    rc = cli.main(["evaluate", "--checkpoint", str(ckpt), "--data", str(tmp_path / "world"), "--drives", "nope"])
+    assert rc == 2 and "'nope' not found" in capsys.readouterr().err
 
 
 def test_resolve_split(tmp_path, monkeypatch):

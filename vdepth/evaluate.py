@@ -729,7 +729,11 @@ def run_cli(args: argparse.Namespace) -> int:
     if not ckpt.is_file():
         print(f"vdepth evaluate: checkpoint {ckpt} not found", file=sys.stderr)
         return 2
-    net, config = load_depth_net(ckpt)
+    try:
+        net, config = load_depth_net(ckpt)
+    except (OSError, ValueError) as exc:
+        print(f"vdepth evaluate: {exc}", file=sys.stderr)
+        return 2
     device = torch.device(args.device or ("cuda" if torch.cuda.is_available() else "cpu"))
     net = net.to(device)
     cfg_h, cfg_w = config_input_size(config)
@@ -738,10 +742,14 @@ def run_cli(args: argparse.Namespace) -> int:
         print("vdepth evaluate: the checkpoint's config has no height/width; pass --height and --width", file=sys.stderr)
         return 2
     scaling = True if args.median_scaling else (False if args.metric_only else "both")
-    result = evaluate_drives(net, args.data, drives=args.drives, split=args.split, height=int(height), width=int(width),
-                             post_process=args.post_process, median_scaling=scaling, max_frames=args.max_frames,
-                             crop=None if args.crop == "none" else args.crop, min_depth=args.min_depth,
-                             max_depth=args.max_depth, progress=True)
+    try:
+        result = evaluate_drives(net, args.data, drives=args.drives, split=args.split, height=int(height),
+                                 width=int(width), post_process=args.post_process, median_scaling=scaling,
+                                 max_frames=args.max_frames, crop=None if args.crop == "none" else args.crop,
+                                 min_depth=args.min_depth, max_depth=args.max_depth, progress=True)
+    except (OSError, ValueError) as exc:  # missing data, drives or split frames; no ground truth
+        print(f"vdepth evaluate: {exc}", file=sys.stderr)
+        return 2
     result["settings"]["checkpoint"] = str(ckpt)
     s = result["settings"]
     print(f"{s['n_frames']} frames of {', '.join(s['drives'])}; input {s['width']}x{s['height']}; "
