@@ -42,6 +42,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--width", type=int, default=416)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--views", type=int, default=20, help="views timed one by one for render_view")
+    parser.add_argument("--workers", type=int, default=1, help="make_world(workers=...): drives in parallel processes")
     args = parser.parse_args(argv)
     size = {"height": args.height, "width": args.width}
     host = {"python": platform.python_version(), "numpy": np.__version__, "machine": platform.machine()}
@@ -60,13 +61,14 @@ def main(argv: list[str] | None = None) -> int:
 
     with tempfile.TemporaryDirectory(prefix="vdepth_bench_synth_") as tmp:
         w0, c0 = time.perf_counter(), time.process_time()
-        paths = make_world(tmp, n_drives=args.drives, n_frames=args.frames, seed=args.seed, **size)
-        wall, cpu = time.perf_counter() - w0, time.process_time() - c0
+        paths = make_world(tmp, n_drives=args.drives, n_frames=args.frames, seed=args.seed, workers=args.workers, **size)
+        wall, cpu = time.perf_counter() - w0, time.process_time() - c0  # cpu: this process only (workers=1)
         n_bytes = sum(f.stat().st_size for f in Path(tmp).rglob("*") if f.is_file())
         views = 2 * args.drives * args.frames
         maxrss_kb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss  # kilobytes on Linux
         emit(measure="make_world", **size, drives=len(paths), frames_per_drive=args.frames, views=views,
-             wall_s=round(wall, 2), cpu_s=round(cpu, 2), views_per_s_cpu=round(views / cpu, 1),
+             workers=args.workers, wall_s=round(wall, 2), views_per_s_wall=round(views / wall, 1),
+             **({"cpu_s": round(cpu, 2), "views_per_s_cpu": round(views / cpu, 1)} if args.workers == 1 else {}),
              bytes_written=n_bytes, process_maxrss_mb=round(maxrss_kb / 1024, 1), **host)
 
     with tempfile.TemporaryDirectory(prefix="vdepth_bench_synth_") as tmp:

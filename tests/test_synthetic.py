@@ -307,6 +307,17 @@ def test_make_world_is_idempotent_and_refuses_to_mix_settings(world):
     assert drive_is_complete(paths[1], 3) and depth.is_file()
 
 
+def test_parallel_workers_write_the_same_files(tmp_path):
+    one, two = tmp_path / "one", tmp_path / "two"
+    make_world(one, n_drives=2, n_frames=2, height=32, width=104, seed=2)
+    make_world(two, n_drives=2, n_frames=2, height=32, width=104, seed=2, workers=2)
+    files = sorted(p.relative_to(one) for p in one.rglob("*") if p.is_file())
+    assert files == sorted(p.relative_to(two) for p in two.rglob("*") if p.is_file())
+    assert all((one / f).read_bytes() == (two / f).read_bytes() for f in files)
+    with pytest.raises(ValueError, match="workers"):
+        make_world(tmp_path / "three", n_drives=1, n_frames=1, height=32, width=104, workers=0)
+
+
 @pytest.mark.skipif(not os.environ.get("VDEPTH_KITTI_ROOT"), reason="VDEPTH_KITTI_ROOT not set: no real KITTI calibration to compare keys with")
 def test_calibration_has_the_keys_of_real_kitti(world):
     root, _ = world

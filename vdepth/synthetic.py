@@ -8,7 +8,7 @@ reproduce the images at non-occluded pixels). Taught in ``00_data_tour``.
 The world of one drive (all lengths in metres):
 
 * a flat road plane at ``CAMERA_HEIGHT_M`` below the camera, following a centreline made of
-  straight pieces and gentle circular arcs (radius 120-400 m); two 3.5 m lanes, parking strips,
+  straight pieces and circular arcs (radius 60-300 m); two 3.5 m lanes, parking strips,
   curbs, sidewalks and a verge, with lane markings;
 * buildings on both sides (oriented boxes, facades with windows, bricks or plaster), poles and
   tree trunks (vertical cylinders), parked cars (boxes), and ``n_moving`` cars driving in the ego
@@ -191,7 +191,7 @@ def _make_centerline(rng: np.random.Generator, length: float) -> Centerline:
     turn_sign = rng.choice([-1.0, 1.0])
     while total < length:
         if len(pieces) % 2 == 1:
-            radius = rng.uniform(120.0, 400.0)
+            radius = rng.uniform(60.0, 300.0)
             turn_sign = turn_sign if rng.random() < 0.35 else -turn_sign
             pieces.append((turn_sign / radius, rng.uniform(20.0, 70.0)))
         else:
@@ -434,7 +434,7 @@ def build_drive(seed: int = 0, drive_index: int = 0, n_frames: int = 100, n_movi
         seed_k = int(rng_moving.integers(1 << 20))
         if k % 2 == 0:
             moving.append(_MovingCar(-EGO_LATERAL, float(s_next_oncoming), -v_oncoming, half, color, seed_k))
-            s_next_oncoming += rng_moving.uniform(12.0, 35.0)
+            s_next_oncoming += rng_moving.uniform(25.0, 70.0)  # spread over the drive
         else:
             moving.append(_MovingCar(EGO_LATERAL, float(s_next_ahead), v_ahead, half, color, seed_k))
             s_next_ahead += rng_moving.uniform(12.0, 25.0)
@@ -963,15 +963,18 @@ def render_sequence(n_frames: int = 10, height: int = 128, width: int = 416, see
     """
     scene = build_drive(seed, drive_index, n_frames, n_moving)
     frames = list(range(n_frames)) if frames is None else [int(f) for f in frames]
-    out = {k: [] for k in ("image_02", "image_03", "depth_02", "depth_03", "mask_02", "mask_03")}
-    for f in frames:
+    n = len(frames)
+    arrays = {}
+    for cam in (2, 3):  # preallocated: the peak stays the output plus one frame
+        arrays[f"image_0{cam}"] = np.zeros((n, height, width, 3), np.float32)
+        arrays[f"depth_0{cam}"] = np.zeros((n, height, width), np.float32)
+        arrays[f"mask_0{cam}"] = np.zeros((n, height, width), bool)
+    for k, f in enumerate(frames):
         for cam in (2, 3):
             view = render_view(scene, f, cam, height, width, blur_px)
-            out[f"image_0{cam}"].append(view.image)
-            out[f"depth_0{cam}"].append(view.depth)
-            out[f"mask_0{cam}"].append(view.moving_mask)
-    arrays = {k: np.stack(v) if v else np.zeros((0, height, width) + ((3,) if k.startswith("image") else ()))
-              for k, v in out.items()}
+            arrays[f"image_0{cam}"][k] = view.image
+            arrays[f"depth_0{cam}"][k] = view.depth
+            arrays[f"mask_0{cam}"][k] = view.moving_mask
     return SyntheticSequence(**arrays, T_world_cam02=scene.T_world_cam02[frames], K=intrinsics_for_size(height, width),
                              baseline_m=scene.baseline_m, scene=scene)
 
@@ -1190,18 +1193,30 @@ def _check_existing(drive_dir: Path, expected: dict) -> None:
                          f"use another out_root or delete the drive to regenerate it")
 
 
+def _write_one(job: tuple) -> str:
+    """Build and write one drive (a top-level function, so worker processes can run it)."""
+    seed, index, n_frames, n_moving, drive_dir, height, width, blur_px = job
+    write_drive(build_drive(seed, index, n_frames, n_moving), drive_dir, height, width, blur_px)
+    return str(drive_dir)
+
+
 def make_world(out_root: str | os.PathLike, n_drives: int = 2, n_frames: int = 100, height: int = 128,
                width: int = 416, seed: int = 0, n_moving: int = 3, blur_px: float = 1.5,
-               progress: bool = False) -> list[Path]:
+               progress: bool = False, workers: int = 1) -> list[Path]:
     """Write ``n_drives`` synthetic drives under ``out_root/DATE/`` in the KITTI raw layout; return their paths.
 
     Drive ``i`` is ``build_drive(seed, i, n_frames, n_moving)``. Idempotent: a drive that is
     already complete with the same settings is skipped; one complete with other settings raises
     ``ValueError`` (never silently mixed); an incomplete one is rewritten. The calibration files
     of the date folder are written when missing, and checked against the image size otherwise.
+    ``workers > 1`` writes that many drives at once in separate (spawned) processes, with the
+    same files as ``workers=1`` since each drive depends on its own seed only; a calling script
+    then needs the usual ``if __name__ == "__main__":`` guard.
     """
     if n_drives < 1:
         raise ValueError(f"n_drives: expected >= 1, got {n_drives}")
+    if workers < 1:
+        raise ValueError(f"workers: expected >= 1, got {workers}")
     if height < 2 or width < 2:
         raise ValueError(f"height, width: expected >= 2, got {height} x {width}")
     date_dir = Path(out_root) / DATE
@@ -1216,20 +1231,32 @@ def make_world(out_root: str | os.PathLike, n_drives: int = 2, n_frames: int = 1
         write_calib(date_dir, K, (height, width))
     expected = {"seed": seed, "n_frames": n_frames, "height": height, "width": width, "n_moving": n_moving,
                 "blur_px": blur_px, "format_version": FORMAT_VERSION}
-    paths = []
+    paths, jobs = [], []
     for i in range(n_drives):
         drive_dir = date_dir / drive_name(i)
+        paths.append(drive_dir)
         if drive_is_complete(drive_dir):
             _check_existing(drive_dir, {**expected, "drive_index": i})
             if drive_is_complete(drive_dir, n_frames):
-                paths.append(drive_dir)
                 if progress:
                     print(f"{drive_dir}: complete, skipped", flush=True)
                 continue
-        write_drive(build_drive(seed, i, n_frames, n_moving), drive_dir, height, width, blur_px)
-        if progress:
-            print(f"{drive_dir}: wrote {n_frames} frames", flush=True)
-        paths.append(drive_dir)
+        jobs.append((seed, i, n_frames, n_moving, drive_dir, height, width, blur_px))
+    if workers == 1 or len(jobs) <= 1:
+        done = map(_write_one, jobs)
+    else:
+        import multiprocessing
+        from concurrent.futures import ProcessPoolExecutor
+
+        pool = ProcessPoolExecutor(max_workers=min(workers, len(jobs)), mp_context=multiprocessing.get_context("spawn"))
+        done = pool.map(_write_one, jobs)
+    try:
+        for drive_dir in done:
+            if progress:
+                print(f"{drive_dir}: wrote {n_frames} frames", flush=True)
+    finally:
+        if workers > 1 and len(jobs) > 1:
+            pool.shutdown()
     return paths
 
 
@@ -1247,10 +1274,12 @@ def add_cli_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seed", type=int, default=0, help="world seed (default 0)")
     parser.add_argument("--moving", type=int, default=3, help="independently moving cars per drive (default 3)")
     parser.add_argument("--blur-px", type=float, default=1.5, help="texture filter width in pixels (default 1.5)")
+    parser.add_argument("--workers", type=int, default=1, help="drives written in parallel processes (default 1)")
 
 
 def run_cli(args: argparse.Namespace) -> int:
     """Write the world described by ``args``; print one line per drive."""
     make_world(args.out_root, n_drives=args.drives, n_frames=args.frames, height=args.height, width=args.width,
-               seed=args.seed, n_moving=args.moving, blur_px=args.blur_px, progress=True)
+               seed=args.seed, n_moving=args.moving, blur_px=args.blur_px, progress=True,
+               workers=args.workers)
     return 0
