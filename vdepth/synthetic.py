@@ -357,7 +357,6 @@ def build_drive(seed: int = 0, drive_index: int = 0, n_frames: int = 100, n_movi
     i = np.arange(n_frames, dtype=np.float64)
     speeds = v_mean + v_amp * np.sin(2 * np.pi * i / period + phase)
     s_cam = START_S + np.concatenate([[0.0], np.cumsum(speeds[:-1])])
-    travel = float(s_cam[-1] - START_S)
     s_lo, s_hi = START_S - 20.0, s_cam[-1] + 110.0
     centerline = _make_centerline(rng_road, s_hi + 30.0)
 
@@ -446,7 +445,6 @@ def build_drive(seed: int = 0, drive_index: int = 0, n_frames: int = 100, n_movi
     elev = rng_sun.uniform(0.5, 1.0)
     sun = np.array([np.cos(elev) * np.sin(az), -np.sin(elev), np.cos(elev) * np.cos(az)])
     noise = _noise_table(rng_tex)
-    del travel
     return DriveScene(int(seed), int(drive_index), int(n_frames), int(n_moving), centerline, T, static_boxes,
                       moving, poles, (float(centre[0]), float(centre[1]), radius), sun, noise, speeds)
 
