@@ -328,3 +328,60 @@ def test_cli_print_config(capsys):
 def test_cli_bad_override_exits_2(capsys):
     assert train.main(["--config", str(REPO / "configs" / "synthetic_cpu.toml"), "--set", "optim.lr=fast"]) == 2
     assert "optim.lr" in capsys.readouterr().err
+
+
+def test_vdepth_train_command_dispatches_here(capsys):
+    from vdepth import cli
+
+    assert cli.main(["train", "--config", str(REPO / "configs" / "kitti_subset_cpu.toml"), "--print-config"]) == 0
+    assert 'train_drives = ["2011_09_26_drive_0001_sync"]' in capsys.readouterr().out
+
+
+# ------------------------------------------------------------------------------------ real datasets
+
+TINY_WORLD = ["data.synthetic_drives=2", "data.synthetic_frames=6", "data.synthetic_height=64",
+              "data.synthetic_width=128", "data.height=64", "data.width=128", "model.base_channels=4"]
+
+
+def test_synthetic_world_datasets(tmp_path):
+    cfg = train.load_config(REPO / "configs" / "synthetic_cpu.toml", [f"runtime.out_dir={tmp_path}", *TINY_WORLD])
+    tr, val = train.build_datasets(cfg)
+    assert len(tr) == 4 and len(val) == 4  # 6 frames -> 4 snippets; drive 0 trains, drive 1 is held out
+    assert {tr.snippet_info(i)[0] for i in range(len(tr))} != {val.snippet_info(i)[0] for i in range(len(val))}
+    item = val[0]
+    assert item["tgt"].shape == (3, 64, 128) and item["srcs"].shape == (2, 3, 64, 128) and "right" in item
+    assert item["gt_depth"].shape[0] == 1 and (item["gt_depth"] > 0).all()  # exact depth everywhere
+    (tmp_path / "synthetic_world" / ".vdepth_world.json").unlink()
+    assert len(train.build_datasets(cfg)[0]) == 4  # an existing world with the same settings is reused
+
+
+def test_torchrun_two_processes_through_the_cli(tmp_path):
+    """`torchrun --nproc_per_node=2 -m vdepth.train` (gloo, a free port): rank 0 logs and saves."""
+    import subprocess
+    import sys
+
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node=2", "-m", "vdepth.train",
+           "--config", str(REPO / "configs" / "synthetic_cpu.toml"), "--out", str(tmp_path), "--set", *TINY_WORLD,
+           "optim.max_steps=2", "optim.batch_size=4", "runtime.num_threads=1", "runtime.progress=false",
+           "runtime.log_every=1", "runtime.val_at_start=false"]
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "GLOO_SOCKET_IFNAME": "lo"}
+    proc = subprocess.run(cmd, cwd=REPO, env=env, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert proc.stdout.count('"status": "max_steps"') == 1  # only rank 0 prints its result
+    ckpt = torch.load(tmp_path / "last.pt", weights_only=True)
+    assert ckpt["step"] == 2 and ckpt["rng"]["sampler"]["world"] == 2
+    assert [r["step"] for r in read_log(tmp_path / "train_log.jsonl") if r["kind"] == "train"] == [1, 2]
+
+
+@pytest.mark.kitti
+@pytest.mark.skipif(not os.environ.get("VDEPTH_KITTI_ROOT"), reason="needs the real KITTI subset (VDEPTH_KITTI_ROOT)")
+def test_kitti_subset_preset_datasets(tmp_path):
+    cfg = train.load_config(REPO / "configs" / "kitti_subset_cpu.toml", [f"runtime.out_dir={tmp_path}"])
+    tr, val = train.build_datasets(cfg)
+    assert len(tr) == 106 and {tr.snippet_info(i)[0].split("/")[-1] for i in range(len(tr))} == {"2011_09_26_drive_0001_sync"}
+    assert len(val) == 76
+    assert val.snippet_info(1)[1][1] == "0000000002"
+    item = val[1]  # the LiDAR clip has no right camera: temporal photometric error and depth metrics only
+    assert "right" not in item and item["tgt"].shape == (3, 128, 384) and item["gt_depth"].shape == (1, 375, 1242)
+    assert (item["gt_depth"] > 0).sum() > 1000
+    assert torch.allclose(item["K"][0, 0], item["focal"]) and 0.5 < float(item["baseline"]) < 0.6

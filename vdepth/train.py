@@ -359,6 +359,8 @@ class _LeftOnlySnippets(Dataset):
         self.drives = [get_drive(all_drives, n) for n in drives]
         self.calibs = {d.date: read_calib(Path(root) / d.date) for d in self.drives}
         self.snippets = [(d, ids) for d in self.drives for ids in snippets_of_drive(d, snippet_length)]
+        self._frames: dict[str, torch.Tensor] = {}  # resized frames (uint8), read once
+        self._gt: dict[str, torch.Tensor] = {}
         if not self.snippets:
             raise ValueError(f"{root}: drives {drives} hold no snippet of {snippet_length} frames")
 
@@ -377,17 +379,23 @@ class _LeftOnlySnippets(Dataset):
         d, ids = self.snippets[index]
         calib = self.calibs[d.date]
         H0, W0 = calib.image_size_hw
-        imgs = [torch.from_numpy(np.ascontiguousarray(resize_image(read_image_uint8(camera_path(d, i, 2)),
-                                                                   self.height, self.width))).permute(2, 0, 1).float() / 255
-                for i in ids]
+        imgs = []
+        for i in ids:
+            path = camera_path(d, i, 2)
+            if path not in self._frames:
+                img = resize_image(read_image_uint8(path), self.height, self.width)
+                self._frames[path] = torch.from_numpy(np.ascontiguousarray(img)).permute(2, 0, 1)
+            imgs.append(self._frames[path].float() / 255)
         mid = len(ids) // 2
         K = scale_intrinsics(torch.from_numpy(calib.K_02), self.width / W0, self.height / H0).float()
-        gt = load_gt_depth(d, ids[mid], calib, cam=2)
-        if gt is None:
-            gt = np.zeros((H0, W0), np.float32)
+        key = f"{d.rel}/{ids[mid]}"
+        if key not in self._gt:
+            gt = load_gt_depth(d, ids[mid], calib, cam=2)
+            gt = np.zeros((H0, W0), np.float32) if gt is None else gt
+            self._gt[key] = torch.from_numpy(np.ascontiguousarray(gt, dtype=np.float32)).unsqueeze(0)
         return {"tgt": imgs[mid], "srcs": torch.stack(imgs[:mid] + imgs[mid + 1:]), "K": K,
                 "baseline": torch.tensor(calib.baseline_m, dtype=torch.float32), "focal": K[0, 0].clone(),
-                "gt_depth": torch.from_numpy(np.ascontiguousarray(gt, dtype=np.float32)).unsqueeze(0)}
+                "gt_depth": self._gt[key].clone()}
 
 
 def _split_targets(path: str, where: str) -> tuple[list[str], set[tuple[str, str]]]:
@@ -629,6 +637,60 @@ def _to_device(batch: dict, device: torch.device) -> dict:
 
 def _chunk(batch: dict, c: int, n: int) -> dict:
     return batch if n == 1 else {k: v[c::n] if torch.is_tensor(v) and v.dim() > 0 else v for k, v in batch.items()}
+
+
+@dataclass
+class _StepOutcome:
+    terms: dict[str, float]  # every term of eq. 11, averaged over the micro-batches of this process
+    bad: list[str]           # the non-finite terms ("gradient", "(another process)"); [] when the step was taken
+    stop: bool               # some process was sent SIGINT/SIGTERM
+    out_of_time: bool        # some process has spent optim.time_budget_s
+
+
+def _train_step(ddp, module, params, optimizer, batch, n_chunks, grad_clip, stop, out_of_time, device) -> _StepOutcome:
+    """One optimiser step on ``batch``: ``n_chunks`` strided micro-batches, gradients averaged (and, under
+    DDP, all-reduced on the last one). A non-finite loss or gradient anywhere skips the step on every
+    process and leaves the batch-norm statistics as they were. The processes agree on the flags
+    (non-finite, stop, out of time) with one all-reduce before the last backward."""
+    world = _world()
+    buffers_before = [b.detach().clone() for b in module.buffers()]
+    optimizer.zero_grad(set_to_none=True)
+    local_bad: list[str] = []
+    terms_mean: dict[str, float] = {}
+    flags = torch.tensor([0.0, float(stop), float(out_of_time)])
+    for c in range(n_chunks):
+        chunk = _chunk(batch, c, n_chunks)
+        last = c == n_chunks - 1
+        with ddp.no_sync() if (world > 1 and not last) else contextlib.nullcontext():
+            terms = ddp(chunk)
+            values = torch.stack([v.detach().float() for v in terms.values()]).cpu().tolist()
+            local_bad += [k for k, v in zip(terms, values) if not math.isfinite(v) and k not in local_bad]
+            for k, v in zip(terms, values):
+                terms_mean[k] = terms_mean.get(k, 0.0) + v / n_chunks
+            if last:
+                flags[0] = float(bool(local_bad))
+                if world > 1:
+                    flags = flags.to(device)
+                    dist.all_reduce(flags, op=dist.ReduceOp.MAX)
+                    flags = flags.cpu()
+            if not local_bad and not (last and flags[0] > 0):
+                (terms["total"] / n_chunks).backward()
+    bad = (local_bad or ["(another process)"]) if flags[0] > 0 else []
+    if not bad:
+        norm = torch.linalg.vector_norm(torch.stack([torch.linalg.vector_norm(p.grad.float())
+                                                     for p in params if p.grad is not None]))
+        if torch.isfinite(norm):  # identical on every process: the gradients are all-reduced
+            if grad_clip is not None:
+                torch.nn.utils.clip_grad_norm_(params, grad_clip)
+            optimizer.step()
+        else:
+            bad = ["gradient"]
+    optimizer.zero_grad(set_to_none=True)
+    if bad:
+        with torch.no_grad():
+            for b, saved in zip(module.buffers(), buffers_before):
+                b.copy_(saved)
+    return _StepOutcome(terms_mean, bad, bool(flags[1] > 0), bool(flags[2] > 0))
 
 
 # ============================================================================================
@@ -959,8 +1021,9 @@ def fit(config: Config, *, resume: str | bool | None = None, train_dataset: Data
                                   drop_last=True, **loader_kw)
         val_loader = None
         if val_dataset is not None and is_main:
+            n_val_workers = min(rt.num_workers, 2)  # persistent: their frame caches survive between validations
             val_loader = DataLoader(val_dataset, batch_size=max(1, local_batch), shuffle=False,
-                                    num_workers=min(rt.num_workers, 2))
+                                    num_workers=n_val_workers, persistent_workers=n_val_workers > 0)
 
         depth_net, pose_net = build_models(cfg)
         params = list(depth_net.parameters()) + (list(pose_net.parameters()) if pose_net is not None else [])
@@ -1061,7 +1124,6 @@ def fit(config: Config, *, resume: str | bool | None = None, train_dataset: Data
 
         status, streak, bad_terms = "completed", 0, []
         window_t, window_steps = time.time(), 0
-        n_chunks = opt_cfg.micro_batches
         with _StopFlag() as stop:
             if rt.val_at_start and step == 0:
                 run_validation()
@@ -1072,51 +1134,17 @@ def fit(config: Config, *, resume: str | bool | None = None, train_dataset: Data
                     if opt_cfg.max_steps is not None and step >= opt_cfg.max_steps:
                         break
                     batch = _to_device(batch, device)
-                    optimizer.zero_grad(set_to_none=True)
-                    # A skipped step must not leave NaN in the batch-norm running statistics.
-                    buffers_before = [b.detach().clone() for b in module.buffers()]
-                    local_bad, terms_sum = [], {}
-                    for c in range(n_chunks):
-                        chunk = _chunk(batch, c, n_chunks)
-                        sync = c == n_chunks - 1
-                        ctx = ddp.no_sync() if (world > 1 and not sync) else contextlib.nullcontext()
-                        with ctx:
-                            terms = ddp(chunk)
-                            values = torch.stack([v.detach().float() for v in terms.values()]).cpu()
-                            bad = [k for k, v in zip(terms, values.tolist()) if not math.isfinite(v)]
-                            local_bad += [k for k in bad if k not in local_bad]
-                            flags = torch.tensor([float(bool(local_bad)), float(stop.signal_name is not None),
-                                                  float(opt_cfg.time_budget_s is not None and
-                                                        time.time() - t_start >= opt_cfg.time_budget_s)])
-                            if sync and world > 1:
-                                flags = flags.to(device)
-                                dist.all_reduce(flags, op=dist.ReduceOp.MAX)
-                                flags = flags.cpu()
-                            if not local_bad and not (sync and flags[0] > 0):
-                                (terms["total"] / n_chunks).backward()
-                            for k, v in zip(terms, values.tolist()):
-                                terms_sum[k] = terms_sum.get(k, 0.0) + v / n_chunks
-                    any_bad = bool(flags[0] > 0)
-                    if not any_bad:
-                        grads = [p.grad for p in params if p.grad is not None]
-                        norm = torch.linalg.vector_norm(torch.stack([torch.linalg.vector_norm(g.float()) for g in grads]))
-                        if not torch.isfinite(norm):
-                            any_bad, local_bad = True, ["gradient"]
-                        else:
-                            if opt_cfg.grad_clip is not None:
-                                torch.nn.utils.clip_grad_norm_(params, opt_cfg.grad_clip)
-                            optimizer.step()
-                    optimizer.zero_grad(set_to_none=True)
+                    out_of_time = opt_cfg.time_budget_s is not None and time.time() - t_start >= opt_cfg.time_budget_s
+                    outcome = _train_step(ddp, module, params, optimizer, batch, opt_cfg.micro_batches,
+                                          opt_cfg.grad_clip, stop.signal_name is not None, out_of_time, device)
+                    any_bad, terms_sum = bool(outcome.bad), outcome.terms
                     step += 1
                     batches_done += 1
                     window_steps += 1
                     if any_bad:
-                        with torch.no_grad():
-                            for b, saved in zip(module.buffers(), buffers_before):
-                                b.copy_(saved)
                         nonfinite_total += 1
                         streak += 1
-                        bad_terms = local_bad or ["(another process)"]
+                        bad_terms = outcome.bad
                         if is_main:
                             logger.write({"kind": "nonfinite", "step": step, "epoch": epoch, "terms": bad_terms})
                         if streak >= opt_cfg.max_nonfinite:
@@ -1144,10 +1172,10 @@ def fit(config: Config, *, resume: str | bool | None = None, train_dataset: Data
                         _save_sample(depth_net, sample_img.to(device), out_dir / "samples" / f"disp_step{step:07d}.png")
                     if rt.checkpoint_every and step % rt.checkpoint_every == 0:
                         save_last()
-                    if flags[1] > 0:
+                    if outcome.stop:
                         status = f"signal:{stop.signal_name or 'SIGTERM'}"
                         break
-                    if flags[2] > 0:
+                    if outcome.out_of_time:
                         status = "time_budget"
                         break
                 if status != "completed":
