@@ -7,10 +7,10 @@ from __future__ import annotations
 
 import http.server
 import json
-import multiprocessing
 import os
 import runpy
 import signal
+import subprocess
 import sys
 import threading
 import time
@@ -93,22 +93,19 @@ def test_prepare_kitti_idempotent_resumable_and_parallel(tmp_path):
         prepare_kitti(src, out, 24, 40, workers=1, progress=False)
 
 
-def _prepare_forever(src, out):
-    prepare_kitti(src, out, 48, 160, workers=1, progress=False)
-
-
 def test_prepare_kitti_killed_run_leaves_no_half_file(tmp_path):
     src = tmp_path / "raw"
     write_calib(src / DATE, 96, 320)
     make_drive(src, "0001", n_frames=60, height=96, width=320, right=True)
     out = tmp_path / "prep"
-    child = multiprocessing.get_context("fork").Process(target=_prepare_forever, args=(src, out))
-    child.start()
-    deadline = time.time() + 20
-    while time.time() < deadline and len(outputs(out)) < 6:
+    # a fresh interpreter (a forked pytest could inherit OpenCV's thread-pool locks)
+    code = f"from vdepth.data.prepare import prepare_kitti; prepare_kitti({str(src)!r}, {str(out)!r}, 48, 160, workers=1, progress=False)"
+    child = subprocess.Popen([sys.executable, "-c", code], cwd=REPO)
+    deadline = time.time() + 60
+    while time.time() < deadline and len(outputs(out)) < 6 and child.poll() is None:
         time.sleep(0.01)
-    os.kill(child.pid, signal.SIGKILL)
-    child.join()
+    child.send_signal(signal.SIGKILL)
+    child.wait()
     done = outputs(out)
     assert 6 <= len(done) < 120, "the run should have been killed part-way"
     for f in done:  # every file under its final name is complete

@@ -5,7 +5,7 @@
   match (``S_rect_0x``, ``P_rect_0x``: intrinsics scaled like ``geometry.scale_intrinsics``, the
   baseline unchanged), plus ``snippets.txt`` listing every training snippet with its intrinsics.
   :class:`~vdepth.data.snippets.SnippetDataset` reads the result directly (no resize at load time).
-  Parallel over frames with a progress bar; idempotent and resumable: every file is written to a
+  Parallel over frames (threads: OpenCV releases the GIL) with a progress bar; idempotent and resumable: every file is written to a
   temporary name and renamed, existing outputs are kept, so a killed run leaves no half-written
   file and the next run continues where it stopped.
 * :func:`export_gt_depth` (``vdepth prepare gt``): LiDAR (or exact, synthetic) ground-truth depth of
@@ -20,10 +20,10 @@ from __future__ import annotations
 import argparse
 import io
 import json
-import multiprocessing
 import os
 import sys
 import time
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Iterable, Sequence
 
@@ -99,10 +99,6 @@ def _resize_job(job: tuple[str, str, int, int, str, tuple[int, int]]) -> tuple[s
         return dst, str(e)
 
 
-def _worker_init() -> None:
-    cv2.setNumThreads(1)
-
-
 def _clean_stale_tmp(folder: Path) -> int:
     """Remove temporary files a killed run left (``.NAME.XXXX.tmp``) in ``folder``."""
     n = 0
@@ -126,7 +122,7 @@ def prepare_kitti(root: str | os.PathLike, out_root: str | os.PathLike, height: 
                   limit: int | None = None) -> dict:
     """Resize the drives under ``root`` to ``height x width`` into ``out_root`` (see the module docstring).
 
-    ``workers``: processes (default: the CPU count, at most 8; 1 runs in this process). ``limit``
+    ``workers``: threads (default: the CPU count, at most 8; 1 runs inline). ``limit``
     stops after that many new frames (for benchmarks and tests of resumption). Returns counts:
     ``written``, ``existing``, ``failed``, ``snippets``, ``seconds``. Raises :class:`PrepareError`
     listing every frame that failed, after writing all the others (a rerun retries only those).
@@ -218,8 +214,10 @@ def _run_jobs(jobs: list, workers: int | None, progress: bool) -> list[str]:
             for job in jobs:
                 record(_resize_job(job))
         else:
-            with multiprocessing.Pool(workers, initializer=_worker_init) as pool:
-                for result in pool.imap_unordered(_resize_job, jobs, chunksize=4):
+            # Threads, not processes: imread, resize, imencode and file writes release the GIL, and a
+            # forked pool can hang on OpenCV/torch thread-pool locks a parent already holds.
+            with ThreadPoolExecutor(max_workers=workers) as pool:
+                for result in pool.map(_resize_job, jobs):
                     record(result)
     finally:
         if bar is not None:
@@ -303,7 +301,7 @@ def add_kitti_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--static-frames", default=None, help="static_frames.txt: their snippets are left out of snippets.txt")
     p.add_argument("--snippet-length", type=int, default=3)
     p.add_argument("--ext", default=".png", choices=[".png", ".jpg"], help="output image format")
-    p.add_argument("--workers", type=int, default=None, help="processes (default: CPU count, at most 8)")
+    p.add_argument("--workers", type=int, default=None, help="threads (default: CPU count, at most 8)")
     p.add_argument("--no-progress", action="store_true")
 
 
