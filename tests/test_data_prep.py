@@ -14,7 +14,6 @@ import subprocess
 import sys
 import threading
 import time
-import types
 import zipfile
 from pathlib import Path
 
@@ -375,10 +374,24 @@ def test_cli_prepare_kitti_gt_download(tmp_path, kitti_zips, capsys):
     assert code.value.code == 0 and load_gt_depths(tmp_path / "gt.npz")[0][1].max() == pytest.approx(9.0)
 
 
-def test_cli_synthetic_delegates_lazily(tmp_path, monkeypatch):
-    calls = {}
-    fake = types.ModuleType("vdepth.synthetic")
-    fake.make_world = lambda out_root, **kw: calls.update(out=out_root, **kw)
-    monkeypatch.setitem(sys.modules, "vdepth.synthetic", fake)
-    assert main(["--out", str(tmp_path), "--n-drives", "1", "--n-frames", "5"], action="synthetic") == 0
-    assert calls == {"out": str(tmp_path), "n_drives": 1, "n_frames": 5, "height": 128, "width": 416, "seed": 0}
+def test_cli_builds_only_the_action_being_run(monkeypatch):
+    import argparse
+    from vdepth.data.prepare import add_cli_arguments
+    monkeypatch.delitem(sys.modules, "vdepth.synthetic", raising=False)
+    parser = argparse.ArgumentParser()
+    add_cli_arguments(parser, ["kitti", "--root", "r", "--out", "o"])
+    args = parser.parse_args(["kitti", "--root", "r", "--out", "o"])
+    assert (args.action, args.height, args.width) == ("kitti", 256, 512)
+    assert "vdepth.synthetic" not in sys.modules  # the renderer is imported only for `prepare synthetic`
+
+
+def test_cli_synthetic_world_reads_back(tmp_path):
+    pytest.importorskip("vdepth.synthetic")
+    out = tmp_path / "syn"
+    assert main([str(out), "--drives", "1", "--frames", "3", "--height", "16", "--width", "48"], action="synthetic") == 0
+    (drive,) = find_drives(out)
+    assert drive.has_right and drive.gt_depth_frames == drive.frames == [f"{i:010d}" for i in range(3)]
+    calib = read_calib(Path(drive.path).parent)
+    exact = np.load(Path(drive.path) / "depth_02" / "data" / "0000000001.npy")
+    np.testing.assert_array_equal(load_gt_depth(drive, 1, calib), exact)
+    assert calib.image_size_hw == (16, 48) and calib.baseline_m == pytest.approx(0.54, rel=1e-4)

@@ -246,3 +246,17 @@ def test_real_subset_snippets():
     left, right = item["tgt"].mean(0), item["right"].mean(0)
     errs = [float((left[:, 40:-40] - right[:, 40 - d:-40 - d]).abs().mean()) for d in range(0, 30)]
     assert int(np.argmin(errs)) > 0
+
+
+def test_synthetic_world_items_carry_exact_depth(tmp_path):
+    synthetic = pytest.importorskip("vdepth.synthetic")
+    synthetic.make_world(tmp_path, n_drives=1, n_frames=3, height=16, width=48)
+    ds = SnippetDataset(tmp_path, 16, 48, augment=Augment(flip_prob=1.0, color_prob=0.0))
+    (drive,) = ds.drives
+    item = ds[0]
+    depth_03 = np.load(Path(drive.path) / "depth_03" / "data" / "0000000001.npy")
+    # flipped: the right camera is the target, so its exact depth, mirrored, is the ground truth
+    assert torch.equal(item["gt_depth"][0], torch.from_numpy(depth_03).flip(-1))
+    plain = SnippetDataset(tmp_path, 16, 48)[0]
+    depth_02 = np.load(Path(drive.path) / "depth_02" / "data" / "0000000001.npy")
+    assert torch.equal(plain["gt_depth"][0], torch.from_numpy(depth_02))

@@ -11,7 +11,8 @@
 * :func:`export_gt_depth` (``vdepth prepare gt``): LiDAR (or exact, synthetic) ground-truth depth of
   every entry of an evaluation split into one compressed ``.npz``.
 * ``vdepth prepare download``: :func:`vdepth.data.download.download_kitti`.
-* ``vdepth prepare synthetic``: :func:`vdepth.synthetic.make_world`.
+* ``vdepth prepare synthetic``: :func:`vdepth.synthetic.make_world` (its own arguments, those of
+  ``data_prep/make_synthetic.py``).
 
 Taught in ``00_data_tour``.
 """
@@ -323,12 +324,9 @@ def add_download_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def add_synthetic_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--out", required=True, help="output root (KITTI layout)")
-    p.add_argument("--n-drives", type=int, default=2)
-    p.add_argument("--n-frames", type=int, default=100)
-    p.add_argument("--height", type=int, default=128)
-    p.add_argument("--width", type=int, default=416)
-    p.add_argument("--seed", type=int, default=0)
+    """The arguments of :func:`vdepth.synthetic.add_cli_arguments` (imported only when this action runs)."""
+    from ..synthetic import add_cli_arguments as add_synthetic
+    add_synthetic(p)
 
 
 def run_kitti(args) -> int:
@@ -355,11 +353,8 @@ def run_download(args) -> int:
 
 
 def run_synthetic(args) -> int:
-    from ..synthetic import make_world  # lazy: only this action needs the renderer
-    result = make_world(args.out, n_drives=args.n_drives, n_frames=args.n_frames, height=args.height,
-                        width=args.width, seed=args.seed)
-    print(json.dumps({"out": str(args.out), "result": str(result) if result is not None else None}))
-    return 0
+    from ..synthetic import run_cli as run_synthetic_cli  # lazy: only this action needs the renderer
+    return int(run_synthetic_cli(args) or 0)
 
 
 ACTIONS = {
@@ -370,12 +365,19 @@ ACTIONS = {
 }
 
 
-def add_cli_arguments(parser: argparse.ArgumentParser) -> None:
-    """Sub-actions of ``vdepth prepare``: kitti, gt, download, synthetic."""
+def add_cli_arguments(parser: argparse.ArgumentParser, argv: Sequence[str] | None = None) -> None:
+    """Sub-actions of ``vdepth prepare``: kitti, gt, download, synthetic.
+
+    Like ``vdepth.cli``, only the action being run gets its arguments built, so ``vdepth prepare
+    kitti`` never imports the synthetic renderer (``argv`` defaults to ``sys.argv[1:]``).
+    """
+    argv = list(sys.argv[1:] if argv is None else argv)
     sub = parser.add_subparsers(dest="action", metavar="ACTION")
     sub.required = True
     for name, (add, _, help_text) in ACTIONS.items():
-        add(sub.add_parser(name, help=help_text, description=help_text))
+        p = sub.add_parser(name, help=help_text, description=help_text)
+        if name in argv:
+            add(p)
 
 
 def run_cli(args) -> int:
@@ -384,9 +386,10 @@ def run_cli(args) -> int:
 
 def main(argv: list[str] | None = None, action: str | None = None) -> int:
     """Entry point of the ``data_prep/`` scripts: ``main(sys.argv[1:], action="kitti")``."""
+    argv = list(sys.argv[1:] if argv is None else argv)
     parser = argparse.ArgumentParser(prog=f"vdepth prepare {action}" if action else "vdepth prepare")
     if action is None:
-        add_cli_arguments(parser)
+        add_cli_arguments(parser, argv)
         args = parser.parse_args(argv)
     else:
         add, run, help_text = ACTIONS[action]
