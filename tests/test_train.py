@@ -202,22 +202,48 @@ def _weights(path):
     return {**{f"d.{k}": v for k, v in ckpt["depth_net"].items()}, **{f"p.{k}": v for k, v in ckpt["pose_net"].items()}}
 
 
-def test_resume_gives_the_same_weights(tmp_path):
-    """8 steps straight == 3 steps, stop, resume for 5 more (mid-epoch, across an epoch and lr boundary)."""
-    common = {"optim.epochs": 2, "optim.lr_decay_every_epochs": 1, "data.augment": "true"}
-    straight = train.fit(tiny_config(tmp_path / "a", **common), train_dataset=FakeSnippets(8))
-    first = train.fit(tiny_config(tmp_path / "b", **common, **{"optim.max_steps": 3}), train_dataset=FakeSnippets(8))
+@pytest.fixture(scope="module")
+def tiny_world(tmp_path_factory):
+    """A 2-drive, 6-frame synthetic world at 64 x 128 (written once): real SnippetDataset + Augment items."""
+    return tmp_path_factory.mktemp("world")
+
+
+def world_config(out_dir, world, **overrides) -> train.Config:
+    sets = {"data.root": "synthetic", "data.synthetic_dir": str(world), "data.synthetic_drives": 2,
+            "data.synthetic_frames": 6, "data.synthetic_height": 64, "data.synthetic_width": 128,
+            "data.augment": "true", "runtime.val_every_epochs": 0, **overrides}
+    return tiny_config(out_dir, **sets)
+
+
+def test_resume_gives_the_same_weights(tmp_path, tiny_world):
+    """6 steps straight == 3 steps, stop, resume for 3 more: mid-epoch, across epoch and lr boundaries,
+    with the real dataset's seeded flip/colour augmentation. Compared with torch.equal (bit for bit)."""
+    common = {"optim.epochs": 3, "optim.lr_decay_every_epochs": 1}
+    straight = train.fit(world_config(tmp_path / "a", tiny_world, **common))
+    assert straight["step"] == 6  # 4 training snippets, batch 2
+    first = train.fit(world_config(tmp_path / "b", tiny_world, **common, **{"optim.max_steps": 3}))
     assert first["status"] == "max_steps" and first["step"] == 3
     torch.manual_seed(1234)  # the resumed run must not depend on the caller's RNG
-    second = train.fit(tiny_config(tmp_path / "b", **common), resume="last", train_dataset=FakeSnippets(8))
-    assert second["status"] == "completed" and second["step"] == 8
+    second = train.fit(world_config(tmp_path / "b", tiny_world, **common), resume="last")
+    assert second["status"] == "completed" and second["step"] == 6
     a, b = _weights(straight["checkpoints"]["last"]), _weights(second["checkpoints"]["last"])
     assert a.keys() == b.keys()
-    diffs = {k: (a[k].double() - b[k].double()).abs().max().item() for k in a if a[k].is_floating_point()}
+    diffs = {k: (a[k].double() - b[k].double()).abs().max().item() for k in a}
     assert max(diffs.values()) == 0.0, max(diffs.items(), key=lambda kv: kv[1])
     assert all(torch.equal(a[k], b[k]) for k in a)
     steps = [r["step"] for r in read_log(second["log_path"]) if r["kind"] == "train"]
-    assert steps == list(range(1, 9))  # the resumed log continues the first one
+    assert steps == list(range(1, 7))  # the resumed log continues the first one
+    # and the augmentation really is random: another seed gives other weights
+    other = train.fit(world_config(tmp_path / "c", tiny_world, **common, **{"runtime.seed": 1}))
+    assert not all(torch.equal(a[k], v) for k, v in _weights(other["checkpoints"]["last"]).items())
+
+
+def test_dataloader_workers_do_not_change_the_result(tmp_path, tiny_world):
+    """Persistent workers get (epoch, index) keys, so their augmentation draws match the in-process run."""
+    a = train.fit(world_config(tmp_path / "a", tiny_world, **{"optim.epochs": 2}))
+    b = train.fit(world_config(tmp_path / "b", tiny_world, **{"optim.epochs": 2, "runtime.num_workers": 2}))
+    wa, wb = _weights(a["checkpoints"]["last"]), _weights(b["checkpoints"]["last"])
+    assert all(torch.equal(wa[k], wb[k]) for k in wa)
 
 
 def test_nonfinite_steps_are_skipped_then_stop_the_run(tmp_path):
@@ -232,19 +258,21 @@ def test_nonfinite_steps_are_skipped_then_stop_the_run(tmp_path):
     assert all(torch.isfinite(v).all() for v in ckpt["depth_net"].values() if v.is_floating_point())
 
 
-def test_sigint_saves_a_checkpoint_and_stops(tmp_path):
+@pytest.mark.parametrize("signum", [signal.SIGINT, signal.SIGTERM])
+def test_signal_saves_a_checkpoint_and_stops(tmp_path, signum):
     calls = []
 
     def on_item(i):
         calls.append(i)
         if len(calls) == 2:  # call 1 reads the sample image; call 2 is the first training item
-            os.kill(os.getpid(), signal.SIGINT)
+            os.kill(os.getpid(), signum)
 
+    before = signal.getsignal(signum)
     cfg = tiny_config(tmp_path, **{"optim.epochs": 5})
     result = train.fit(cfg, train_dataset=FakeSnippets(8, on_item=on_item))
-    assert result["status"] == "signal:SIGINT" and result["step"] == 1
+    assert result["status"] == f"signal:{signal.Signals(signum).name}" and result["step"] == 1
     assert torch.load(tmp_path / "last.pt", weights_only=True)["step"] == 1
-    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # handler restored
+    assert signal.getsignal(signum) is before  # handler restored
 
 
 def test_time_budget_stops_cleanly(tmp_path):
@@ -292,6 +320,18 @@ def test_one_step_matches_a_hand_written_step(tmp_path, micro_batches):
     assert max((got[k] - other[k]).abs().max().item() for k in params) > 1e-5
     with pytest.raises(train.ConfigError, match="divisible"):
         train.fit(tiny_config(tmp_path, **{"optim.micro_batches": 3}), train_dataset=FakeSnippets(4))
+
+
+def test_channels_last_trains_like_contiguous(tmp_path):
+    """A memory-format setting: the same maths, so the first step's loss terms agree to round-off.
+
+    (Weights are not compared: Adam turns round-off in near-zero gradients into whole lr-sized steps.)"""
+    a = train.fit(tiny_config(tmp_path / "a", **{"optim.max_steps": 1}), train_dataset=FakeSnippets(4))
+    b = train.fit(tiny_config(tmp_path / "b", **{"optim.max_steps": 1, "runtime.channels_last": "true"}),
+                  train_dataset=FakeSnippets(4))
+    la, lb = (next(r for r in read_log(x["log_path"]) if r["kind"] == "train") for x in (a, b))
+    for term in ("vs", "ap", "lr", "smooth", "reg", "total"):
+        assert lb[term] == pytest.approx(la[term], rel=1e-4, abs=1e-6), term
 
 
 def test_dataset_smaller_than_batch_is_a_clear_error(tmp_path):

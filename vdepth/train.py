@@ -5,9 +5,14 @@ eq. 11 (:func:`vdepth.losses.total`) with Adam and a step decay of the learning 
 1e-4, halved every 10 epochs, 80 epochs, batch 4, 512x256). It is a plain function a notebook can
 call (``05_training``); ``vdepth train`` and ``python -m vdepth.train`` (what ``torchrun`` runs) wrap it.
 
-What a run writes under ``runtime.out_dir``: ``train_log.jsonl`` (one JSON object per line, ``"kind"``
-``"train"`` or ``"val"``), ``last.pt`` and ``best.pt`` (written atomically), ``samples/*.png``
-(colourised disparity of a fixed validation frame), ``config.toml`` (the resolved config) and, when
+What a run writes under ``runtime.out_dir``: ``train_log.jsonl``, one JSON object per line:
+``"kind": "train"`` records hold ``step``, ``epoch``, every term of :func:`vdepth.losses.total` by its
+name (``vs``, ``ap``, ``lr`` -- the L_lr term --, ``smooth``, ``reg``, ``syth``, ``total``; unweighted
+sums over scales except ``total``), ``learning_rate``, ``seconds``, ``samples_per_s``, ``nonfinite_steps``;
+``"val"`` records hold what :func:`validate` returns; ``"nonfinite"`` records name the bad terms.
+Also ``last.pt`` and ``best.pt`` (written atomically; best by ``abs_rel`` when ground truth exists,
+else the validation loss, else the photometric error), ``samples/disp_stepNNNNNNN.png`` (a fixed
+validation frame above its colourised disparity), ``config.toml`` (the resolved config) and, when
 TensorBoard is installed, ``tb/``.
 
 Reproducibility: the data order of epoch ``e`` is ``DistributedSampler(seed, epoch=e)``'s, the
@@ -93,6 +98,7 @@ class DataConfig:
     synthetic_frames: int = 40       # frames per synthetic drive
     synthetic_height: int = 128      # size the synthetic world is rendered at
     synthetic_width: int = 416       # (snippets are resized to height x width)
+    synthetic_seed: int = 0          # seed of the synthetic world (independent of runtime.seed: other seeds, same world)
 
 
 @dataclass
@@ -432,7 +438,7 @@ def _synthetic_root(cfg: Config) -> str:
                 else Path(cfg.runtime.out_dir) / "synthetic_world")
     marker = root / ".vdepth_world.json"
     params = {"n_drives": d.synthetic_drives, "n_frames": d.synthetic_frames, "height": d.synthetic_height,
-              "width": d.synthetic_width, "seed": cfg.runtime.seed}
+              "width": d.synthetic_width, "seed": d.synthetic_seed}
     if _rank() == 0:
         if not (marker.is_file() and json.loads(marker.read_text()) == params):
             synthetic.make_world(str(root), **params)
@@ -886,6 +892,11 @@ def _save_sample(depth_net: DepthNet, img: torch.Tensor, path: Path) -> None:
 # fit
 # ============================================================================================
 
+def _ignore_sigint(worker_id: int) -> None:
+    """DataLoader workers leave Ctrl-C to the main process, which saves a checkpoint and stops cleanly."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
 class _StopFlag:
     """SIGINT/SIGTERM set a flag the loop checks every step (a second SIGINT interrupts at once)."""
 
@@ -1016,14 +1027,15 @@ def fit(config: Config, *, resume: str | bool | None = None, train_dataset: Data
                              f"({opt_cfg.batch_size}); lower optim.batch_size or add data")
         sampler = _EpochSampler(n_train, world, rank, rt.seed)
         loader_kw = dict(num_workers=rt.num_workers, pin_memory=device.type == "cuda",
-                         persistent_workers=rt.num_workers > 0)
+                         persistent_workers=rt.num_workers > 0, worker_init_fn=_ignore_sigint)
         train_loader = DataLoader(_EpochIndexed(train_dataset), batch_size=local_batch, sampler=sampler,
                                   drop_last=True, **loader_kw)
         val_loader = None
         if val_dataset is not None and is_main:
             n_val_workers = min(rt.num_workers, 2)  # persistent: their frame caches survive between validations
             val_loader = DataLoader(val_dataset, batch_size=max(1, local_batch), shuffle=False,
-                                    num_workers=n_val_workers, persistent_workers=n_val_workers > 0)
+                                    num_workers=n_val_workers, persistent_workers=n_val_workers > 0,
+                                    worker_init_fn=_ignore_sigint)
 
         depth_net, pose_net = build_models(cfg)
         params = list(depth_net.parameters()) + (list(pose_net.parameters()) if pose_net is not None else [])
