@@ -143,6 +143,13 @@ def test_config_errors_name_file_field_and_type(tmp_path):
         train.load_config(None, ["btch_size=2"])
     with pytest.raises(train.ConfigError, match="expected section.key=value"):
         train.load_config(None, ["batch_size"])
+    with pytest.raises(train.ConfigError, match=r"overrides.*optim\.batch_size: expected an integer >= 1, got 0"):
+        train.load_config(None, ["optim.batch_size=0"])
+    with pytest.raises(train.ConfigError, match=r"runtime\.device: expected one of \['auto', 'cpu', 'cuda'\]"):
+        train.load_config(None, ["runtime.device=gpu"])
+    bad.write_text("[model]\ninit_disp = 0.5\n")
+    with pytest.raises(train.ConfigError, match=r"bad\.toml.*init_disp < max_disp"):
+        train.load_config(bad)
     with pytest.raises(train.ConfigError, match="config file not found"):
         train.load_config(tmp_path / "missing.toml")
 

@@ -73,6 +73,18 @@ __all__ = [
 # Config
 # ============================================================================================
 
+def _check(section: str, **values_and_minimums) -> None:
+    """Raise ``ValueError`` naming ``section.field`` for an integer below its minimum (None passes)."""
+    for name, (value, minimum) in values_and_minimums.items():
+        if value is not None and value < minimum:
+            raise ValueError(f"{section}.{name}: expected an integer >= {minimum}, got {value}")
+
+
+def _check_choice(where: str, value: str, choices: tuple[str, ...]) -> None:
+    if value not in choices:
+        raise ValueError(f"{where}: expected one of {list(choices)}, got {value!r}")
+
+
 @dataclass
 class DataConfig:
     """Where the snippets come from (``vdepth.data.snippets.SnippetDataset``) and at which size."""
@@ -100,6 +112,16 @@ class DataConfig:
     synthetic_width: int = 416       # (snippets are resized to height x width)
     synthetic_seed: int = 0          # seed of the synthetic world (independent of runtime.seed: other seeds, same world)
 
+    def __post_init__(self):
+        _check("data", height=(self.height, 1), width=(self.width, 1), snippet_length=(self.snippet_length, 3),
+               val_max_snippets=(self.val_max_snippets, 0), synthetic_drives=(self.synthetic_drives, 1),
+               synthetic_frames=(self.synthetic_frames, 3))
+        _check_choice("data.on_error", self.on_error, ("raise", "skip"))
+        if not 0.0 <= self.val_fraction < 1.0:
+            raise ValueError(f"data.val_fraction: expected a fraction in [0, 1), got {self.val_fraction}")
+        if not 0.0 < self.train_fraction <= 1.0:
+            raise ValueError(f"data.train_fraction: expected a fraction in (0, 1], got {self.train_fraction}")
+
 
 @dataclass
 class ModelConfig:
@@ -111,6 +133,12 @@ class ModelConfig:
     n_levels: int = 6                # stride-2 encoder stages of DepthNet (inputs padded to multiples of 2^n_levels)
     with_mask: bool = True           # explainability decoder of PoseMaskNet (built only when loss.use_temporal and loss.use_mask)
     pose_scale: float = 0.01         # PoseMaskNet output scale (SfMLearner's 0.01: near-identity motion at start)
+
+    def __post_init__(self):
+        _check("model", base_channels=(self.base_channels, 1), n_levels=(self.n_levels, 4))
+        if not 0.0 < self.init_disp < self.max_disp:
+            raise ValueError(f"model: expected 0 < init_disp < max_disp, got init_disp={self.init_disp}, "
+                             f"max_disp={self.max_disp}")
 
 
 @dataclass
@@ -131,6 +159,13 @@ class OptimConfig:
     grad_clip: float | None = None   # clip the global gradient norm to this (None = no clipping)
     max_nonfinite: int = 5           # this many non-finite steps in a row stop the run (each one is skipped and counted)
 
+    def __post_init__(self):
+        _check("optim", batch_size=(self.batch_size, 1), micro_batches=(self.micro_batches, 1), epochs=(self.epochs, 0),
+               lr_decay_every_epochs=(self.lr_decay_every_epochs, 1), max_nonfinite=(self.max_nonfinite, 1),
+               max_steps=(self.max_steps, 0))
+        if not self.lr > 0:
+            raise ValueError(f"optim.lr: expected > 0, got {self.lr}")
+
 
 @dataclass
 class RuntimeConfig:
@@ -150,6 +185,12 @@ class RuntimeConfig:
     sample_every: int = 0            # steps between saved disparity samples (0 = at every validation)
     checkpoint_every: int = 0        # steps between last.pt saves (0 = at epoch ends and at the end)
     progress: bool = True            # tqdm progress bar (rank 0)
+
+    def __post_init__(self):
+        _check_choice("runtime.device", self.device, ("auto", "cpu", "cuda"))
+        _check("runtime", num_workers=(self.num_workers, 0), num_threads=(self.num_threads, 0),
+               log_every=(self.log_every, 1), val_every_epochs=(self.val_every_epochs, 0),
+               sample_every=(self.sample_every, 0), checkpoint_every=(self.checkpoint_every, 0))
 
 
 @dataclass
