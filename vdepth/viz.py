@@ -29,6 +29,7 @@ __all__ = [
     "plot_depth_panels",
     "read_train_log",
     "plot_loss_curves",
+    "plot_metric_bars",
     "save_figure",
 ]
 
@@ -269,6 +270,43 @@ def plot_loss_curves(log, keys: Sequence[str] | None = None, x_key: str | None =
     return fig
 
 
+def plot_metric_bars(labels: Sequence[str], values: dict[str, Sequence[float | None]],
+                     references: dict[str, float] | None = None, ylabel: str = "Abs Rel (lower is better)",
+                     title: str | None = None, dpi: int = 80, figsize=(6.0, 3.2)) -> Figure:
+    """Grouped bar chart: one group per label (e.g. an ablation variant), one bar per series of ``values``.
+
+    ``values[name][i]`` is series ``name``'s value for ``labels[i]`` (None or NaN: no bar). Each bar
+    is annotated with its value; ``references`` (name -> value) are drawn as dotted horizontal lines,
+    e.g. the constant-depth predictor every variant must beat. Used by ``vdepth ablate``.
+    """
+    labels = list(labels)
+    if not labels or not values:
+        raise ValueError("plot_metric_bars: expected at least one label and one series")
+    for name, vals in values.items():
+        if len(vals) != len(labels):
+            raise ValueError(f"plot_metric_bars: series {name!r} has {len(vals)} values for {len(labels)} labels")
+    fig = Figure(figsize=figsize, dpi=dpi)
+    ax = fig.subplots()
+    n = len(values)
+    width = 0.8 / n
+    x = np.arange(len(labels), dtype=np.float64)
+    for k, (name, vals) in enumerate(values.items()):
+        ys = np.array([np.nan if v is None else float(v) for v in vals])
+        pos = x - 0.4 + width * (k + 0.5)
+        bars = ax.bar(pos[np.isfinite(ys)], ys[np.isfinite(ys)], width, label=name)
+        ax.bar_label(bars, fmt="%.3f", fontsize=6, padding=1)
+    for j, (name, v) in enumerate((references or {}).items()):
+        ax.axhline(float(v), color=f"C{n + j}", linestyle=":", linewidth=1.2, label=f"{name} ({float(v):.3f})")
+    ax.set_xticks(x, labels, fontsize=7)
+    ax.set_ylabel(ylabel)
+    if title:
+        ax.set_title(title, fontsize=9)
+    ax.grid(True, axis="y", alpha=0.3)
+    ax.legend(fontsize=6)
+    fig.tight_layout()
+    return fig
+
+
 def save_figure(fig: Figure, path, dpi: int | None = None) -> Path:
     """Save ``fig`` atomically (temporary file in the same folder, then ``os.replace``); returns the path."""
     path = Path(path)
@@ -277,6 +315,9 @@ def save_figure(fig: Figure, path, dpi: int | None = None) -> Path:
     os.close(fd)
     try:
         fig.savefig(tmp, dpi=dpi or fig.dpi, bbox_inches="tight")
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp, 0o666 & ~umask)  # mkstemp creates 0600; a figure is as readable as any other file
         os.replace(tmp, path)
     except BaseException:
         if os.path.exists(tmp):
