@@ -1,0 +1,476 @@
+"""``vdepth demo`` (``make demo``): the main job, end to end, on a fresh machine.
+
+Stages, each done once (``<out>/state.json`` records what finished, so a rerun after an
+interruption does not redo it):
+
+1. **prepare**: the data. Without ``VDEPTH_KITTI_ROOT`` the synthetic world
+   (:func:`vdepth.synthetic.make_world`, exact depth and poses); with it, the real KITTI subset
+   (checked: the training drive 0001 with both cameras, the LiDAR clip ``sfnd`` with its scans).
+2. **train**: the CPU preset (``configs/kitti_subset_cpu.toml`` or ``configs/synthetic_cpu.toml``)
+   within its time budget (``--budget-minutes`` for longer runs), by :func:`vdepth.train.fit`;
+   an interrupted run resumes from ``last.pt`` with the budget that is left
+   (:func:`vdepth.runs.train_within_budget`).
+3. **evaluate** (sec. IV-B): the held-out drive (the LiDAR clip, or the synthetic world's last
+   drive) in metres without any scaling (the paper's claim), median-scaled, against the
+   constant-depth predictor handed each image's ground-truth median and against the untrained
+   network; every flip post-processing variant; the pose ATE where exact poses exist.
+4. **figures**: input / predicted depth / ground truth / error map for a few frames, disparity
+   samples, loss curves per term of eq. 11 and validation curves from ``train_log.jsonl``.
+5. **report**: ``<out>/report.md`` and ``<out>/results.json`` (atomic), with the command, the
+   hardware, the wall time and the peak resident memory (``resource.getrusage``).
+
+Taught in ``06_evaluation``, which reads the demo's checkpoint and results when they exist.
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import datetime
+import json
+import os
+import shutil
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from .evaluate import DEFAULT_POST_PROCESS, METRIC_NAMES, POST_PROCESS_MODES
+from .runs import (MEMORY_LIMIT_MB, Interrupted, JobError, StageState, beats, choose_data, command_line, config_fingerprint,
+                   data_root, eval_device, evaluate_checkpoint, evaluation_drives, fmt, hardware, peak_rss_mb,
+                   train_within_budget, write_json_atomic, write_text_atomic)
+
+__all__ = ["TARGETS", "run_demo", "prepare_data", "make_figures", "write_report", "add_cli_arguments", "run_cli"]
+
+# The issue's targets for the CPU presets (metric Abs Rel, no scaling), stated beside the result.
+TARGETS = {
+    "synthetic": [("metric Abs Rel <= 0.10", 0.10)],
+    "kitti": [("beats the constant-depth predictor handed the GT median", None),
+              ("metric Abs Rel <= 0.25", 0.25)],
+}
+
+_TABLE_HEADS = ["", "Abs Rel", "Sq Rel", "RMSE", "RMSE log", "d<1.25", "d<1.25^2", "d<1.25^3"]
+_NOT_TERMS = {"step", "epoch", "learning_rate", "seconds", "samples_per_s", "nonfinite_steps", "kind"}
+_TERM_NAMES = {"total": "L_final (eq. 11)", "syth": "L_syth (eq. 8)", "vs": "L_vs (eq. 7/9)", "ap": "L_ap (eq. 2)",
+               "lr": "L_lr (eq. 3)", "smooth": "L_smooth (eq. 10)", "reg": "L_reg"}
+
+
+def _log(msg: str) -> None:
+    print(f"[vdepth demo] {msg}", flush=True)
+
+
+# --------------------------------------------------------------------------------------------
+# Stage 1: data
+# --------------------------------------------------------------------------------------------
+
+def prepare_data(cfg, kind: str) -> dict:
+    """Write the synthetic world (once) or check the KITTI subset; returns what was found.
+
+    The world is the one :func:`vdepth.train.build_datasets` expects (same drives, frames, size and
+    seed), so training reuses it. On the subset every training drive must have a right camera and
+    every evaluation drive ground truth (Velodyne scans); the first frame of each is decoded, so an
+    unreadable image fails here, naming its path, and not minutes into training.
+    """
+    from .data import kitti
+
+    root, eval_names = evaluation_drives(cfg)
+    if kind == "synthetic":
+        from . import synthetic
+
+        d = cfg.data
+        # a spawned writer costs a second or two to start: worth it only for worlds that take longer
+        big = d.synthetic_frames * d.synthetic_height * d.synthetic_width >= 100_000
+        workers = max(1, min(2, os.cpu_count() or 1, d.synthetic_drives)) if big else 1
+        t0 = time.time()
+        synthetic.make_world(root, n_drives=d.synthetic_drives, n_frames=d.synthetic_frames,
+                             height=d.synthetic_height, width=d.synthetic_width, seed=cfg.runtime.seed,
+                             workers=workers)
+        seconds = time.time() - t0
+    else:
+        seconds = 0.0
+    drives = kitti.find_drives(root)
+    by_name = {dr.name: dr for dr in drives}
+    missing = [n for n in eval_names if n not in by_name]
+    if missing:
+        raise JobError(f"{root}: evaluation drive(s) {missing} not found; found {sorted(by_name)}")
+    no_gt = [n for n in eval_names if not by_name[n].has_gt]
+    if no_gt:
+        raise JobError(f"{root}: evaluation drive(s) {no_gt} have no ground truth (no velodyne_points, no exact depth)")
+    if cfg.data.train_drives:
+        train_names = [t.strip("/").split("/")[-1] for t in cfg.data.train_drives]
+    else:
+        train_names = [dr.name for dr in drives if dr.has_right and dr.name not in eval_names]
+    bad = [n for n in train_names if n not in by_name or not by_name[n].has_right]
+    if bad or not train_names:
+        raise JobError(f"{root}: training drive(s) {bad or '(none)'} missing or without a right camera (image_03); "
+                       f"found {sorted(by_name)}")
+    for name in dict.fromkeys(train_names + eval_names):
+        dr = by_name[name]
+        try:
+            kitti.read_image_uint8(kitti.left_path(dr, dr.frames[0]))
+        except (OSError, ValueError) as e:
+            raise JobError(str(e)) from None
+    gt_frames = {n: len(set(by_name[n].velodyne_frames) | set(by_name[n].gt_depth_frames)) for n in eval_names}
+    return {"kind": kind, "root": str(root), "train_drives": train_names, "eval_drives": eval_names,
+            "train_frames": {n: len(by_name[n].frames) for n in train_names}, "eval_gt_frames": gt_frames,
+            "gt_source": "exact depth" if kind == "synthetic" else "Velodyne scans",
+            "world_seconds": seconds}
+
+
+# --------------------------------------------------------------------------------------------
+# Stage 3: evaluation
+# --------------------------------------------------------------------------------------------
+
+def _evaluate(cfg, checkpoint: str, post_process: str) -> dict:
+    """The model with every post-processing variant, and the untrained network (seeded like fit's)."""
+    import torch
+
+    from .train import build_models
+
+    model = evaluate_checkpoint(cfg, checkpoint, post_process)
+    variants = {post_process: {"metric": model["mean"]["metric"], "median_scaled": model["mean"]["median_scaled"]}}
+    for mode in POST_PROCESS_MODES:
+        if mode != post_process:
+            r = evaluate_checkpoint(cfg, checkpoint, mode, with_pose=False)
+            variants[mode] = {"metric": r["mean"]["metric"], "median_scaled": r["mean"]["median_scaled"]}
+    torch.manual_seed(cfg.runtime.seed)
+    untrained_net, _ = build_models(cfg)
+    untrained = evaluate_checkpoint(cfg, None, post_process, depth_net=untrained_net, with_pose=False)
+    return {"model": model, "post_process_variants": variants,
+            "untrained": {"mean": untrained["mean"], "median_ratio": untrained["median_ratio"]}}
+
+
+# --------------------------------------------------------------------------------------------
+# Stage 4: figures
+# --------------------------------------------------------------------------------------------
+
+def _loss_terms(records: list[dict]) -> list[str]:
+    keys = []
+    for r in records:
+        for k, v in r.items():
+            if k not in _NOT_TERMS and k not in keys and isinstance(v, (int, float)) and not isinstance(v, bool):
+                keys.append(k)
+    # a term that is zero throughout is switched off (e.g. L_reg without the mask): no curve
+    return [k for k in keys if any(abs(float(r.get(k, 0.0))) > 0 for r in records)]
+
+
+def _write_png(path: Path, rgb: np.ndarray) -> None:
+    import cv2
+
+    ok, buf = cv2.imencode(".png", np.ascontiguousarray(rgb[..., ::-1]))
+    if not ok:
+        raise JobError(f"{path}: PNG encoding failed")
+    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+    tmp.write_bytes(buf.tobytes())
+    os.replace(tmp, path)
+
+
+def make_figures(cfg, evaluation: dict, train_rec: dict, out: Path, n_examples: int = 3) -> dict:
+    """PNG files in ``out``: ``depth_panels.png`` (input / prediction / ground truth / Abs Rel error of
+    ``n_examples`` frames spread over the evaluation drive, at the ground truth's resolution),
+    ``disparity.png`` (input beside its network disparity, at the network's resolution),
+    ``loss_curves.png`` (every non-zero term of eq. 11 per logged step), ``val_curves.png``
+    (held-out metrics per validation) and ``training_sample.png`` (fit's last disparity sample)."""
+    from . import viz
+    from .evaluate import evaluate_drives, resize_image
+    from .train import load_depth_net
+
+    model = evaluation["model"]
+    figures: dict[str, str] = {}
+    frames = model["frames"]
+    idx = np.unique(np.linspace(0, len(frames) - 1, max(1, min(n_examples, len(frames)))).round().astype(int))
+    entries = [(frames[i]["drive"], frames[i]["frame"], "l") for i in idx]
+    net, _ = load_depth_net(model["checkpoint"])
+    net = net.to(eval_device(cfg))
+    res = evaluate_drives(net, model["root"], split=entries, height=cfg.data.height, width=cfg.data.width,
+                          post_process=model["post_process"], median_scaling=False, keep_examples=len(entries))
+    examples = res["examples"]
+    titles = [f"{e['drive'].replace('_sync', '')} frame {int(e['frame'])}: Abs Rel {f['metric']['abs_rel']:.3f}"
+              for e, f in zip(examples, res["frames"])]
+    rows = [dict(image=e["image"], pred_depth=e["depth"], gt_depth=e["gt"]) for e in examples]
+    viz.save_figure(viz.plot_depth_panels(rows, titles), out / "depth_panels.png")
+    figures["depth_panels"] = "depth_panels.png"
+
+    pairs = []
+    for e in examples:
+        disp_rgb = viz.colorize_disparity(e["disp"])
+        img = resize_image((np.clip(e["image"], 0, 1) * 255).astype(np.uint8), *disp_rgb.shape[:2])
+        pairs.append(np.concatenate([img, disp_rgb], axis=1))
+    _write_png(out / "disparity.png", np.concatenate(pairs, axis=0))
+    figures["disparity"] = "disparity.png"
+
+    log_path = Path(train_rec["log_path"])
+    if log_path.is_file():
+        records = viz.read_train_log(log_path)
+        train_recs = [r for r in records if r.get("kind") == "train"]
+        terms = _loss_terms(train_recs)
+        if train_recs and terms:
+            fig = viz.plot_loss_curves(train_recs, keys=terms)
+            fig.axes[0].set_title("training loss per term (unweighted, summed over scales); lr = L_lr of eq. 3",
+                                  fontsize=8)
+            viz.save_figure(fig, out / "loss_curves.png")
+            figures["loss_curves"] = "loss_curves.png"
+        val_recs = [r for r in records if r.get("kind") == "val"]
+        val_keys = [k for k in ("abs_rel", "abs_rel_med", "photometric", "photo_temporal", "photo_stereo")
+                    if any(k in r for r in val_recs)]
+        if val_recs and val_keys:
+            fig = viz.plot_loss_curves(val_recs, keys=val_keys)
+            fig.axes[0].set_title("validation on the held-out drive (abs_rel: metric; _med: median-scaled)", fontsize=8)
+            viz.save_figure(fig, out / "val_curves.png")
+            figures["val_curves"] = "val_curves.png"
+    samples = sorted((Path(train_rec["log_path"]).parent / "samples").glob("disp_step*.png"))
+    if samples:
+        tmp = out / f".training_sample.png.tmp{os.getpid()}"
+        shutil.copyfile(samples[-1], tmp)
+        os.replace(tmp, out / "training_sample.png")
+        figures["training_sample"] = "training_sample.png"
+    return {"figures": figures, "examples": [{"drive": e["drive"], "frame": e["frame"],
+                                              "abs_rel_metric": f["metric"]["abs_rel"]}
+                                             for e, f in zip(examples, res["frames"])]}
+
+
+# --------------------------------------------------------------------------------------------
+# Stage 5: the report
+# --------------------------------------------------------------------------------------------
+
+def _metric_row(label: str, m: dict) -> str:
+    return "| " + " | ".join([label] + [fmt(m[k]) for k in METRIC_NAMES]) + " |"
+
+
+def _verdicts(kind: str, evaluation: dict) -> list[str]:
+    mean = evaluation["model"]["mean"]
+    metric, med, const = mean["metric"]["abs_rel"], mean["median_scaled"]["abs_rel"], mean["constant_gt_median"]["abs_rel"]
+    untrained = evaluation["untrained"]["mean"]["metric"]["abs_rel"]
+    lines = [
+        f"- Metric depth (no scaling) {'beats' if beats(metric, const) else 'does NOT beat'} the constant-depth predictor "
+        f"handed each image's ground-truth median: Abs Rel {metric:.3f} vs {const:.3f} (median-scaled: {med:.3f}).",
+        f"- Training {'improved on' if beats(metric, untrained) else 'did NOT improve on'} the untrained network: "
+        f"metric Abs Rel {metric:.3f} vs {untrained:.3f}.",
+    ]
+    for text, thr in TARGETS.get(kind, []):
+        if thr is None:
+            continue
+        lines.append(f"- Target ({text}): {'reached' if metric <= thr else 'not reached'} ({metric:.3f}).")
+    ratio = evaluation["model"].get("median_ratio")
+    if ratio:
+        lines.append(f"- Median-scaling ratio median(gt)/median(pred) per frame: {ratio['mean']:.3f} +- {ratio['std']:.3f} "
+                     f"(1.0 = the network's own metric scale).")
+    return lines
+
+
+def write_report(out: Path, results: dict) -> str:
+    """``out/report.md`` from the demo's results (atomic); returns the text."""
+    ev, tr, prep, hw = results["evaluation"], results["train"], results["data"], results["hardware"]
+    mean = ev["model"]["mean"]
+    pp = ev["model"]["post_process"]
+    L = ["# vdepth demo report", ""]
+    L += [f"Unsupervised depth from ego-motion and disparity consensus (eq. 11), trained on "
+          f"{'the synthetic world' if prep['kind'] == 'synthetic' else 'the real KITTI subset'} "
+          + ("without a time limit" if tr["budget_s"] is None else f"within a {fmt(tr['budget_s'] / 60, 1)}-minute budget")
+          + " and evaluated on held-out frames.", ""]
+    L += ["```", results["command"], "```", ""]
+    L += ["## Metrics", "",
+          f"{ev['model']['n_frames']} frames of {', '.join(ev['model']['drives'])} against {prep['gt_source']}; "
+          f"depth capped to [1e-3, 80] m, Garg crop, disparity resized to the ground truth's resolution; "
+          f"flip post-processing `{pp}`; checkpoint `{Path(ev['model']['checkpoint']).name}` (step {tr['step']}).", ""]
+    L += ["| " + " | ".join(_TABLE_HEADS) + " |", "|" + "---|" * len(_TABLE_HEADS)]
+    L.append(_metric_row("**model, metric (no scaling)**", mean["metric"]))
+    L.append(_metric_row("model, median-scaled", mean["median_scaled"]))
+    L.append(_metric_row("constant depth = GT median", mean["constant_gt_median"]))
+    L.append(_metric_row("untrained network, metric", ev["untrained"]["mean"]["metric"]))
+    L.append(_metric_row("untrained network, median-scaled", ev["untrained"]["mean"]["median_scaled"]))
+    L += ["", *_verdicts(prep["kind"], ev), ""]
+    L += ["### Flip post-processing (sec. IV-B, GUIDE sec. 4)", "",
+          "| post-processing | Abs Rel metric | Abs Rel median-scaled | d<1.25 metric |", "|---|---|---|---|"]
+    for mode, v in ev["post_process_variants"].items():
+        label = f"`{mode}`" + (" (used above)" if mode == pp else "")
+        L.append(f"| {label} | {fmt(v['metric']['abs_rel'])} | {fmt(v['median_scaled']['abs_rel'])} | {fmt(v['metric']['a1'])} |")
+    L.append("")
+    pose = ev["model"].get("pose")
+    if pose and "mean" in pose:
+        L += ["### Pose", "", f"Absolute trajectory error over {pose['n']} snippet(s) of {pose['snippet_length']} frames "
+              f"against the exact poses (scale-aligned, SfMLearner's protocol, metres): "
+              f"{pose['mean']:.4f} +- {pose['std']:.4f}.", ""]
+    L += ["## Training", "",
+          f"- Config: `{results['config_path']}`" + (f" with `--set {' '.join(results['overrides'])}`" if results["overrides"] else ""),
+          f"- Data: trained on {', '.join(f'{n} ({c} frames)' for n, c in prep['train_frames'].items())}; "
+          f"evaluated on {', '.join(f'{n} ({c} frames with ground truth)' for n, c in prep['eval_gt_frames'].items())}.",
+          f"- Input {results['config']['data']['width']}x{results['config']['data']['height']}, batch "
+          f"{results['config']['optim']['batch_size']}, lr {results['config']['optim']['lr']}, DepthNet base channels "
+          f"{results['config']['model']['base_channels']}, SSIM weight {results['config']['loss']['ssim_weight']}.",
+          f"- Stopped: `{tr['status']}` after {tr['step']} steps ({tr['epoch']} epochs) and "
+          f"{fmt(tr['train_seconds'] / 60, 1)} minutes of training"
+          + (f" (resumed from step {tr['resumed_from_step']})" if tr.get("resumed_from_step") else "")
+          + (f"; {tr['nonfinite_steps']} non-finite steps skipped" if tr.get("nonfinite_steps") else "") + ".", ""]
+    figs = results["figures"]["figures"]
+    captions = {"depth_panels": "Input, predicted metric depth, ground truth (LiDAR points grown for display, or exact "
+                                "depth) and the Abs Rel error (green 0, red >= 0.5), one colour scale per row.",
+                "disparity": "Input and the network's left disparity (fraction of width, bright = near) at the network's "
+                             "resolution. Watch the upper part of the image: a band saturated at the largest disparity "
+                             "is the failure GUIDE sec. 8 describes.",
+                "loss_curves": "Training loss per term of eq. 11 from train_log.jsonl (unweighted, summed over scales).",
+                "val_curves": "Held-out metrics at each validation (the evaluation drive itself, so they are not "
+                              "used to pick the evaluated checkpoint unless --checkpoint best).",
+                "training_sample": "fit()'s last disparity sample of a fixed validation frame."}
+    L += ["## Figures", ""]
+    for name, file in figs.items():
+        L += [f"![{name}]({file})", "", captions.get(name, ""), ""]
+    mem = results["peak_rss_mb"]
+    L += ["## Run", "",
+          f"- Hardware: {hw['cpu_model']}; {hw['cpu_cores_usable']} usable of {hw['cpu_cores']} cores; "
+          f"torch {hw['torch']} ({hw['torch_threads']} threads); device {hw['device']}"
+          + (f" ({hw['gpu']})" if hw.get("gpu") else "") + f"; Python {hw['python']}.",
+          f"- Wall time: {fmt(results['wall_time_s'] / 60, 1)} minutes over {len(results['invocations'])} "
+          f"invocation(s) of the command (stages: "
+          + ", ".join(f"{k} {fmt(v, 0)} s" for k, v in results["stage_seconds"].items()) + ").",
+          f"- Peak resident memory: {fmt(mem['self'], 0)} MiB (largest child process {fmt(mem['children'], 0)} MiB); "
+          f"{'under' if results['memory_under_limit'] else 'OVER'} the 3 GB limit.",
+          "- All numbers in `results.json` beside this file.", ""]
+    text = "\n".join(L)
+    write_text_atomic(out / "report.md", text)
+    return text
+
+
+# --------------------------------------------------------------------------------------------
+# The whole job
+# --------------------------------------------------------------------------------------------
+
+def run_demo(out_dir: str | os.PathLike = "runs/demo", data: str = "auto", config: str | None = None,
+             overrides: list[str] | None = None, budget_minutes: float | None = None,
+             post_process: str = DEFAULT_POST_PROCESS, checkpoint: str = "last", n_examples: int = 3,
+             command: str | None = None) -> dict:
+    """Run (or finish) the demo in ``out_dir``; returns the results written to ``results.json``.
+
+    Raises :class:`vdepth.runs.JobError` for bad input (a clear message) and
+    :class:`vdepth.runs.Interrupted` when training was stopped by a signal (rerun to resume).
+    """
+    t_start = time.time()
+    if post_process not in POST_PROCESS_MODES:
+        raise JobError(f"--post-process: expected one of {POST_PROCESS_MODES}, got {post_process!r}")
+    if checkpoint not in ("last", "best"):
+        raise JobError(f"--checkpoint: expected last or best, got {checkpoint!r}")
+    overrides = list(overrides or [])
+    out = Path(out_dir)
+    kind, config_path = choose_data(data, config)
+    cfg = load_config_for(out, config_path, kind, overrides, budget_minutes)
+    out.mkdir(parents=True, exist_ok=True)
+    state = StageState(out)
+    invocation = {"started": datetime.datetime.now().isoformat(timespec="seconds"), "command": command,
+                  "stages_run": []}
+    state.data["invocations"].append(invocation)
+    stage_seconds = state.data.setdefault("stage_seconds", {})
+
+    def stage(name: str, key, work):
+        found = state.get(name, key)
+        if found is not None:
+            _log(f"{name}: already done, skipped")
+            return found
+        _log(f"{name} ...")
+        t0 = time.time()
+        result = work()
+        stage_seconds[name] = stage_seconds.get(name, 0.0) + time.time() - t0
+        invocation["stages_run"].append(name)
+        state.put(name, key, result)
+        return state.get(name, key)
+
+    try:
+        prep = stage("prepare", {"kind": kind, "root": data_root(cfg), "data": dataclasses.asdict(cfg.data),
+                                 "seed": cfg.runtime.seed}, lambda: prepare_data(cfg, kind))
+        _log(f"train: {config_path.name}, budget "
+             f"{'none' if cfg.optim.time_budget_s is None else f'{cfg.optim.time_budget_s / 60:.1f} min'}, "
+             f"device {eval_device(cfg)} ...")
+        t0 = time.time()
+        train_rec = train_within_budget(cfg)
+        if not train_rec.get("skipped"):
+            stage_seconds["train"] = stage_seconds.get("train", 0.0) + time.time() - t0
+            invocation["stages_run"].append("train")
+        else:
+            _log("train: already done, skipped")
+        ckpt = train_rec["checkpoints"][checkpoint]
+        if ckpt is None:
+            raise JobError(f"--checkpoint best: the run wrote no best.pt (no validation metric); use --checkpoint last")
+        eval_key = {"config": config_fingerprint(cfg), "step": train_rec["step"],
+                    "train_seconds": train_rec["train_seconds"], "checkpoint": checkpoint, "post_process": post_process}
+        evaluation = stage("evaluate", eval_key, lambda: _evaluate(cfg, ckpt, post_process))
+        figures = stage("figures", {**eval_key, "n_examples": n_examples},
+                        lambda: make_figures(cfg, evaluation, train_rec, out, n_examples))
+        mem = peak_rss_mb()
+        invocation["peak_rss_mb"] = mem
+        invocation["wall_s"] = time.time() - t_start
+        peak = {k: max(float((inv.get("peak_rss_mb") or {}).get(k, 0.0)) for inv in state.data["invocations"])
+                for k in ("self", "children")}
+        results = {
+            "command": command or "vdepth demo", "kind": kind, "config_path": str(config_path), "overrides": overrides,
+            "config": dataclasses.asdict(cfg), "data": prep, "train": {k: v for k, v in train_rec.items() if k != "config"},
+            "evaluation": evaluation, "figures": figures, "hardware": hardware(str(eval_device(cfg))),
+            "wall_time_s": sum(float(inv.get("wall_s", 0.0)) for inv in state.data["invocations"]),
+            "invocations": state.data["invocations"], "stage_seconds": dict(stage_seconds),
+            "peak_rss_mb": peak, "memory_under_limit": max(peak.values()) < MEMORY_LIMIT_MB,
+            "targets": TARGETS.get(kind, []),
+        }
+        write_json_atomic(results, out / "results.json")
+        write_report(out, results)
+        _log(f"wrote {out / 'report.md'} and {out / 'results.json'}")
+        return results
+    finally:
+        invocation.setdefault("wall_s", time.time() - t_start)
+        invocation.setdefault("peak_rss_mb", peak_rss_mb())
+        state.save()
+
+
+def load_config_for(out: Path, config_path: Path, kind: str, overrides: list[str], budget_minutes: float | None):
+    """The demo's config: the preset with ``overrides``, training under ``out/train``, the synthetic
+    world under ``out/synthetic_world`` (unless the config names one)."""
+    from .runs import load_job_config
+
+    return load_job_config(config_path, kind, overrides, out / "train", budget_minutes,
+                           synthetic_dir=out / "synthetic_world")
+
+
+# --------------------------------------------------------------------------------------------
+# Command line
+# --------------------------------------------------------------------------------------------
+
+def add_cli_arguments(parser: argparse.ArgumentParser) -> None:
+    """Arguments of ``vdepth demo``."""
+    parser.add_argument("--out", default="runs/demo", help="output folder (default runs/demo); rerun to resume")
+    parser.add_argument("--budget-minutes", type=float, default=None,
+                        help="training budget in minutes (default: the preset's optim.time_budget_s); a larger "
+                             "budget on a finished demo continues its training")
+    parser.add_argument("--data", choices=["auto", "kitti", "synthetic"], default="auto",
+                        help="auto (default): the KITTI subset when VDEPTH_KITTI_ROOT is set, else the synthetic world")
+    parser.add_argument("--config", default=None,
+                        help="TOML config instead of the CPU preset (configs/kitti_subset_cpu.toml or synthetic_cpu.toml)")
+    parser.add_argument("--set", dest="overrides", action="append", nargs="+", default=[], metavar="KEY=VALUE",
+                        help="override a config field, e.g. optim.lr=2e-4 (as in vdepth train)")
+    parser.add_argument("--post-process", choices=POST_PROCESS_MODES, default=DEFAULT_POST_PROCESS,
+                        help=f"flip post-processing of the headline numbers (default {DEFAULT_POST_PROCESS}; "
+                             f"every variant is reported)")
+    parser.add_argument("--checkpoint", choices=["last", "best"], default="last",
+                        help="evaluate last.pt (default) or best.pt (chosen on the held-out drive's validation "
+                             "metric, which is the evaluation drive itself)")
+    parser.add_argument("--examples", type=int, default=3, help="frames shown in the depth figure (default 3)")
+
+
+def run_cli(args: argparse.Namespace) -> int:
+    """``vdepth demo``: 0 when the report is written, 2 on bad input, 130 when interrupted (rerun to resume)."""
+    overrides = [o for group in args.overrides for o in group]
+    try:
+        results = run_demo(args.out, data=args.data, config=args.config, overrides=overrides,
+                           budget_minutes=args.budget_minutes, post_process=args.post_process,
+                           checkpoint=args.checkpoint, n_examples=args.examples, command=command_line())
+    except JobError as e:
+        print(f"vdepth demo: {e}", file=sys.stderr)
+        return 2
+    except (Interrupted, KeyboardInterrupt) as e:
+        print(f"vdepth demo: interrupted ({e or 'KeyboardInterrupt'}); run the same command again to resume",
+              file=sys.stderr)
+        return 130
+    m = results["evaluation"]["model"]["mean"]
+    print(json.dumps({"report": str(Path(args.out) / "report.md"),
+                      "abs_rel_metric": m["metric"]["abs_rel"], "abs_rel_median_scaled": m["median_scaled"]["abs_rel"],
+                      "abs_rel_constant_gt_median": m["constant_gt_median"]["abs_rel"],
+                      "abs_rel_untrained": results["evaluation"]["untrained"]["mean"]["metric"]["abs_rel"],
+                      "steps": results["train"]["step"], "wall_time_s": round(results["wall_time_s"], 1),
+                      "peak_rss_mb": round(max(results["peak_rss_mb"].values()), 1)}))
+    return 0
