@@ -1,0 +1,150 @@
+"""vdepth ablate: every variant trained with its switch, one budget and seed, the table, chart and JSON,
+finished variants skipped on a rerun, the claims' wording, errors; and viz.plot_metric_bars.
+Tiny synthetic world (2 drives of 8 frames, 64 x 128), base_channels 4, 2 steps per variant."""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from vdepth import ablate, cli, runs, train, viz
+from vdepth import evaluate as E
+
+TINY = ["data.synthetic_drives=2", "data.synthetic_frames=8", "data.synthetic_height=64", "data.synthetic_width=128",
+        "data.height=64", "data.width=128", "model.base_channels=4", "optim.max_steps=2", "optim.batch_size=2",
+        "runtime.progress=false", "runtime.num_threads=1", "runtime.val_at_start=false"]
+HEADS = ["variant", "scored as", "Abs Rel metric", "Abs Rel median-scaled", "Sq Rel", "RMSE", "a1", "steps done",
+         "wall time (min)"]
+
+
+@pytest.fixture(autouse=True)
+def no_kitti(monkeypatch):
+    monkeypatch.delenv("VDEPTH_KITTI_ROOT", raising=False)
+
+
+@pytest.fixture(scope="module")
+def ablation(tmp_path_factory):
+    mp = pytest.MonkeyPatch()
+    mp.delenv("VDEPTH_KITTI_ROOT", raising=False)
+    out = tmp_path_factory.mktemp("ablate") / "out"
+    try:
+        results = ablate.run_ablation(out, data="synthetic", overrides=TINY, budget_minutes=3.0,
+                                      command="vdepth ablate (test)")
+    finally:
+        mp.undo()
+    return out, results
+
+
+def _rows(md: str) -> dict[str, list[str]]:
+    rows = {}
+    for line in md.splitlines():
+        if line.startswith("| ") and not line.startswith("| variant"):
+            cells = [c.strip() for c in line.strip("|").split("|")]
+            rows[cells[0].split(":")[0]] = cells
+    return rows
+
+
+def _ckpt(out: Path, variant: str) -> dict:
+    return torch.load(out / variant / "last.pt", weights_only=True)
+
+
+def test_every_variant_in_the_table_chart_and_json(ablation):
+    out, results = ablation
+    assert list(results) == list(ablate.VARIANTS)
+    md = (out / "ablation.md").read_text()
+    header = next(ln for ln in md.splitlines() if ln.startswith("| variant"))
+    assert [c.strip() for c in header.strip("|").split("|")][:len(HEADS)] == HEADS
+    rows = _rows(md)
+    assert set(rows) == {*ablate.VARIANTS, "constant depth = GT median"}
+    for name, r in results.items():
+        cells = rows[name]
+        assert float(cells[2]) == pytest.approx(r["abs_rel_metric"], abs=6e-4)
+        assert float(cells[3]) == pytest.approx(r["abs_rel_median_scaled"], abs=6e-4)
+        assert float(cells[5]) == pytest.approx(r["scored"]["rmse"], abs=6e-4) and cells[7] == "2"
+    assert rows["temporal_only"][1] == "median-scaled" and rows["full"][1] == "metric"
+    assert "## The paper's claims, as measured here" in md and "vdepth ablate (test)" in md
+    saved = json.loads((out / "ablation.json").read_text())
+    assert set(saved["variants"]) == set(ablate.VARIANTS) and saved["settings"]["budget_s"] == 180.0
+    import cv2
+    assert cv2.imread(str(out / "ablation.png")) is not None
+
+
+def test_each_variant_trains_with_its_switch_and_one_budget_and_seed(ablation):
+    out, results = ablation
+    cfgs = {n: train.config_from_dict(_ckpt(out, n)["config"]) for n in ablate.VARIANTS}
+    assert not cfgs["temporal_only"].loss.use_stereo and cfgs["temporal_only"].loss.use_temporal
+    assert not cfgs["stereo_only"].loss.use_temporal and _ckpt(out, "stereo_only")["pose_net"] is None
+    assert cfgs["full"].loss.use_stereo and cfgs["full"].loss.use_temporal and cfgs["full"].data.train_fraction == 1.0
+    assert cfgs["full_3of5"].data.train_fraction == 0.6
+    assert len({c.runtime.seed for c in cfgs.values()}) == 1 and {c.optim.time_budget_s for c in cfgs.values()} == {180.0}
+    # 3/5 of the snippets: drive 0 has 8 frames -> 6 snippets; the full run trains on 6, this one on 4
+    assert len(train.build_datasets(cfgs["full"])[0]) == 6 and len(train.build_datasets(cfgs["full_3of5"])[0]) == 4
+    # one synthetic world for all of them
+    assert (out / "synthetic_world").is_dir() and not any((out / n / "synthetic_world").exists() for n in ablate.VARIANTS)
+
+
+def test_scores_are_those_of_evaluate_drives(ablation):
+    """The temporal baseline is scored median-scaled, the others metric: recomputed from their checkpoints."""
+    out, results = ablation
+    root = out / "synthetic_world"
+    for name in ("temporal_only", "stereo_only"):
+        net, cfg = train.load_depth_net(out / name / "last.pt")
+        ev = E.evaluate_drives(net, root, drives=results[name]["eval_drives"], height=64, width=128)
+        mode = ablate.VARIANTS[name].scored_as
+        assert results[name]["scored"]["abs_rel"] == pytest.approx(ev["mean"][mode]["abs_rel"], rel=1e-9)
+        assert results[name]["abs_rel_metric"] == pytest.approx(ev["mean"]["metric"]["abs_rel"], rel=1e-9)
+    assert results["stereo_only"]["pose_ate"] is None and results["full"]["pose_ate"] > 0  # exact poses exist
+
+
+def test_rerun_skips_finished_variants(ablation, monkeypatch, capsys):
+    out, first = ablation
+    monkeypatch.setattr(train, "fit", lambda *a, **k: pytest.fail("a finished variant was trained again"))
+    evaluated = []
+    real = E.evaluate_drives
+    monkeypatch.setattr(E, "evaluate_drives", lambda *a, **k: evaluated.append(1) or real(*a, **k))
+    again = ablate.run_ablation(out, data="synthetic", overrides=TINY, budget_minutes=3.0)
+    assert again == first and not evaluated
+    assert capsys.readouterr().out.count("already done") == 4
+    # a variant whose evaluation is missing is evaluated again, without training (fit_record.json says it finished)
+    (out / "stereo_only" / ablate.RESULT_FILE).unlink()
+    again = ablate.run_ablation(out, data="synthetic", overrides=TINY, budget_minutes=3.0)
+    assert len(evaluated) == 1 and again["stereo_only"]["abs_rel_metric"] == pytest.approx(first["stereo_only"]["abs_rel_metric"])
+
+
+def test_claims_say_what_the_numbers_show():
+    def res(metric, med):
+        return {"abs_rel_metric": metric, "abs_rel_median_scaled": med, "scored": {"abs_rel": metric},
+                "constant_gt_median": {"abs_rel": 0.35}}
+
+    lines = ablate._claims({"temporal_only": {**res(0.9, 0.30), "scored": {"abs_rel": 0.30}},
+                            "stereo_only": res(0.20, 0.19), "full": res(0.20, 0.25), "full_3of5": res(0.22, 0.27)})
+    text = "\n".join(lines)
+    assert "Abs Rel 0.250 vs 0.300: the full method beats it" in text  # median-scaled against temporal-only
+    assert "Abs Rel 0.200 vs 0.200: the full method does NOT beat it" in text  # a tie is no win
+    assert "(+10.0% relative)" in text
+    assert "beaten by temporal_only, stereo_only, full, full_3of5" in text
+    assert "no claim" in ablate._claims({"stereo_only": res(0.2, 0.2)})[0]
+
+
+def test_bad_input(tmp_path, capsys):
+    with pytest.raises(runs.JobError, match="--variants: unknown"):
+        ablate.run_ablation(tmp_path, data="synthetic", overrides=TINY, variants=["full", "mono"])
+    with pytest.raises(SystemExit):
+        cli.main(["ablate", "--variants", "mono"])
+    assert cli.main(["ablate", "--data", "kitti", "--out", str(tmp_path)]) == 2
+    assert "VDEPTH_KITTI_ROOT" in capsys.readouterr().err
+
+
+def test_plot_metric_bars_draws_the_values():
+    fig = viz.plot_metric_bars(["a", "b", "c"], {"metric": [0.5, None, 0.2], "median": [0.3, 0.4, float("nan")]},
+                               references={"constant": 0.35})
+    ax = fig.axes[0]
+    heights = sorted(round(p.get_height(), 6) for p in ax.patches)
+    assert heights == [0.2, 0.3, 0.4, 0.5]  # None and NaN draw no bar
+    assert [t.get_text() for t in ax.get_xticklabels()] == ["a", "b", "c"]
+    assert any(np.allclose(line.get_ydata(), 0.35) for line in ax.get_lines())
+    with pytest.raises(ValueError, match="has 2 values for 3 labels"):
+        viz.plot_metric_bars(["a", "b", "c"], {"metric": [1, 2]})
