@@ -212,7 +212,11 @@ def _weights(path):
 @pytest.fixture(scope="module")
 def tiny_world(tmp_path_factory):
     """A 2-drive, 6-frame synthetic world at 64 x 128 (written once): real SnippetDataset + Augment items."""
-    return tmp_path_factory.mktemp("world")
+    from vdepth.synthetic import make_world
+
+    world = tmp_path_factory.mktemp("world")
+    make_world(world, n_drives=2, n_frames=6, height=64, width=128, seed=0)
+    return world
 
 
 def world_config(out_dir, world, **overrides) -> train.Config:
@@ -426,9 +430,29 @@ def test_kitti_subset_preset_datasets(tmp_path):
     cfg = train.load_config(REPO / "configs" / "kitti_subset_cpu.toml", [f"runtime.out_dir={tmp_path}"])
     tr, val = train.build_datasets(cfg)
     assert len(tr) == 106 and {tr.snippet_info(i)[0].split("/")[-1] for i in range(len(tr))} == {"2011_09_26_drive_0001_sync"}
-    assert len(val) == 76
-    assert val.snippet_info(1)[1][1] == "0000000002"
-    item = val[1]  # the LiDAR clip has no right camera: temporal photometric error and depth metrics only
+    assert len(val) == 19  # val_gt_only: targets 2, 4, ..., 38 (the frames with a Velodyne scan)
+    assert [train._snippet_info(val, i)[1][1] for i in (0, 18)] == ["0000000002", "0000000038"]
+    item = val[0]  # the LiDAR clip has no right camera: temporal photometric error and depth metrics only
     assert "right" not in item and item["tgt"].shape == (3, 128, 384) and item["gt_depth"].shape == (1, 375, 1242)
     assert (item["gt_depth"] > 0).sum() > 1000
     assert torch.allclose(item["K"][0, 0], item["focal"]) and 0.5 < float(item["baseline"]) < 0.6
+
+
+def test_split_files_select_the_listed_targets(tmp_path, tiny_world):
+    """train_split / val_split (the paper preset's Eigen-Zhou path): exactly the listed targets, env vars expanded."""
+    from vdepth.data.kitti import write_split
+
+    drives = sorted(p.name for p in (Path(tiny_world) / "2000_01_01").iterdir() if p.is_dir())
+    write_split(tmp_path / "train.txt", [(f"2000_01_01/{drives[0]}", "0000000002", "l"),
+                                          (f"2000_01_01/{drives[0]}", "4", "r")])
+    write_split(tmp_path / "val.txt", [(f"2000_01_01/{drives[1]}", "0000000003", "l")])
+    os.environ["VDEPTH_TEST_SPLITS"] = str(tmp_path)
+    try:
+        cfg = world_config(tmp_path / "run", tiny_world, **{"data.train_split": "$VDEPTH_TEST_SPLITS/train.txt",
+                                                            "data.val_split": "$VDEPTH_TEST_SPLITS/val.txt"})
+        tr, val = train.build_datasets(cfg)
+    finally:
+        del os.environ["VDEPTH_TEST_SPLITS"]
+    assert sorted(train._snippet_info(tr, i)[1][1] for i in range(len(tr))) == ["0000000002", "0000000004"]
+    assert [train._snippet_info(val, i) for i in range(len(val))] == [
+        (f"2000_01_01/{drives[1]}", ["0000000002", "0000000003", "0000000004"])]

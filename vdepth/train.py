@@ -96,6 +96,7 @@ class DataConfig:
     val_drives: list[str] = field(default_factory=list)    # held-out drives validated every val_every_epochs (may lack a right camera); [] = val_fraction
     val_fraction: float = 0.1        # with no val_drives/val_split: the last fraction of the training snippets is held out (0 = no validation)
     val_max_snippets: int = 0        # validate on at most this many snippets, evenly spaced (0 = all)
+    val_gt_only: bool = False        # validate only on snippets whose target has depth ground truth (LiDAR or exact)
     height: int = 128                # training height in pixels (multiples of 64 avoid DepthNet's padding)
     width: int = 416                 # training width in pixels
     snippet_length: int = 3          # frames per snippet, target in the middle (sec. IV-A: 3)
@@ -453,14 +454,34 @@ def _split_targets(path: str, where: str) -> tuple[list[str], set[tuple[str, str
     return drives, {(rel.split("/")[-1], fid) for rel, fid, _ in entries}
 
 
+def _snippet_info(ds, index: int) -> tuple[str, list[str]]:
+    """``(drive_rel, frame ids)`` of item ``index`` of a snippet dataset or of a Subset of one."""
+    while isinstance(ds, Subset):
+        ds, index = ds.dataset, ds.indices[index]
+    return ds.snippet_info(index)
+
+
 def _filter_targets(ds, targets: set[tuple[str, str]], where: str):
     keep = []
     for i in range(len(ds)):
-        rel, ids = ds.snippet_info(i)
+        rel, ids = _snippet_info(ds, i)
         if (rel.split("/")[-1], ids[len(ids) // 2]) in targets:
             keep.append(i)
     if not keep:
         raise ValueError(f"{where}: no snippet of the dataset has its target in the split")
+    return Subset(ds, keep)
+
+
+def _gt_subset(ds, drives_by_name: dict):
+    """The snippets of ``ds`` whose target frame has ground truth (a Velodyne scan or exact depth)."""
+    keep = []
+    for i in range(len(ds)):
+        rel, ids = _snippet_info(ds, i)
+        d = drives_by_name[rel.split("/")[-1]]
+        if ids[len(ids) // 2] in set(d.velodyne_frames) | set(d.gt_depth_frames):
+            keep.append(i)
+    if not keep:
+        raise ValueError("data.val_gt_only: no validation snippet has ground truth at its target frame")
     return Subset(ds, keep)
 
 
@@ -550,6 +571,8 @@ def build_datasets(cfg: Config) -> tuple[Dataset, Dataset | None]:
                                       train_fraction=d.train_fraction, seed=cfg.runtime.seed, augment=None, **common)
             val = Subset(val_base, list(idx[-n_val:]))
             train = Subset(base, list(idx[:-n_val]))
+    if val is not None and d.val_gt_only:
+        val = _gt_subset(val, by_name)
     if val is not None:
         val = _even_subset(val, d.val_max_snippets)
     return train, val
