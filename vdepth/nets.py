@@ -107,20 +107,31 @@ class DepthNet(nn.Module):
         init_disp: disparity (fraction of width) the untrained network predicts everywhere.
         base_channels: width of the first encoder stage; stage i has ``base * 2^i`` channels, capped at 512.
         n_levels: number of stride-2 encoder stages (6: inputs are multiples of 64).
+        residual: each finer scale predicts a correction of the up-sampled coarser prediction (in
+            logit space) instead of a fresh value, so that the wide-basin signal of the coarse scales
+            reaches the fine ones from the first step (not in the paper; measured in ``05_training``).
+            ``"detach"`` does the same but lets no fine-scale gradient into the coarse prediction.
+        coord_channel: append the normalised image row (-1 at the top, +1 at the bottom) as a fourth
+            input channel, so the ground-plane prior "lower is nearer" is one weight away (not in
+            the paper; a horizontal flip leaves it unchanged).
     """
 
     def __init__(self, max_disp: float = 0.3, init_disp: float = 0.01, base_channels: int = 32,
-                 n_levels: int = 6, init_std: float = 0.0):
+                 n_levels: int = 6, init_std: float = 0.0, residual: bool | str = False,
+                 coord_channel: bool = False):
         super().__init__()
         if not 0 < init_disp < max_disp:
             raise ValueError(f"DepthNet: expected 0 < init_disp < max_disp, got init_disp={init_disp}, max_disp={max_disp}")
         if n_levels < 4:
             raise ValueError(f"DepthNet: n_levels must be >= 4 (4 output scales), got {n_levels}")
-        self.max_disp, self.n_levels = float(max_disp), int(n_levels)
+        if residual not in (False, True, "detach"):
+            raise ValueError(f"DepthNet: residual must be False, True or 'detach', got {residual!r}")
+        self.max_disp, self.n_levels, self.residual = float(max_disp), int(n_levels), residual
+        self.coord_channel = bool(coord_channel)
         chans = [min(base_channels * 2 ** i, 512) for i in range(n_levels)]
         kernels = [7, 5] + [3] * (n_levels - 2)
         self.enc = nn.ModuleList()
-        c_prev = 3
+        c_prev = 4 if self.coord_channel else 3
         for c, k in zip(chans, kernels):
             self.enc.append(nn.Sequential(_conv_bn(c_prev, c, k, stride=2), _conv_bn(c, c, k)))
             c_prev = c
@@ -139,20 +150,24 @@ class DepthNet(nn.Module):
             c_in = c
         _gaussian_init(self, init_std)
         bias = math.log(init_disp / (max_disp - init_disp))  # sigmoid(bias) * max_disp == init_disp
-        for p in self.pred:
+        for i, p in enumerate(self.pred):
             nn.init.normal_(p.weight, 0.0, 1e-3)
-            nn.init.constant_(p.bias, bias)
+            nn.init.constant_(p.bias, bias if (i == 0 or not self.residual) else 0.0)
 
     def forward(self, img: torch.Tensor) -> DepthOutput:
         check_shape("img", img, ("B", 3, "H", "W"))
         x, H, W = _pad_to_multiple(img, 2 ** self.n_levels)
         x = x - 0.45  # centre the [0, 1] input
+        if self.coord_channel:
+            rows = torch.linspace(-1.0, 1.0, H, device=x.device, dtype=x.dtype).view(1, 1, H, 1)
+            rows = F.pad(rows, (0, 0, 0, x.shape[-2] - H), mode="replicate")
+            x = torch.cat([x, rows.expand(x.shape[0], 1, x.shape[-2], x.shape[-1])], dim=1)
         feats = []
         for stage in self.enc:
             x = stage(x)
             feats.append(x)
         outs: list[torch.Tensor] = []
-        disp = None
+        disp, logit = None, None
         for j, (up, iconv) in enumerate(zip(self.up, self.iconv)):
             x = up(x)
             parts = [x]
@@ -163,7 +178,12 @@ class DepthNet(nn.Module):
             x = iconv(torch.cat(parts, dim=1))
             res_index = self.n_levels - 1 - j
             if res_index < 4:
-                disp = self.max_disp * torch.sigmoid(self.pred[3 - res_index](x))
+                new_logit = self.pred[3 - res_index](x)
+                if self.residual and logit is not None:
+                    coarse = logit.detach() if self.residual == "detach" else logit
+                    new_logit = new_logit + F.interpolate(coarse, scale_factor=2, mode="bilinear", align_corners=False)
+                logit = new_logit
+                disp = self.max_disp * torch.sigmoid(logit)
                 outs.append(disp)
         outs = outs[::-1]  # full resolution first
         cropped = [o[..., : math.ceil(H / 2 ** i), : math.ceil(W / 2 ** i)] for i, o in enumerate(outs)]

@@ -134,6 +134,8 @@ class ModelConfig:
     n_levels: int = 6                # stride-2 encoder stages of DepthNet (inputs padded to multiples of 2^n_levels)
     with_mask: bool = True           # explainability decoder of PoseMaskNet (built only when loss.use_temporal and loss.use_mask)
     pose_scale: float = 0.01         # PoseMaskNet output scale (SfMLearner's 0.01: near-identity motion at start)
+    residual: str = "none"           # "none": DispNetS heads (the paper); "detach"/"full": finer scales refine the up-sampled coarser logits (see nets.DepthNet)
+    coord_channel: bool = False      # feed the normalised image row as a 4th input channel (not in the paper; see nets.DepthNet)
 
     def __post_init__(self):
         _check("model", base_channels=(self.base_channels, 1), n_levels=(self.n_levels, 4))
@@ -624,7 +626,11 @@ class _EpochSampler(Sampler):
 
 def _build_depth_net(cfg: Config) -> DepthNet:
     m = cfg.model
-    return DepthNet(max_disp=m.max_disp, init_disp=m.init_disp, base_channels=m.base_channels, n_levels=m.n_levels)
+    residual = {"none": False, "full": True, "detach": "detach"}.get(m.residual)
+    if residual is None:
+        raise ConfigError(f"model.residual: expected 'none', 'full' or 'detach', got {m.residual!r}")
+    return DepthNet(max_disp=m.max_disp, init_disp=m.init_disp, base_channels=m.base_channels, n_levels=m.n_levels,
+                    residual=residual, coord_channel=m.coord_channel)
 
 
 def build_models(cfg: Config) -> tuple[DepthNet, PoseMaskNet | None]:
