@@ -1,0 +1,590 @@
+"""Tests for vdepth.losses (eq. 2, 3, 7-11), grouped by term, then the composer total().
+
+Oracles: an exact integer stereo shift (eq. 2 vanishes; the border columns follow the documented
+border padding), constant left/right disparities (eq. 3: ``2 |a - b|``), identity warps (eq. 7),
+closed forms for L_reg, the smoothness of a slanted plane and of a step at an image edge (eq. 10),
+the weighted sum of eq. 8 and 11, and a "consensus" check on the procedural world's exact depth and
+poses: the single left disparity drives both the stereo and the temporal warp. gradcheck in float64.
+Images are 64 x 192 or smaller so the file runs in seconds.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+import torch.nn.functional as F
+
+from vdepth import geometry
+from vdepth.losses import (LossConfig, lr_consistency, mask_regularization, photometric_error, smoothness, ssim,
+                           stereo_appearance, synthesis, temporal_photometric, total)
+from vdepth.nets import DepthOutput, PoseMaskOutput
+from vdepth.warp import inverse_warp
+
+TERMS = {"vs", "ap", "lr", "smooth", "reg", "syth", "total"}
+
+
+@pytest.fixture(autouse=True)
+def _seed():
+    torch.manual_seed(0)
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _one_thread():
+    """Small tensors: intra-op threads only spin on a loaded 2-core machine. Restored afterwards."""
+    previous = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(previous)
+
+
+def rand(*shape, dtype=torch.float64, seed=0, low=0.0, high=1.0):
+    gen = torch.Generator().manual_seed(seed)
+    return (low + (high - low) * torch.rand(*shape, generator=gen, dtype=torch.float64)).to(dtype)
+
+
+def stereo_pair(B, H, W, d, dtype=torch.float64, margins=True, seed=0):
+    """``right(x) = left(x + d)`` for an integer ``d``, so ``left(x) = right(x - d)``.
+
+    Cut from one texture of width ``W + d``. With ``margins`` the texture is constant on columns
+    ``[0, d]`` and ``[W - 1, W - 1 + d]``, so that even the border columns (where the warps repeat
+    the edge pixel) are reconstructed exactly.
+    """
+    tex = rand(B, 3, H, W + d, dtype=dtype, seed=seed)
+    if margins:
+        tex[..., : d + 1] = tex[..., :1]
+        tex[..., W - 1:] = tex[..., W - 1: W]
+    return tex[..., :W].contiguous(), tex[..., d: d + W].contiguous()
+
+
+def const(B, H, W, value, dtype=torch.float64):
+    return torch.full((B, 1, H, W), float(value), dtype=dtype)
+
+
+# ================================================================================================
+# ssim and the photometric error
+
+
+def test_ssim_of_an_image_with_itself_is_one():
+    img = rand(2, 3, 16, 20)
+    torch.testing.assert_close(ssim(img, img), torch.ones_like(img))
+
+
+def test_ssim_drops_for_different_images():
+    a, b = rand(2, 3, 16, 20, seed=1), rand(2, 3, 16, 20, seed=2)
+    s = ssim(a, b)
+    assert s.shape == a.shape and s.mean() < 0.5 and (s <= 1 + 1e-9).all() and (s >= -1 - 1e-9).all()
+
+
+def test_photometric_error_is_channel_mean_l1_by_default():
+    a, b = rand(2, 3, 8, 10, seed=1), rand(2, 3, 8, 10, seed=2)
+    torch.testing.assert_close(photometric_error(a, b), (a - b).abs().mean(dim=1, keepdim=True))
+
+
+# ================================================================================================
+# eq. 2: stereo appearance
+
+
+@pytest.mark.parametrize("dtype,tol", [(torch.float64, 1e-9), (torch.float32, 1e-5)])
+@pytest.mark.parametrize("d", [1, 3])
+def test_stereo_appearance_vanishes_for_an_exact_integer_shift(d, dtype, tol):
+    B, H, W = 2, 8, 24
+    left, right = stereo_pair(B, H, W, d, dtype)
+    assert stereo_appearance(left, right, const(B, H, W, d, dtype), const(B, H, W, d, dtype)).item() < tol
+    for wrong in (d - 1, d + 1, 0.5 * d):
+        loss = stereo_appearance(left, right, const(B, H, W, wrong, dtype), const(B, H, W, wrong, dtype))
+        assert loss.item() > 0.1, f"disparity {wrong} instead of {d}: loss {loss.item():.3g}"
+
+
+@pytest.mark.parametrize("d", [1, 3])
+def test_stereo_appearance_interior_is_exact_and_border_repeats_the_edge(d):
+    """Random texture: the interior is reconstructed exactly; the ``d`` border columns of each view
+    are compared with the repeated edge pixel (border padding, not masked), a closed form."""
+    B, H, W = 2, 8, 24
+    left, right = stereo_pair(B, H, W, d, margins=False)
+    # Left from right samples right at x - d: columns x < d see right(0).
+    err_l = torch.zeros(B, 1, H, W, dtype=left.dtype)
+    err_l[..., :d] = (left[..., :d] - right[..., :1]).abs().mean(dim=1, keepdim=True)
+    # Right from left samples left at x + d: columns x > W - 1 - d see left(W - 1).
+    err_r = torch.zeros(B, 1, H, W, dtype=left.dtype)
+    err_r[..., W - d:] = (right[..., W - d:] - left[..., W - 1:]).abs().mean(dim=1, keepdim=True)
+    loss = stereo_appearance(left, right, const(B, H, W, d), const(B, H, W, d))
+    torch.testing.assert_close(loss, err_l.mean() + err_r.mean())
+    wrong = stereo_appearance(left, right, const(B, H, W, d + 1), const(B, H, W, d + 1))
+    assert wrong > 5 * loss
+
+
+def test_stereo_appearance_left_and_right_terms_use_their_own_disparity():
+    """A wrong right disparity spoils only the right term: the loss rises but stays below a wrong left+right."""
+    B, H, W, d = 1, 8, 24, 2
+    left, right = stereo_pair(B, H, W, d)
+    good = const(B, H, W, d)
+    only_right_wrong = stereo_appearance(left, right, good, const(B, H, W, d + 2))
+    both_wrong = stereo_appearance(left, right, const(B, H, W, d + 2), const(B, H, W, d + 2))
+    assert 0.1 < only_right_wrong < both_wrong
+
+
+def test_stereo_appearance_ssim_variant():
+    B, H, W, d = 2, 8, 24, 2
+    left, right = stereo_pair(B, H, W, d)
+    good = stereo_appearance(left, right, const(B, H, W, d), const(B, H, W, d), ssim_weight=0.85)
+    bad = stereo_appearance(left, right, const(B, H, W, d + 1), const(B, H, W, d + 1), ssim_weight=0.85)
+    assert good.item() < 1e-7 and bad.item() > 0.1
+    # Differs from plain L1 for a wrong disparity (SSIM is actually mixed in).
+    l1 = stereo_appearance(left, right, const(B, H, W, d + 1), const(B, H, W, d + 1))
+    assert abs(bad.item() - l1.item()) > 1e-3
+
+
+def test_stereo_appearance_shape_errors():
+    left = rand(2, 3, 8, 12)
+    with pytest.raises(ValueError, match="right"):
+        stereo_appearance(left, rand(2, 3, 8, 10), const(2, 8, 12, 1), const(2, 8, 12, 1))
+    with pytest.raises(ValueError, match="left"):
+        stereo_appearance(rand(2, 1, 8, 12), rand(2, 1, 8, 12), const(2, 8, 12, 1), const(2, 8, 12, 1))
+
+
+# ================================================================================================
+# eq. 3: left-right consistency
+
+
+def test_lr_consistency_zero_for_equal_constant_disparities():
+    d = const(2, 6, 10, 2.5)
+    assert lr_consistency(d, d.clone()).item() == pytest.approx(0.0, abs=1e-12)
+
+
+@pytest.mark.parametrize("a,b", [(2.0, 3.0), (1.0, 0.25), (0.0, 1.5)])
+def test_lr_consistency_of_different_constants_is_twice_their_difference(a, b):
+    assert lr_consistency(const(2, 6, 10, a), const(2, 6, 10, b)).item() == pytest.approx(2 * abs(a - b))
+
+
+def test_lr_consistency_closed_form_for_a_ramp_against_a_constant():
+    """One map constant ``a`` (integer), the other a ramp ``c + k x``; the sampling directions show
+    in the value: ``d̂_l(x) = d_r(x - d_l)``, ``d̂_r(x) = d_l(x + d_r)``, the edge repeated outside."""
+    B, H, W, a, c, k = 2, 3, 12, 2, 1.0, 0.1
+    x = torch.arange(W, dtype=torch.float64)
+    ramp = (c + k * x).expand(B, 1, H, W).clone()
+    # d_l = a, d_r = ramp: d̂_l = ramp(x - a), d̂_r = a.
+    right_on_left = c + k * (x - a).clamp(min=0)
+    expected = (a - right_on_left).abs().mean() + (c + k * x - a).abs().mean()
+    assert lr_consistency(const(B, H, W, a), ramp).item() == pytest.approx(expected.item())
+    # d_l = ramp, d_r = a: d̂_l = a, d̂_r = ramp(x + a).
+    left_on_right = c + k * (x + a).clamp(max=W - 1)
+    expected = (c + k * x - a).abs().mean() + (a - left_on_right).abs().mean()
+    assert lr_consistency(ramp, const(B, H, W, a)).item() == pytest.approx(expected.item())
+
+
+def test_lr_consistency_positive_for_inconsistent_maps():
+    dl, dr = rand(2, 1, 6, 10, seed=1, low=0.5, high=2.0), rand(2, 1, 6, 10, seed=2, low=0.5, high=2.0)
+    assert lr_consistency(dl, dr) > 0.1
+
+
+def test_lr_consistency_shape_errors():
+    with pytest.raises(ValueError, match="disp_right_px"):
+        lr_consistency(const(2, 6, 10, 1), const(2, 6, 9, 1))
+    with pytest.raises(ValueError, match="disp_left_px"):
+        lr_consistency(torch.ones(2, 2, 6, 10), torch.ones(2, 2, 6, 10))
+
+
+# ================================================================================================
+# eq. 7, 9: temporal photometric error
+
+
+def make_K(B, H, W, dtype=torch.float64):
+    K = torch.tensor([[0.6 * W, 0.0, 0.5 * (W - 1)], [0.0, 0.6 * W, 0.5 * (H - 1)], [0.0, 0.0, 1.0]], dtype=dtype)
+    return K.expand(B, 3, 3).clone()
+
+
+def test_temporal_photometric_identity_warp_is_zero():
+    B, H, W = 2, 8, 12
+    tgt = rand(B, 3, H, W)
+    depth = rand(B, 1, H, W, low=2.0, high=30.0, seed=3)
+    identity = torch.eye(4, dtype=tgt.dtype).expand(B, 4, 4)
+    warped = [inverse_warp(tgt, depth, identity, make_K(B, H, W))[0] for _ in range(2)]
+    assert temporal_photometric(tgt, warped).item() < 1e-9
+    assert temporal_photometric(tgt, warped, ssim_weight=0.85).item() < 1e-9
+
+
+def test_temporal_photometric_mask_of_zeros_is_zero():
+    B, H, W = 2, 8, 12
+    tgt, a, b = rand(B, 3, H, W, seed=1), rand(B, 3, H, W, seed=2), rand(B, 3, H, W, seed=3)
+    assert temporal_photometric(tgt, [a, b], mask=torch.zeros(B, 2, H, W, dtype=tgt.dtype)).item() == 0.0
+
+
+def test_temporal_photometric_sums_over_sources_closed_form():
+    B, H, W = 2, 8, 12
+    tgt, a, b = rand(B, 3, H, W, seed=1), rand(B, 3, H, W, seed=2), rand(B, 3, H, W, seed=3)
+    la, lb = temporal_photometric(tgt, [a]), temporal_photometric(tgt, [b])
+    torch.testing.assert_close(la, (tgt - a).abs().mean())
+    torch.testing.assert_close(temporal_photometric(tgt, [a, b]), la + lb)
+    # Eq. 9: the mask weights each source's per-pixel error.
+    mask = rand(B, 2, H, W, seed=4)
+    expected = sum((m * (tgt - w).abs().mean(dim=1, keepdim=True)).mean()
+                   for m, w in zip(mask.split(1, dim=1), (a, b)))
+    torch.testing.assert_close(temporal_photometric(tgt, [a, b], mask=mask), expected)
+    # valid restricts each source to its own pixels.
+    valid = [(rand(B, 1, H, W, seed=5) > 0.5).double(), torch.ones(B, 1, H, W, dtype=tgt.dtype)]
+    expected = (valid[0] * (tgt - a).abs().mean(dim=1, keepdim=True)).mean() + lb
+    torch.testing.assert_close(temporal_photometric(tgt, [a, b], valid=valid), expected)
+
+
+def test_temporal_photometric_mask_shape_error():
+    tgt = rand(2, 3, 8, 12)
+    with pytest.raises(ValueError, match="mask"):
+        temporal_photometric(tgt, [tgt, tgt], mask=torch.ones(2, 1, 8, 12, dtype=tgt.dtype))
+
+
+# ================================================================================================
+# L_reg
+
+
+def test_mask_regularization_closed_form():
+    assert mask_regularization(torch.ones(2, 2, 4, 6)).item() == pytest.approx(0.0, abs=1e-12)
+    for m in (0.9, 0.5, 0.1):
+        assert mask_regularization(torch.full((2, 2, 4, 6), m, dtype=torch.float64)).item() == pytest.approx(-math.log(m))
+    masks = rand(2, 2, 4, 6, low=0.05, high=1.0)
+    torch.testing.assert_close(mask_regularization(masks), -torch.log(masks).mean())
+
+
+def test_mask_regularization_grows_as_masks_shrink():
+    masks = rand(2, 2, 4, 6, low=0.2, high=1.0)
+    values = [mask_regularization(masks * s).item() for s in (1.0, 0.5, 0.1, 0.01)]
+    assert all(a < b for a, b in zip(values, values[1:]))
+    assert math.isfinite(mask_regularization(torch.zeros(1, 1, 2, 2)).item())
+
+
+# ================================================================================================
+# eq. 10: smoothness
+
+
+def plane(B, H, W, a=1.0, bx=0.1, by=0.05, dtype=torch.float64):
+    v, u = torch.meshgrid(torch.arange(H, dtype=dtype), torch.arange(W, dtype=dtype), indexing="ij")
+    return (a + bx * u + by * v).expand(B, 1, H, W).clone()
+
+
+@pytest.mark.parametrize("edge_aware", [True, False])
+@pytest.mark.parametrize("normalize", [True, False])
+def test_second_order_is_zero_on_a_slanted_plane_where_first_order_is_not(edge_aware, normalize):
+    img = rand(2, 3, 10, 14)
+    d = plane(2, 10, 14)
+    assert smoothness(d, img, order=2, edge_aware=edge_aware, normalize=normalize).item() < 1e-10
+    assert smoothness(d, img, order=1, edge_aware=edge_aware, normalize=normalize).item() > 1e-3
+
+
+@pytest.mark.parametrize("order", [1, 2])
+@pytest.mark.parametrize("edge_aware", [True, False])
+@pytest.mark.parametrize("normalize", [True, False])
+def test_smoothness_is_zero_on_a_constant(order, edge_aware, normalize):
+    assert smoothness(const(2, 10, 14, 3.0), rand(2, 3, 10, 14), order, edge_aware, normalize).item() < 1e-12
+
+
+def test_first_order_plain_smoothness_closed_form():
+    d = plane(2, 10, 14, a=1.0, bx=0.1, by=0.05)
+    flat = torch.full((2, 3, 10, 14), 0.5, dtype=torch.float64)
+    assert smoothness(d, flat, order=1, edge_aware=False, normalize=False).item() == pytest.approx(0.15)
+    # A flat image gives edge weights e^0 = 1: the same value edge-aware.
+    assert smoothness(d, flat, order=1, edge_aware=True, normalize=False).item() == pytest.approx(0.15)
+    # normalize divides by the per-image mean disparity first.
+    assert smoothness(d, flat, order=1, edge_aware=False, normalize=True).item() == pytest.approx(0.15 / d.mean().item())
+
+
+def step_at_image_edge(B=2, H=10, W=14, k=7, jump=2.0):
+    """Disparity stepping by ``jump`` between columns k-1 and k; image stepping 0 -> 1 at the same place."""
+    d = torch.ones(B, 1, H, W, dtype=torch.float64)
+    d[..., k:] += jump
+    img = torch.zeros(B, 3, H, W, dtype=torch.float64)
+    img[..., k:] = 1.0
+    return d, img
+
+
+def test_edge_aware_first_order_closed_form_at_an_image_edge():
+    d, img = step_at_image_edge(W=14, jump=2.0)
+    plain = smoothness(d, img, order=1, edge_aware=False, normalize=False).item()
+    aware = smoothness(d, img, order=1, edge_aware=True, normalize=False).item()
+    assert plain == pytest.approx(2.0 / 13)  # one of 13 horizontal differences per row is the jump
+    assert aware == pytest.approx(2.0 * math.exp(-1.0) / 13)  # weighted by e^{-|I_x|} = e^{-1}
+
+
+@pytest.mark.parametrize("order", [1, 2])
+@pytest.mark.parametrize("normalize", [True, False])
+def test_edge_aware_weights_reduce_the_penalty_at_a_strong_image_edge(order, normalize):
+    d, img = step_at_image_edge()
+    plain = smoothness(d, img, order=order, edge_aware=False, normalize=normalize)
+    aware = smoothness(d, img, order=order, edge_aware=True, normalize=normalize)
+    assert aware < 0.9 * plain
+    # Without an image edge there, edge awareness changes nothing.
+    flat = torch.full_like(img, 0.3)
+    torch.testing.assert_close(smoothness(d, flat, order=order, edge_aware=True, normalize=normalize), plain)
+
+
+@pytest.mark.parametrize("order", [1, 2])
+def test_normalize_makes_smoothness_invariant_to_disparity_scale(order):
+    d, img = rand(2, 1, 10, 14, low=0.5, high=2.0), rand(2, 3, 10, 14, seed=1)
+    base = smoothness(d, img, order=order, normalize=True)
+    torch.testing.assert_close(smoothness(5.0 * d, img, order=order, normalize=True), base, rtol=1e-5, atol=1e-7)
+    # Per image: scaling one item of the batch only changes nothing either.
+    scaled = d.clone()
+    scaled[1] *= 0.1
+    torch.testing.assert_close(smoothness(scaled, img, order=order, normalize=True), base, rtol=1e-5, atol=1e-7)
+    raw = smoothness(d, img, order=order, normalize=False)
+    torch.testing.assert_close(smoothness(5.0 * d, img, order=order, normalize=False), 5.0 * raw)
+
+
+def test_smoothness_rejects_bad_order_and_shapes():
+    d, img = rand(2, 1, 10, 14), rand(2, 3, 10, 14)
+    with pytest.raises(ValueError, match="order"):
+        smoothness(d, img, order=3)
+    with pytest.raises(ValueError, match="img"):
+        smoothness(d, rand(2, 3, 10, 12))
+    with pytest.raises(ValueError, match="disp"):
+        smoothness(rand(2, 2, 10, 14), img)
+
+
+# ================================================================================================
+# eq. 8
+
+
+def test_synthesis_is_the_weighted_sum():
+    vs, ap, lr = torch.tensor(0.3), torch.tensor(0.7), torch.tensor(1.1)
+    assert synthesis(vs, ap, lr, 0.5, 0.25).item() == pytest.approx(0.3 + 0.5 * 0.7 + 0.25 * 1.1)
+    assert synthesis(vs, ap, lr, 0.0, 0.0).item() == pytest.approx(0.3)
+
+
+# ================================================================================================
+# gradcheck (float64; inputs away from L1 ties and from integer sampling positions)
+
+
+def test_gradcheck_smoothness():
+    d = rand(1, 1, 5, 7, low=0.5, high=2.0).requires_grad_()
+    img = rand(1, 3, 5, 7, seed=1).requires_grad_()
+    for order in (1, 2):
+        for normalize in (True, False):
+            assert torch.autograd.gradcheck(lambda a, b: smoothness(a, b, order, True, normalize), (d, img))
+        assert torch.autograd.gradcheck(lambda a: smoothness(a, img.detach(), order, False), (d,))
+
+
+def test_gradcheck_lr_consistency():
+    dl = rand(1, 1, 4, 9, low=0.55, high=1.45, seed=1).requires_grad_()
+    dr = rand(1, 1, 4, 9, low=1.55, high=2.45, seed=2).requires_grad_()
+    assert torch.autograd.gradcheck(lr_consistency, (dl, dr))
+
+
+@pytest.mark.parametrize("ssim_weight", [0.0, 0.85])
+def test_gradcheck_stereo_appearance(ssim_weight):
+    left = rand(1, 3, 4, 9, seed=1).requires_grad_()
+    right = rand(1, 3, 4, 9, seed=2).requires_grad_()
+    dl = rand(1, 1, 4, 9, low=0.55, high=1.45, seed=3).requires_grad_()
+    dr = rand(1, 1, 4, 9, low=0.55, high=1.45, seed=4).requires_grad_()
+    assert torch.autograd.gradcheck(lambda *a: stereo_appearance(*a, ssim_weight=ssim_weight), (left, right, dl, dr))
+
+
+# ================================================================================================
+# eq. 11: total()
+
+
+def make_inputs(B=2, H=32, W=64, with_masks=True, seed=0, requires_grad=False):
+    """A random batch, 4-scale disparities (fractions of width), small poses and masks."""
+    gen = torch.Generator().manual_seed(seed)
+
+    def r(*shape, low=0.0, high=1.0):
+        return low + (high - low) * torch.rand(*shape, generator=gen)
+
+    batch = {"tgt": r(B, 3, H, W), "srcs": r(B, 2, 3, H, W), "right": r(B, 3, H, W),
+             "K": torch.tensor([[0.6 * W, 0, 0.5 * W], [0, 0.6 * W, 0.5 * H], [0, 0, 1.0]]).expand(B, 3, 3).clone(),
+             "baseline": torch.full((B,), 0.54)}
+    sizes = [(H // 2 ** i, W // 2 ** i) for i in range(4)]
+    dl = [r(B, 1, h, w, low=0.01, high=0.1).requires_grad_(requires_grad) for h, w in sizes]
+    dr = [r(B, 1, h, w, low=0.01, high=0.1).requires_grad_(requires_grad) for h, w in sizes]
+    pose = (0.02 * (r(B, 2, 6) - 0.5)).requires_grad_(requires_grad)
+    masks = [r(B, 2, h, w, low=0.3, high=0.95).requires_grad_(requires_grad) for h, w in sizes] if with_masks else None
+    return batch, DepthOutput(dl, dr), PoseMaskOutput(pose, masks)
+
+
+def smoothness_per_scale(depth, batch, cfg, with_right=True):
+    """Unweighted smoothness of each scale (edge_aware=False: the image resizing does not matter)."""
+    assert not cfg.smooth_edge_aware
+    out = []
+    for dl, dr in zip(depth.disp_left, depth.disp_right):
+        img = batch["tgt"][..., : dl.shape[-2], : dl.shape[-1]]  # any image of the right size
+        s = smoothness(dl, img, cfg.smooth_order, False, cfg.smooth_normalize)
+        if with_right:
+            s = s + smoothness(dr, img, cfg.smooth_order, False, cfg.smooth_normalize)
+        out.append(s)
+    return out
+
+
+@pytest.mark.parametrize("scale_mode", ["upsample", "downscale"])
+def test_total_returns_every_named_term(scale_mode):
+    batch, depth, pose = make_inputs(requires_grad=True)
+    cfg = LossConfig(scale_mode=scale_mode)
+    terms = total(batch, depth, pose, cfg)
+    assert set(terms) == TERMS
+    for name, value in terms.items():
+        assert value.dim() == 0 and torch.isfinite(value), name
+    for name in ("vs", "ap", "lr", "smooth", "reg"):
+        assert terms[name] > 0, name
+    torch.testing.assert_close(terms["syth"], synthesis(terms["vs"], terms["ap"], terms["lr"], cfg.lambda_a, cfg.lambda_c))
+    torch.testing.assert_close(terms["total"], terms["syth"] + cfg.lambda_s * terms["smooth"] + cfg.lambda_e * terms["reg"])
+    terms["total"].backward()
+    for t in depth.disp_left + depth.disp_right + pose.masks + [pose.pose]:
+        assert t.grad is not None and t.grad.abs().sum() > 0
+
+
+def test_total_reg_is_the_sum_over_scales_of_mask_regularization():
+    batch, depth, pose = make_inputs()
+    terms = total(batch, depth, pose, LossConfig())
+    torch.testing.assert_close(terms["reg"], sum(-torch.log(m).mean() for m in pose.masks))
+
+
+def test_total_temporal_off_needs_no_pose_and_gives_zero_vs():
+    batch, depth, _ = make_inputs()
+    terms = total(batch, depth, None, LossConfig(use_temporal=False))
+    assert terms["vs"].item() == 0.0 and terms["reg"].item() == 0.0
+    assert terms["ap"] > 0 and terms["lr"] > 0
+
+
+def test_total_temporal_on_without_pose_raises():
+    batch, depth, _ = make_inputs()
+    with pytest.raises(ValueError, match="pose"):
+        total(batch, depth, None, LossConfig())
+
+
+def test_total_stereo_off_gives_zero_ap_and_lr_and_left_smoothness_only():
+    batch, depth, pose = make_inputs()
+    cfg = LossConfig(use_stereo=False, smooth_edge_aware=False)
+    terms = total(batch, depth, pose, cfg)
+    assert terms["ap"].item() == 0.0 and terms["lr"].item() == 0.0 and terms["vs"] > 0
+    torch.testing.assert_close(terms["smooth"], sum(smoothness_per_scale(depth, batch, cfg, with_right=False)))
+
+
+def test_total_mask_off_gives_zero_reg_and_unmasked_vs():
+    batch, depth, pose = make_inputs()
+    off = total(batch, depth, pose, LossConfig(use_mask=False))
+    assert off["reg"].item() == 0.0
+    ones = PoseMaskOutput(pose.pose, [torch.ones_like(m) for m in pose.masks])
+    on_with_ones = total(batch, depth, ones, LossConfig(use_mask=True))
+    torch.testing.assert_close(off["vs"], on_with_ones["vs"])
+    assert on_with_ones["reg"].item() == pytest.approx(0.0, abs=1e-6)
+    # Masks below one lower the masked error (eq. 9) and cost L_reg.
+    masked = total(batch, depth, pose, LossConfig(use_mask=True))
+    assert masked["vs"] < off["vs"] and masked["reg"] > 0
+    # A pose network without a mask head: no reg either.
+    no_head = total(batch, depth, PoseMaskOutput(pose.pose, None), LossConfig(use_mask=True))
+    assert no_head["reg"].item() == 0.0
+    torch.testing.assert_close(no_head["vs"], off["vs"])
+
+
+@pytest.mark.parametrize("rule", ["constant", "inverse"])
+@pytest.mark.parametrize("use_stereo", [True, False])
+def test_total_smoothness_scale_rule(rule, use_stereo):
+    """``"inverse"`` weights scale r by lambda_s / 2^r, ``"constant"`` by lambda_s (sec. III-C vs IV-A)."""
+    batch, depth, pose = make_inputs()
+    cfg = LossConfig(smooth_scale_rule=rule, smooth_edge_aware=False, lambda_s=0.3, use_stereo=use_stereo)
+    terms = total(batch, depth, pose, cfg)
+    per_scale = smoothness_per_scale(depth, batch, cfg, with_right=use_stereo)
+    weights = [cfg.lambda_s / 2 ** r if rule == "inverse" else cfg.lambda_s for r in range(4)]
+    expected = sum(w * s for w, s in zip(weights, per_scale))
+    torch.testing.assert_close(terms["total"] - terms["syth"] - cfg.lambda_e * terms["reg"], expected,
+                               rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(terms["smooth"], sum(per_scale), rtol=1e-5, atol=1e-6)
+
+
+def test_total_scale_modes_agree_at_full_resolution_and_differ_below():
+    batch, depth, pose = make_inputs()
+    up = total(batch, depth, pose, LossConfig(scale_mode="upsample"))
+    down = total(batch, depth, pose, LossConfig(scale_mode="downscale"))
+    assert torch.isfinite(up["total"]) and torch.isfinite(down["total"])
+    assert abs(up["ap"].item() - down["ap"].item()) > 1e-4  # the setting does something
+    only_full = DepthOutput(depth.disp_left[:1], depth.disp_right[:1])
+    one_mask = PoseMaskOutput(pose.pose, pose.masks[:1])
+    a = total(batch, only_full, one_mask, LossConfig(scale_mode="upsample"))
+    b = total(batch, only_full, one_mask, LossConfig(scale_mode="downscale"))
+    for name in ("vs", "ap", "lr"):
+        torch.testing.assert_close(a[name], b[name])
+
+
+def test_total_rejects_bad_smooth_order():
+    batch, depth, pose = make_inputs()
+    with pytest.raises(ValueError, match="order"):
+        total(batch, depth, pose, LossConfig(smooth_order=3))
+
+
+@pytest.mark.parametrize("kwargs,field", [
+    ({"smooth_scale_rule": "linear"}, "smooth_scale_rule"),
+    ({"scale_mode": "bilinear"}, "scale_mode"),
+    ({"use_temporal": False, "use_stereo": False}, "use_temporal"),
+])
+def test_loss_config_validation(kwargs, field):
+    with pytest.raises(ValueError, match=field):
+        LossConfig(**kwargs)
+
+
+# ================================================================================================
+# Disparity consensus on the procedural world (exact depth, poses and images)
+
+CH, CW = 64, 192
+
+
+@pytest.fixture(scope="module")
+def snippet():
+    """Left t-1, t, t+1, right t, exact disparities (fractions of width) and true poses T_src_tgt."""
+    from vdepth.synthetic import render_sequence
+
+    seq = render_sequence(n_frames=12, height=CH, width=CW, seed=0, frames=[4, 5, 6])
+
+    def img(a):
+        return torch.from_numpy(np.ascontiguousarray(a)).float().permute(2, 0, 1)
+
+    f, b = float(seq.K[0, 0]), float(seq.baseline_m)
+    batch = {"tgt": img(seq.image_02[1])[None], "srcs": torch.stack([img(seq.image_02[0]), img(seq.image_02[2])])[None],
+             "right": img(seq.image_03[1])[None], "K": torch.from_numpy(seq.K).float()[None],
+             "baseline": torch.tensor([b])}
+    # Eq. 1 as a fraction of the width: d / W = f b / (z W).
+    disp_l = f * b / (torch.from_numpy(seq.depth_02[1]).float()[None, None] * CW)
+    disp_r = f * b / (torch.from_numpy(seq.depth_03[1]).float()[None, None] * CW)
+    T = np.stack([seq.T_src_tgt(0, 1), seq.T_src_tgt(2, 1)])
+    pose = geometry.mat2pose_vec(torch.from_numpy(T)).float()[None]  # 1 x 2 x 6
+    return batch, disp_l, disp_r, pose
+
+
+def pyramid(d):
+    H, W = d.shape[-2:]
+    return [d] + [F.interpolate(d, size=(H // 2 ** i, W // 2 ** i), mode="area") for i in range(1, 4)]
+
+
+def consensus_terms(snippet, disp_l, disp_r, pose=None, scale_mode="upsample"):
+    batch, _, _, true_pose = snippet
+    pose = true_pose if pose is None else pose
+    depth = DepthOutput(pyramid(disp_l), pyramid(disp_r))
+    return total(batch, depth, PoseMaskOutput(pose, None), LossConfig(use_mask=False, scale_mode=scale_mode))
+
+
+@pytest.mark.parametrize("scale_mode,vs_factor,ap_factor", [("upsample", 0.6, 0.5), ("downscale", 0.85, 0.6)])
+def test_exact_disparity_and_pose_beat_a_wrong_constant_disparity(snippet, scale_mode, vs_factor, ap_factor):
+    """Measured (64 x 192, 4 scales summed, upsample): exact vs 0.13, ap 0.12; the median constant
+    disparity vs 0.28, ap 0.38. In "downscale" mode the coarse scales compare bilinearly downscaled
+    images, which alias, so the margin is smaller (exact vs 0.22 against 0.27-0.33)."""
+    _, disp_l, disp_r, _ = snippet
+    good = consensus_terms(snippet, disp_l, disp_r, scale_mode=scale_mode)
+    for value in (0.005, float(disp_l.median()), 0.1):
+        c = torch.full_like(disp_l, value)
+        bad = consensus_terms(snippet, c, c, scale_mode=scale_mode)
+        assert good["vs"] < vs_factor * bad["vs"], f"vs: exact {good['vs'].item():.4f} vs constant {value}: {bad['vs'].item():.4f}"
+        assert good["ap"] < ap_factor * bad["ap"], f"ap: exact {good['ap'].item():.4f} vs constant {value}: {bad['ap'].item():.4f}"
+
+
+def test_the_left_disparity_drives_both_warps(snippet):
+    """Disparity consensus: vs depends on the left disparity only (through z = f b / d), and the
+    same left disparity drives the stereo warp of eq. 2; the right disparity does not enter vs."""
+    _, disp_l, disp_r, pose = snippet
+    wrong = torch.full_like(disp_l, float(disp_l.median()))
+    exact = consensus_terms(snippet, disp_l, disp_r)
+    wrong_left = consensus_terms(snippet, wrong, disp_r)
+    wrong_right = consensus_terms(snippet, disp_l, wrong)
+    assert wrong_left["vs"] > 1.5 * exact["vs"] and wrong_left["ap"] > 1.5 * exact["ap"]
+    torch.testing.assert_close(wrong_right["vs"], exact["vs"])  # the right disparity is not in eq. 7
+    assert wrong_right["ap"] > exact["ap"]
+    # With the exact disparity, a wrong (zero) motion spoils vs but not the stereo terms.
+    no_motion = consensus_terms(snippet, disp_l, disp_r, pose=torch.zeros_like(pose))
+    assert no_motion["vs"] > 2 * exact["vs"]
+    torch.testing.assert_close(no_motion["ap"], exact["ap"])
