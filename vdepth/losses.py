@@ -170,9 +170,11 @@ class LossConfig:
 
 
 def _resize(x: torch.Tensor, hw: tuple[int, int]) -> torch.Tensor:
+    """Bilinear resize; anti-aliased when shrinking, so coarse-scale images do not alias."""
     if tuple(x.shape[-2:]) == tuple(hw):
         return x
-    return F.interpolate(x, size=hw, mode="bilinear", align_corners=False)
+    shrink = hw[0] < x.shape[-2] or hw[1] < x.shape[-1]
+    return F.interpolate(x, size=hw, mode="bilinear", align_corners=False, antialias=shrink)
 
 
 def total(batch: dict, depth: DepthOutput, pose: PoseMaskOutput | None, cfg: LossConfig) -> dict[str, torch.Tensor]:

@@ -174,7 +174,8 @@ class DepthNet(nn.Module):
             if j < self.n_levels - 1:
                 parts.append(feats[self.n_levels - 2 - j])
             if disp is not None:
-                parts.append(F.interpolate(disp, scale_factor=2, mode="bilinear", align_corners=False))
+                coarse_disp = disp.detach() if self.residual == "detach" else disp
+                parts.append(F.interpolate(coarse_disp, scale_factor=2, mode="bilinear", align_corners=False))
             x = iconv(torch.cat(parts, dim=1))
             res_index = self.n_levels - 1 - j
             if res_index < 4:
