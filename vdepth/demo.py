@@ -83,7 +83,7 @@ def prepare_data(cfg, kind: str) -> dict:
         workers = max(1, min(2, os.cpu_count() or 1, d.synthetic_drives)) if big else 1
         t0 = time.time()
         synthetic.make_world(root, n_drives=d.synthetic_drives, n_frames=d.synthetic_frames,
-                             height=d.synthetic_height, width=d.synthetic_width, seed=cfg.runtime.seed,
+                             height=d.synthetic_height, width=d.synthetic_width, seed=d.synthetic_seed,
                              workers=workers)
         seconds = time.time() - t0
     else:
