@@ -433,7 +433,7 @@ def test_kitti_subset_preset_datasets(tmp_path):
     assert len(val) == 19  # val_gt_only: targets 2, 4, ..., 38 (the frames with a Velodyne scan)
     assert [train._snippet_info(val, i)[1][1] for i in (0, 18)] == ["0000000002", "0000000038"]
     item = val[0]  # the LiDAR clip has no right camera: temporal photometric error and depth metrics only
-    assert "right" not in item and item["tgt"].shape == (3, 128, 384) and item["gt_depth"].shape == (1, 375, 1242)
+    assert "right" not in item and item["tgt"].shape == (3, cfg.data.height, cfg.data.width) and item["gt_depth"].shape == (1, 375, 1242)
     assert (item["gt_depth"] > 0).sum() > 1000
     assert torch.allclose(item["K"][0, 0], item["focal"]) and 0.5 < float(item["baseline"]) < 0.6
 
