@@ -159,7 +159,8 @@ def test_interrupted_training_resumes_from_last_pt_with_the_budget_left(tmp_path
     results = demo.run_demo(out, data="synthetic", overrides=TINY)
     (budget, resume), = budgets
     spent = torch.load(out / "train" / "last.pt", weights_only=True)["elapsed_s"]
-    assert resume == "last" and 0 < budget < 300.0  # the preset's 5 minutes minus the seconds of the first run
+    preset_budget = train.load_config(REPO / "configs" / "synthetic_cpu.toml").optim.time_budget_s
+    assert resume == "last" and 0 < budget < preset_budget  # the preset's budget minus the seconds of the first run
     assert results["train"]["step"] == 2 and results["train"]["resumed_from_step"] == 1
     assert results["train"]["train_seconds"] == pytest.approx(spent)
     steps = [r["step"] for r in map(json.loads, (out / "train" / "train_log.jsonl").read_text().splitlines())
