@@ -30,7 +30,6 @@ import argparse
 import json
 import os
 import sys
-import tempfile
 from pathlib import Path
 from typing import Iterable, Sequence
 
@@ -40,6 +39,7 @@ import torch.nn.functional as F
 
 from .geometry import check_shape
 from .nets import disparity_to_depth_m
+from .atomic import atomic_write_text
 
 __all__ = [
     "METRIC_NAMES",
@@ -662,19 +662,8 @@ def format_table(mean: dict, markdown: bool = False) -> str:
 
 
 def write_json_atomic(obj, path) -> None:
-    """Write ``obj`` as JSON to ``path`` through a temporary file in the same folder and ``os.replace``."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w") as fh:
-            json.dump(obj, fh, indent=1)
-            fh.write("\n")
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    """Write ``obj`` as indented JSON to ``path`` atomically."""
+    atomic_write_text(path, json.dumps(obj, indent=1) + "\n")
 
 
 def _config_get(config, key, default=None):

@@ -30,6 +30,7 @@ import torch
 import torch.nn.functional as F
 
 from .evaluate import DEFAULT_POST_PROCESS, POST_PROCESS_MODES, config_input_size, predict_disparity, resize_image
+from .atomic import atomic_write_bytes
 
 __all__ = [
     "IMAGE_EXTENSIONS",
@@ -201,17 +202,7 @@ def predict_frame(depth_net: torch.nn.Module, image: np.ndarray, height: int, wi
     return disp_np, depth
 
 
-def _atomic_write(path: Path, data: bytes) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(data)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+_atomic_write = atomic_write_bytes
 
 
 def _write_png(path: Path, rgb: np.ndarray) -> None:

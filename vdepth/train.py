@@ -60,6 +60,7 @@ from .losses import LossConfig, photometric_error, stereo_appearance, total
 from .nets import DepthNet, DepthOutput, PoseMaskNet, PoseMaskOutput, disparity_to_depth_m
 from .geometry import pose_vec2mat
 from .warp import inverse_warp
+from .atomic import atomic_path, atomic_write_text
 
 __all__ = [
     "DataConfig", "ModelConfig", "OptimConfig", "RuntimeConfig", "Config", "ConfigError",
@@ -773,20 +774,12 @@ def _train_step(ddp, module, params, optimizer, batch, n_chunks, grad_clip, stop
 # Checkpoints
 # ============================================================================================
 
-def _atomic_write_text(path: Path, text: str) -> None:
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    tmp.write_text(text, encoding="utf-8")
-    os.replace(tmp, path)
+_atomic_write_text = atomic_write_text
 
 
 def _atomic_save(obj, path: Path) -> None:
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    torch.save(obj, tmp)
-    os.replace(tmp, path)
+    with atomic_path(path) as tmp:
+        torch.save(obj, tmp)
 
 
 def _rng_state() -> dict:
