@@ -682,6 +682,30 @@ def config_input_size(config) -> tuple[int | None, int | None]:
     return (int(h) if h else None), (int(w) if w else None)
 
 
+def load_for_inference(checkpoint, device=None, height=None, width=None):
+    """The depth network of ``checkpoint`` on ``device`` and the input size to run it at.
+
+    ``height``/``width`` default to the training size in the checkpoint's config. Returns
+    ``(net, config, height, width)``; a missing or unreadable checkpoint, or no size anywhere, raises
+    ``ValueError`` with a message naming the file. Shared by ``vdepth evaluate`` and ``vdepth predict``.
+    """
+    from .train import load_depth_net
+
+    ckpt = Path(checkpoint)
+    if not ckpt.is_file():
+        raise ValueError(f"checkpoint {ckpt} not found")
+    try:
+        net, config = load_depth_net(ckpt)
+    except (OSError, ValueError) as exc:
+        raise ValueError(str(exc)) from exc
+    net = net.to(torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu")))
+    cfg_h, cfg_w = config_input_size(config)
+    height, width = height or cfg_h, width or cfg_w
+    if not height or not width:
+        raise ValueError(f"{ckpt}: the checkpoint's config has no height/width; pass --height and --width")
+    return net, config, int(height), int(width)
+
+
 def add_cli_arguments(parser: argparse.ArgumentParser) -> None:
     """Arguments of ``vdepth evaluate``."""
     parser.add_argument("--checkpoint", required=True, help="checkpoint (.pt) written by vdepth train")
@@ -709,26 +733,13 @@ def add_cli_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run_cli(args: argparse.Namespace) -> int:
     """``vdepth evaluate``: print a table of the metrics and optionally write them as JSON."""
-    from .train import load_depth_net
-
     if args.median_scaling and args.metric_only:
         print("vdepth evaluate: --median-scaling and --metric-only exclude each other", file=sys.stderr)
         return 2
-    ckpt = Path(args.checkpoint)
-    if not ckpt.is_file():
-        print(f"vdepth evaluate: checkpoint {ckpt} not found", file=sys.stderr)
-        return 2
     try:
-        net, config = load_depth_net(ckpt)
-    except (OSError, ValueError) as exc:
+        net, config, height, width = load_for_inference(args.checkpoint, args.device, args.height, args.width)
+    except ValueError as exc:
         print(f"vdepth evaluate: {exc}", file=sys.stderr)
-        return 2
-    device = torch.device(args.device or ("cuda" if torch.cuda.is_available() else "cpu"))
-    net = net.to(device)
-    cfg_h, cfg_w = config_input_size(config)
-    height, width = args.height or cfg_h, args.width or cfg_w
-    if not height or not width:
-        print("vdepth evaluate: the checkpoint's config has no height/width; pass --height and --width", file=sys.stderr)
         return 2
     scaling = True if args.median_scaling else (False if args.metric_only else "both")
     try:
@@ -739,7 +750,7 @@ def run_cli(args: argparse.Namespace) -> int:
     except (OSError, ValueError) as exc:  # missing data, drives or split frames; no ground truth
         print(f"vdepth evaluate: {exc}", file=sys.stderr)
         return 2
-    result["settings"]["checkpoint"] = str(ckpt)
+    result["settings"]["checkpoint"] = str(args.checkpoint)
     s = result["settings"]
     print(f"{s['n_frames']} frames of {', '.join(s['drives'])}; input {s['width']}x{s['height']}; "
           f"post-processing {s['post_process']}; crop {s['crop']}")
@@ -750,13 +761,13 @@ def run_cli(args: argparse.Namespace) -> int:
     if args.pose:
         from .train import build_models, load_checkpoint
 
-        state = load_checkpoint(ckpt).get("pose_net")
+        state = load_checkpoint(args.checkpoint).get("pose_net")
         _, pose_net = build_models(config)
         if state is None or pose_net is None:
             print("vdepth evaluate: --pose: the checkpoint has no pose network", file=sys.stderr)
             return 2
         pose_net.load_state_dict(state)
-        result["pose"] = evaluate_pose(pose_net.to(device), args.data, drives=args.drives, height=int(height),
+        result["pose"] = evaluate_pose(pose_net.to(next(net.parameters()).device), args.data, drives=args.drives, height=int(height),
                                        width=int(width), snippet_length=5, max_snippets=args.max_frames)
         p = result["pose"]
         print(f"pose ATE (5-frame snippets, scale-aligned): {p['mean']:.4f} +- {p['std']:.4f} over {p['n']} snippets")

@@ -29,7 +29,8 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from .evaluate import DEFAULT_POST_PROCESS, POST_PROCESS_MODES, config_input_size, predict_disparity, resize_image
+from .evaluate import (DEFAULT_POST_PROCESS, POST_PROCESS_MODES, load_for_inference,
+                       predict_disparity, resize_image)
 from .atomic import atomic_write_bytes
 
 __all__ = [
@@ -324,24 +325,12 @@ def add_cli_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run_cli(args: argparse.Namespace) -> int:
     """``vdepth predict``: returns 0 on success, 2 on bad input (with a message on stderr)."""
-    from .train import load_depth_net
-
     ckpt = Path(args.checkpoint)
-    if not ckpt.is_file():
-        print(f"vdepth predict: checkpoint {ckpt} not found", file=sys.stderr)
-        return 2
     try:
         list_inputs(args.input)
-    except InputError as exc:
+        net, config, height, width = load_for_inference(ckpt, args.device, args.height, args.width)
+    except (InputError, ValueError) as exc:
         print(f"vdepth predict: {exc}", file=sys.stderr)
-        return 2
-    net, config = load_depth_net(ckpt)
-    device = torch.device(args.device or ("cuda" if torch.cuda.is_available() else "cpu"))
-    net = net.to(device)
-    cfg_h, cfg_w = config_input_size(config)
-    height, width = args.height or cfg_h, args.width or cfg_w
-    if not height or not width:
-        print("vdepth predict: the checkpoint's config has no height/width; pass --height and --width", file=sys.stderr)
         return 2
     camera = None
     if not args.no_depth and (args.focal is None or args.baseline is None):
