@@ -588,3 +588,23 @@ def test_the_left_disparity_drives_both_warps(snippet):
     no_motion = consensus_terms(snippet, disp_l, disp_r, pose=torch.zeros_like(pose))
     assert no_motion["vs"] > 2 * exact["vs"]
     torch.testing.assert_close(no_motion["ap"], exact["ap"])
+
+
+@pytest.mark.parametrize("scale_mode", ["upsample", "downscale"])
+def test_total_lr_units_width_divides_each_scale_by_its_width(scale_mode):
+    """lr_units="width" (default) is eq. 3 on width fractions: each scale's pixel term over its width."""
+    batch, depth, pose = make_inputs()
+    W = batch["tgt"].shape[-1]
+    px = total(batch, depth, pose, LossConfig(scale_mode=scale_mode, lr_units="pixels"))["lr"]
+    frac = total(batch, depth, pose, LossConfig(scale_mode=scale_mode))["lr"]
+    expected = 0.0
+    for dl, dr in zip(depth.disp_left, depth.disp_right):
+        if scale_mode == "upsample":
+            dl, dr = (torch.nn.functional.interpolate(d, size=(batch["tgt"].shape[-2], W), mode="bilinear",
+                                                      align_corners=False) for d in (dl, dr))
+        w = dl.shape[-1]
+        expected = expected + lr_consistency(dl * w, dr * w) / w
+    torch.testing.assert_close(frac, expected)
+    assert px > 10 * frac  # in pixels the same disagreement weighs w times more
+    with pytest.raises(ValueError, match="lr_units"):
+        LossConfig(lr_units="metres")

@@ -4,6 +4,15 @@ Every term returns a scalar averaged over pixels (and over the batch), so that w
 depend on the image size. Images are ``B x 3 x H x W`` in [0, 1]; disparities passed to the
 stereo terms are in *pixels* of the image they belong to (see ``geometry``).
 
+Units of L_lr (eq. 3). The paper does not say; monodepth's code, whose weights the paper takes
+(lambda_c = 0.5 against lambda_a = 0.5), compares disparities as *fractions of image width*. In
+pixels the same term is ``w`` times larger (320x at 320 px wide) and its L1 gradient, a sign per
+pixel, swamps the photometric one: measured on the KITTI subset, the disparity did not leave its
+initial value in 160 steps (stereo only, 192x64), and moved onto the SGBM disparity of the training
+frames in the same 160 steps with the term in width fractions or switched off. So :func:`total`
+divides by the scale's width by default (``LossConfig.lr_units = "width"``); ``"pixels"`` keeps the
+literal reading.
+
 Photometric error: the paper uses L1 (``ssim_weight=0``); ``ssim_weight=alpha`` mixes in SSIM as
 monodepth does, ``alpha (1 - SSIM) / 2 + (1 - alpha) |a - b|``.
 Taught in ``01_stereo_geometry`` (eq. 2-3), ``02_ego_motion_warping`` (eq. 7),
@@ -159,12 +168,15 @@ class LossConfig:
     use_mask: bool = True           # explainability mask in eq. 9 with L_reg
     scale_mode: str = "upsample"    # "upsample": disparities upsampled to full resolution; "downscale": images and K downscaled
     padding_mode: str = "border"    # grid_sample padding for both warps
+    lr_units: str = "width"         # L_lr's disparity unit: "width" (fractions of image width, monodepth's code, which lambda_c = 0.5 comes from) or "pixels"
 
     def __post_init__(self):
         if self.smooth_scale_rule not in ("constant", "inverse"):
             raise ValueError(f"LossConfig.smooth_scale_rule: expected 'constant' or 'inverse', got {self.smooth_scale_rule!r}")
         if self.scale_mode not in ("upsample", "downscale"):
             raise ValueError(f"LossConfig.scale_mode: expected 'upsample' or 'downscale', got {self.scale_mode!r}")
+        if self.lr_units not in ("width", "pixels"):
+            raise ValueError(f"LossConfig.lr_units: expected 'width' or 'pixels', got {self.lr_units!r}")
         if not (self.use_temporal or self.use_stereo):
             raise ValueError("LossConfig: at least one of use_temporal and use_stereo must be true")
 
@@ -210,7 +222,9 @@ def total(batch: dict, depth: DepthOutput, pose: PoseMaskOutput | None, cfg: Los
         dl_px, dr_px = dl * w, dr * w
         if cfg.use_stereo:
             terms["ap"] = terms["ap"] + stereo_appearance(img_l, img_r, dl_px, dr_px, cfg.ssim_weight, cfg.padding_mode)
-            terms["lr"] = terms["lr"] + lr_consistency(dl_px, dr_px, cfg.padding_mode)
+            # L1 is homogeneous: dividing by w gives eq. 3 on width fractions (lr_units "width")
+            l_lr = lr_consistency(dl_px, dr_px, cfg.padding_mode)
+            terms["lr"] = terms["lr"] + (l_lr / w if cfg.lr_units == "width" else l_lr)
         if cfg.use_temporal:
             depth_m = disparity_to_depth_m(dl, K_r[:, 0, 0], baseline)
             warped = [inverse_warp(img_s[:, s], depth_m, T, K_r, cfg.padding_mode)[0] for s, T in enumerate(T_src_tgt)]
