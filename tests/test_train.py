@@ -429,7 +429,11 @@ def test_torchrun_two_processes_through_the_cli(tmp_path):
 def test_kitti_subset_preset_datasets(tmp_path):
     cfg = train.load_config(REPO / "configs" / "kitti_subset_cpu.toml", [f"runtime.out_dir={tmp_path}"])
     tr, val = train.build_datasets(cfg)
-    assert len(tr) == 106 and {tr.snippet_info(i)[0].split("/")[-1] for i in range(len(tr))} == {"2011_09_26_drive_0001_sync"}
+    assert len(tr) == 90 and {train._snippet_info(tr, i)[0].split("/")[-1] for i in range(len(tr))} == {"2011_09_26_drive_0001_sync"}
+    held = train.build_holdout_dataset(cfg)  # data.holdout_frames = 16: frames 92-107, targets 93-106
+    assert [train._snippet_info(held, i)[1][1] for i in (0, len(held) - 1)] == ["0000000093", "0000000106"]
+    assert max(int(f) for i in range(len(tr)) for f in train._snippet_info(tr, i)[1]) == 91
+    assert "right" in held[0]
     assert len(val) == 19  # val_gt_only: targets 2, 4, ..., 38 (the frames with a Velodyne scan)
     assert [train._snippet_info(val, i)[1][1] for i in (0, 18)] == ["0000000002", "0000000038"]
     item = val[0]  # the LiDAR clip has no right camera: temporal photometric error and depth metrics only
@@ -456,3 +460,23 @@ def test_split_files_select_the_listed_targets(tmp_path, tiny_world):
     assert sorted(train._snippet_info(tr, i)[1][1] for i in range(len(tr))) == ["0000000002", "0000000004"]
     assert [train._snippet_info(val, i) for i in range(len(val))] == [
         (f"2000_01_01/{drives[1]}", ["0000000002", "0000000003", "0000000004"])]
+
+
+def test_holdout_frames_are_disjoint_from_training_and_validated(tmp_path, tiny_world):
+    """data.holdout_frames: the drive's last frames form a stereo held-out set; no training snippet
+    shares a frame with them (snippets straddling the cut are dropped), and fit logs them as holdout_*."""
+    cfg = world_config(tmp_path / "run", tiny_world, **{"data.holdout_frames": 3, "optim.max_steps": 2,
+                                                        "runtime.val_every_epochs": 1})
+    tr, _ = train.build_datasets(cfg)
+    held = train.build_holdout_dataset(cfg)
+    train_frames = {f for i in range(len(tr)) for f in train._snippet_info(tr, i)[1]}
+    held_frames = {f for i in range(len(held)) for f in train._snippet_info(held, i)[1]}
+    assert sorted(train_frames) == ["0000000000", "0000000001", "0000000002"]
+    assert sorted(held_frames) == ["0000000003", "0000000004", "0000000005"]
+    assert "right" in held[0] and held[0]["tgt"].shape == tr[0]["tgt"].shape
+    assert train.build_holdout_dataset(world_config(tmp_path / "b", tiny_world)) is None
+    with pytest.raises(train.ConfigError, match="holdout_frames"):
+        train.build_holdout_dataset(world_config(tmp_path / "c", tiny_world, **{"data.holdout_frames": 2}))
+    train.fit(cfg, train_dataset=FakeSnippets(4))  # one training snippet is less than a batch of 2
+    val = [r for r in read_log(tmp_path / "run" / "train_log.jsonl") if r["kind"] == "val"]
+    assert val and all(r["holdout_photo_stereo"] > 0 and r["holdout_photo_temporal"] > 0 for r in val)

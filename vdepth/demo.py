@@ -211,11 +211,13 @@ def make_figures(cfg, evaluation: dict, train_rec: dict, out: Path, n_examples: 
             viz.save_figure(fig, out / "loss_curves.png")
             figures["loss_curves"] = "loss_curves.png"
         val_recs = [r for r in records if r.get("kind") == "val"]
-        val_keys = [k for k in ("abs_rel", "abs_rel_med", "photometric", "photo_temporal", "photo_stereo")
+        val_keys = [k for k in ("abs_rel", "abs_rel_med", "photometric", "photo_temporal", "photo_stereo",
+                                "holdout_photo_stereo", "holdout_photo_temporal")
                     if any(k in r for r in val_recs)]
         if val_recs and val_keys:
             fig = viz.plot_loss_curves(val_recs, keys=val_keys)
-            fig.axes[0].set_title("validation on the held-out drive (abs_rel: metric; _med: median-scaled)", fontsize=8)
+            fig.axes[0].set_title("validation (abs_rel: metric; _med: median-scaled; holdout_: end of the training drive)",
+                                  fontsize=8)
             viz.save_figure(fig, out / "val_curves.png")
             figures["val_curves"] = "val_curves.png"
     samples = sorted((Path(train_rec["log_path"]).parent / "samples").glob("disp_step*.png"))
@@ -309,8 +311,9 @@ def write_report(out: Path, results: dict) -> str:
                              "resolution. Watch the upper part of the image: a band saturated at the largest disparity "
                              "is the failure GUIDE sec. 8 describes.",
                 "loss_curves": "Training loss per term of eq. 11 from train_log.jsonl (unweighted, summed over scales).",
-                "val_curves": "Held-out metrics at each validation (the evaluation drive itself, so they are not "
-                              "used to pick the evaluated checkpoint unless --checkpoint best).",
+                "val_curves": "Held-out metrics at each validation: on the evaluation drive itself (so they are not "
+                              "used to pick the evaluated checkpoint unless --checkpoint best) and, as holdout_*, on "
+                              "the held-out end of the training drive (data.holdout_frames).",
                 "training_sample": "fit()'s last disparity sample of a fixed validation frame."}
     L += ["## Figures", ""]
     for name, file in figs.items():

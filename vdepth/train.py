@@ -9,7 +9,8 @@ What a run writes under ``runtime.out_dir``: ``train_log.jsonl``, one JSON objec
 ``"kind": "train"`` records hold ``step``, ``epoch``, every term of :func:`vdepth.losses.total` by its
 name (``vs``, ``ap``, ``lr`` -- the L_lr term --, ``smooth``, ``reg``, ``syth``, ``total``; unweighted
 sums over scales except ``total``), ``learning_rate``, ``seconds``, ``samples_per_s``, ``nonfinite_steps``;
-``"val"`` records hold what :func:`validate` returns; ``"nonfinite"`` records name the bad terms.
+``"val"`` records hold what :func:`validate` returns (for ``data.holdout_frames``, also its numbers on
+the held-out end of the training drives, prefixed ``holdout_``); ``"nonfinite"`` records name the bad terms.
 Also ``last.pt`` and ``best.pt`` (written atomically; best by ``abs_rel`` when ground truth exists,
 else the validation loss, else the photometric error), ``samples/disp_stepNNNNNNN.png`` (a fixed
 validation frame above its colourised disparity), ``config.toml`` (the resolved config) and, when
@@ -98,6 +99,7 @@ class DataConfig:
     val_fraction: float = 0.1        # with no val_drives/val_split: the last fraction of the training snippets is held out (0 = no validation)
     val_max_snippets: int = 0        # validate on at most this many snippets, evenly spaced (0 = all)
     val_gt_only: bool = False        # validate only on snippets whose target has depth ground truth (LiDAR or exact)
+    holdout_frames: int = 0          # the last N frames of each training drive are not trained on and are validated as a second, stereo set ("holdout_" keys); 0 = none
     height: int = 128                # training height in pixels (multiples of 64 avoid DepthNet's padding)
     width: int = 416                 # training width in pixels
     snippet_length: int = 3          # frames per snippet, target in the middle (sec. IV-A: 3)
@@ -105,6 +107,8 @@ class DataConfig:
     min_motion: float | None = None  # drop snippets whose median optical flow is below this (px at training size); None = keep all
     train_fraction: float = 1.0      # seeded fraction of training snippets kept (the paper's "3/5 of the data")
     augment: bool = True             # sec. IV-A: flip swapping the cameras (p 0.5) and colour jitter (p 0.5)
+    zoom_prob: float = 0.0           # with augment: probability of a random zoom-in crop, K rescaled (not in the paper; vdepth.data.augment)
+    zoom_max: float = 1.3            # largest zoom factor (window 1/zoom_max of the image)
     cache: bool = True               # keep decoded, resized frames in memory
     on_error: str = "raise"          # "raise" on a bad snippet, or "skip" it (and report how many)
     synthetic_dir: str = ""          # where root="synthetic" writes its world; "" = <out_dir>/synthetic_world
@@ -116,11 +120,15 @@ class DataConfig:
 
     def __post_init__(self):
         _check("data", height=(self.height, 1), width=(self.width, 1), snippet_length=(self.snippet_length, 3),
-               val_max_snippets=(self.val_max_snippets, 0), synthetic_drives=(self.synthetic_drives, 1),
+               val_max_snippets=(self.val_max_snippets, 0), holdout_frames=(self.holdout_frames, 0),
+               synthetic_drives=(self.synthetic_drives, 1),
                synthetic_frames=(self.synthetic_frames, 3))
         _check_choice("data.on_error", self.on_error, ("raise", "skip"))
         if not 0.0 <= self.val_fraction < 1.0:
             raise ValueError(f"data.val_fraction: expected a fraction in [0, 1), got {self.val_fraction}")
+        if not 0.0 <= self.zoom_prob <= 1.0 or self.zoom_max < 1.0:
+            raise ValueError(f"data.zoom_prob, data.zoom_max: expected a probability and a factor >= 1, got "
+                             f"{self.zoom_prob}, {self.zoom_max}")
         if not 0.0 < self.train_fraction <= 1.0:
             raise ValueError(f"data.train_fraction: expected a fraction in (0, 1], got {self.train_fraction}")
 
@@ -135,6 +143,7 @@ class ModelConfig:
     n_levels: int = 6                # stride-2 encoder stages of DepthNet (inputs padded to multiples of 2^n_levels)
     with_mask: bool = True           # explainability decoder of PoseMaskNet (built only when loss.use_temporal and loss.use_mask)
     pose_scale: float = 0.01         # PoseMaskNet output scale (SfMLearner's 0.01: near-identity motion at start)
+    translation_scale: float = 0.0   # scale of the translation alone, metres per raw unit (0 = pose_scale; see nets.PoseMaskNet)
     residual: str = "none"           # "none": DispNetS heads (the paper); "detach"/"full": finer scales refine the up-sampled coarser logits (see nets.DepthNet)
     coord_channel: bool = False      # feed the normalised image row as a 4th input channel (not in the paper; see nets.DepthNet)
 
@@ -488,6 +497,23 @@ def _gt_subset(ds, drives_by_name: dict):
     return Subset(ds, keep)
 
 
+def _split_holdout(ds, drives_by_name: dict, n_frames: int):
+    """``(train part, holdout part)`` of ``ds``: snippets lying wholly before / wholly inside the last
+    ``n_frames`` frames of their drive. A snippet that straddles the cut is in neither, so the two
+    parts share no frame."""
+    before, inside = [], []
+    for i in range(len(ds)):
+        rel, ids = _snippet_info(ds, i)
+        frames = drives_by_name[rel.split("/")[-1]].frames
+        cut = len(frames) - n_frames
+        first, last = frames.index(ids[0]), frames.index(ids[-1])
+        if last < cut:
+            before.append(i)
+        elif first >= cut:
+            inside.append(i)
+    return Subset(ds, before), Subset(ds, inside)
+
+
 def _even_subset(ds, n: int):
     if n <= 0 or len(ds) <= n:
         return ds
@@ -546,9 +572,14 @@ def build_datasets(cfg: Config) -> tuple[Dataset, Dataset | None]:
     static = _expand_path(d.static_frames, "data.static_frames") if d.static_frames else None
     train = SnippetDataset(root, drives=train_drives, static_frames=static, min_motion=d.min_motion,
                            train_fraction=d.train_fraction, seed=cfg.runtime.seed,
-                           augment=Augment() if d.augment else None, **common)
+                           augment=Augment(zoom_prob=d.zoom_prob, zoom=(1.0, d.zoom_max)) if d.augment else None,
+                           **common)
     if train_targets is not None:
         train = _filter_targets(train, train_targets, f"data.train_split {d.train_split}")
+    if d.holdout_frames:
+        train, _ = _split_holdout(train, by_name, d.holdout_frames)
+        if not len(train):
+            raise ConfigError(f"data.holdout_frames: {d.holdout_frames} leaves no training snippet in {train_drives}")
 
     val = None
     if val_drives:
@@ -579,6 +610,27 @@ def build_datasets(cfg: Config) -> tuple[Dataset, Dataset | None]:
     if val is not None:
         val = _even_subset(val, d.val_max_snippets)
     return train, val
+
+
+def build_holdout_dataset(cfg: Config) -> Dataset | None:
+    """The snippets of the last ``data.holdout_frames`` frames of each training drive, not augmented
+    (None when ``holdout_frames`` is 0). :func:`build_datasets` leaves them, and every snippet that
+    shares a frame with them, out of training. Validated with the stereo photometric error of eq. 2,
+    since these frames have a right image, under the ``holdout_`` keys (``05_training``)."""
+    from .data.kitti import find_drives
+    from .data.snippets import SnippetDataset
+
+    d = cfg.data
+    if not d.holdout_frames:
+        return None
+    train, _ = build_datasets(dataclasses.replace(cfg, data=dataclasses.replace(d, holdout_frames=0, augment=False)))
+    root = _synthetic_root(cfg) if d.root == "synthetic" else _expand_path(d.root, "data.root")
+    by_name = {dr.name: dr for dr in find_drives(root)}
+    _, holdout = _split_holdout(train, by_name, d.holdout_frames)
+    if not len(holdout):
+        raise ConfigError(f"data.holdout_frames: {d.holdout_frames} frames hold no complete "
+                          f"{d.snippet_length}-frame snippet; hold out at least {d.snippet_length}")
+    return _even_subset(holdout, d.val_max_snippets)
 
 
 def _set_epoch(ds, epoch: int) -> None:
@@ -641,7 +693,7 @@ def build_models(cfg: Config) -> tuple[DepthNet, PoseMaskNet | None]:
     pose_net = None
     if cfg.loss.use_temporal:
         pose_net = PoseMaskNet(n_frames=cfg.data.snippet_length, with_mask=m.with_mask and cfg.loss.use_mask,
-                               pose_scale=m.pose_scale)
+                               pose_scale=m.pose_scale, translation_scale=m.translation_scale or None)
     return depth_net, pose_net
 
 
@@ -1028,7 +1080,7 @@ def _better(metric_name: str, new: float, old: float | None) -> bool:
 
 
 def _val_metric(metrics: dict) -> tuple[str | None, float | None]:
-    for key in ("abs_rel", "loss", "photometric"):
+    for key in ("abs_rel", "loss", "photometric", "holdout_abs_rel", "holdout_loss", "holdout_photometric"):
         if key in metrics:
             return key, metrics[key]
     return None, None
@@ -1083,6 +1135,7 @@ def fit(config: Config, *, resume: str | bool | None = None, train_dataset: Data
         if train_dataset is None:
             train_dataset, built_val = build_datasets(cfg)
             val_dataset = built_val if val_dataset is None else val_dataset
+        holdout_dataset = build_holdout_dataset(cfg) if is_main and cfg.data.holdout_frames else None
         n_train = len(train_dataset)
         steps_per_epoch = (n_train // world) // local_batch
         if steps_per_epoch == 0:
@@ -1099,6 +1152,9 @@ def fit(config: Config, *, resume: str | bool | None = None, train_dataset: Data
             val_loader = DataLoader(val_dataset, batch_size=max(1, local_batch), shuffle=False,
                                     num_workers=n_val_workers, persistent_workers=n_val_workers > 0,
                                     worker_init_fn=_ignore_sigint)
+        holdout_loader = None
+        if holdout_dataset is not None:
+            holdout_loader = DataLoader(holdout_dataset, batch_size=max(1, local_batch), shuffle=False)
 
         depth_net, pose_net = build_models(cfg)
         params = list(depth_net.parameters()) + (list(pose_net.parameters()) if pose_net is not None else [])
@@ -1169,8 +1225,11 @@ def fit(config: Config, *, resume: str | bool | None = None, train_dataset: Data
 
         def run_validation():
             nonlocal best_metric, best_name, saved_best, final_metrics, last_val_step
-            if is_main and val_loader is not None:
-                metrics = validate(depth_net, pose_net, val_loader, cfg.loss, device)
+            if is_main and (val_loader is not None or holdout_loader is not None):
+                metrics = validate(depth_net, pose_net, val_loader, cfg.loss, device) if val_loader is not None else {}
+                if holdout_loader is not None:
+                    held = validate(depth_net, pose_net, holdout_loader, cfg.loss, device)
+                    metrics.update({f"holdout_{k}": v for k, v in held.items()})
                 final_metrics = metrics
                 logger.write({"kind": "val", "step": step, "epoch": epoch, **metrics,
                               "seconds": round(elapsed_before + time.time() - t_start, 3)})
