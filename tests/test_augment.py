@@ -133,3 +133,55 @@ def test_augment_errors():
     item["right"] = torch.rand(3, H, W + 1)
     with pytest.raises(ValueError, match="right"):
         Augment().apply(item, NONE)
+
+
+def zoom_params(scale: float, x: float, y: float) -> AugmentParams:
+    return AugmentParams(flip=False, color=False, gamma=1.0, brightness=1.0, channel_gains=(1.0, 1.0, 1.0),
+                         zoom=True, zoom_scale=scale, zoom_x=x, zoom_y=y)
+
+
+def test_zoom_resamples_every_frame_where_the_new_intrinsics_say():
+    """A pixel u' of the zoomed image shows the original point u = x0 + (u' + 0.5) / s - 0.5 (per axis),
+    the point that K and K' put there: the same 3-D ray, checked on images that are their own coordinates."""
+    from vdepth.data.augment import zoom_window
+
+    Hz, Wz = 24, 40
+    ys, xs = torch.meshgrid(torch.arange(Hz, dtype=torch.float64), torch.arange(Wz, dtype=torch.float64), indexing="ij")
+    coords = torch.stack([xs, ys, xs + ys])  # channel 0 = x, 1 = y: bilinear resampling of a ramp is exact
+    item = {"tgt": coords.clone(), "srcs": torch.stack([coords, coords + 1]), "right": coords + 2,
+            "K": torch.tensor([[30.0, 0.0, 19.0], [0.0, 28.0, 11.0], [0.0, 0.0, 1.0]], dtype=torch.float64),
+            "baseline": torch.tensor(0.54), "focal": torch.tensor(30.0, dtype=torch.float64)}
+    p = zoom_params(1.3, 0.7, 0.25)
+    y0, x0, h, w = zoom_window(Hz, Wz, p)
+    assert (h, w) == (18, 31) and 0 <= x0 <= Wz - w and 0 <= y0 <= Hz - h
+    out = Augment().apply(item, p)
+    sx, sy = Wz / w, Hz / h
+    # interior pixels (bilinear clamps at the window's border)
+    inner = (slice(2, -2), slice(2, -2))
+    u_expected = x0 + (xs + 0.5) / sx - 0.5
+    v_expected = y0 + (ys + 0.5) / sy - 0.5
+    torch.testing.assert_close(out["tgt"][0][inner], u_expected[inner])
+    torch.testing.assert_close(out["tgt"][1][inner], v_expected[inner])
+    torch.testing.assert_close(out["srcs"][1, 0][inner], u_expected[inner] + 1)  # every frame, same window
+    torch.testing.assert_close(out["right"][0][inner], u_expected[inner] + 2)
+    # a 3-D point: K projects it to (u, v); K' to the zoomed pixel that shows (u, v)
+    X = torch.tensor([1.3, -0.4, 7.0], dtype=torch.float64)
+    u, v = (item["K"] @ X / X[2])[:2]
+    u2, v2 = (out["K"] @ X / X[2])[:2]
+    assert float(x0 + (u2 + 0.5) / sx - 0.5) == pytest.approx(float(u))
+    assert float(y0 + (v2 + 0.5) / sy - 0.5) == pytest.approx(float(v))
+    assert float(out["focal"]) == pytest.approx(30.0 * sx) and out["baseline"] == item["baseline"]
+
+
+def test_zoom_draw_only_when_enabled_and_reproducible():
+    g1, g2 = torch.Generator().manual_seed(5), torch.Generator().manual_seed(5)
+    plain = Augment().draw(g1)
+    zoomed = Augment(zoom_prob=1.0, zoom=(1.1, 1.2)).draw(g2)
+    assert not plain.zoom and zoomed.zoom and 1.1 <= zoomed.zoom_scale <= 1.2
+    assert (plain.flip, plain.gamma) == (zoomed.flip, zoomed.gamma)  # the first seven draws are shared
+    assert Augment(zoom_prob=1.0).draw(torch.Generator().manual_seed(9)) == \
+        Augment(zoom_prob=1.0).draw(torch.Generator().manual_seed(9))
+    with pytest.raises(ValueError, match="zoom"):
+        Augment(zoom=(0.8, 1.2))
+    out = Augment().apply(make_item(gt=True), zoom_params(1.25, 0.5, 0.5))
+    assert out["gt_depth"].shape == (1, 12, 20) and out["tgt"].shape == (3, H, W)

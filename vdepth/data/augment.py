@@ -11,8 +11,16 @@ Colour (probability 0.5), as in monodepth [10]: ``I' = clip((I ** gamma) * brigh
 with ``gamma ~ U[0.8, 1.2]``, ``brightness ~ U[0.5, 2.0]``, ``c_k ~ U[0.8, 1.2]`` per colour channel,
 one draw shared by every frame of the snippet.
 
-Every call consumes exactly seven uniform numbers from the generator, so a seed fixes the whole
-sequence of draws whatever the coins show. Taught in ``00_data_tour``.
+Zoom (probability ``zoom_prob``, 0 by default; not in the paper): a window of ``1/s`` of the width
+and height, ``s ~ U[zoom]``, at a random place, cut from every frame of the snippet and from both
+cameras and resized back to ``H x W``. The same window everywhere keeps the pair rectified and the
+snippet a rigid scene; the intrinsics follow exactly (``f' = s f``, ``c' = (c - x0 + 0.5) s - 0.5``
+per axis, with the integer window the resize really uses), so a depth ``z`` keeps its meaning while
+objects look nearer and larger, and the horizon moves. It fights what one short drive teaches too
+well: that depth is a function of the image row.
+
+Every call consumes exactly seven uniform numbers from the generator (eleven when ``zoom_prob > 0``),
+so a seed fixes the whole sequence of draws whatever the coins show. Taught in ``00_data_tour``.
 """
 from __future__ import annotations
 
@@ -20,10 +28,11 @@ from dataclasses import dataclass
 
 import numpy as np
 import torch
+import torch.nn.functional as F
 
 from ..geometry import check_shape
 
-__all__ = ["Augment", "AugmentParams"]
+__all__ = ["Augment", "AugmentParams", "zoom_window"]
 
 _IMAGE_KEYS = ("tgt", "srcs", "right", "srcs_right")
 
@@ -37,6 +46,10 @@ class AugmentParams:
     gamma: float
     brightness: float
     channel_gains: tuple[float, float, float]
+    zoom: bool = False
+    zoom_scale: float = 1.0            # s >= 1: the window is 1/s of the image in each direction
+    zoom_x: float = 0.0                # window position in [0, 1] (left .. right of the free range)
+    zoom_y: float = 0.0                # (top .. bottom)
 
 
 def _uniform(u: torch.Tensor, lo_hi: tuple[float, float]) -> float:
@@ -83,8 +96,8 @@ class Augment:
     """
 
     def __init__(self, flip_prob: float = 0.5, color_prob: float = 0.5, gamma=(0.8, 1.2),
-                 brightness=(0.5, 2.0), color=(0.8, 1.2)):
-        for name, p in (("flip_prob", flip_prob), ("color_prob", color_prob)):
+                 brightness=(0.5, 2.0), color=(0.8, 1.2), zoom_prob: float = 0.0, zoom=(1.0, 1.3)):
+        for name, p in (("flip_prob", flip_prob), ("color_prob", color_prob), ("zoom_prob", zoom_prob)):
             if not 0.0 <= float(p) <= 1.0:
                 raise ValueError(f"Augment {name}: expected a probability in [0, 1], got {p!r}")
         self.flip_prob = float(flip_prob)
@@ -92,6 +105,10 @@ class Augment:
         self.gamma = _check_range("gamma", gamma)
         self.brightness = _check_range("brightness", brightness)
         self.color = _check_range("color", color)
+        self.zoom_prob = float(zoom_prob)
+        self.zoom = _check_range("zoom", zoom)
+        if self.zoom[0] < 1.0:
+            raise ValueError(f"Augment zoom: expected scales >= 1 (a window inside the image), got {zoom!r}")
 
     @property
     def needs_right_sources(self) -> bool:
@@ -100,24 +117,31 @@ class Augment:
 
     def __repr__(self) -> str:
         return (f"Augment(flip_prob={self.flip_prob}, color_prob={self.color_prob}, gamma={self.gamma}, "
-                f"brightness={self.brightness}, color={self.color})")
+                f"brightness={self.brightness}, color={self.color}, zoom_prob={self.zoom_prob}, zoom={self.zoom})")
 
     def draw(self, generator: torch.Generator | None = None) -> AugmentParams:
-        """Draw one set of parameters: always seven uniforms, in the order flip, colour, gamma, brightness, r, g, b."""
-        u = torch.rand(7, generator=generator, dtype=torch.float64)
+        """Draw one set of parameters: seven uniforms, in the order flip, colour, gamma, brightness, r, g,
+        b, then four more (zoom, scale, x, y) when ``zoom_prob > 0``."""
+        u = torch.rand(11 if self.zoom_prob > 0 else 7, generator=generator, dtype=torch.float64)
+        zoom = {}
+        if self.zoom_prob > 0:
+            zoom = dict(zoom=bool(u[7] < self.zoom_prob), zoom_scale=_uniform(u[8], self.zoom),
+                        zoom_x=float(u[9]), zoom_y=float(u[10]))
         return AugmentParams(
             flip=bool(u[0] < self.flip_prob),
             color=bool(u[1] < self.color_prob),
             gamma=_uniform(u[2], self.gamma),
             brightness=_uniform(u[3], self.brightness),
             channel_gains=tuple(_uniform(x, self.color) for x in u[4:7]),
+            **zoom,
         )
 
     def __call__(self, item: dict, generator: torch.Generator | None = None) -> dict:
         return self.apply(item, self.draw(generator))
 
     def apply(self, item: dict, params: AugmentParams) -> dict:
-        """Apply ``params`` to ``item``: flip + swap cameras (and mirror cx), then recolour all frames."""
+        """Apply ``params`` to ``item``: flip + swap cameras (and mirror cx), zoom (and rescale K), then
+        recolour all frames."""
         for key in ("tgt", "srcs", "right", "K"):
             if key not in item:
                 raise KeyError(f"Augment: item lacks {key!r} (expected a SnippetDataset item)")
@@ -130,6 +154,8 @@ class Augment:
             out = self._flip_swap(out)
         out.pop("srcs_right", None)
         out.pop("gt_depth_right", None)
+        if params.zoom and params.zoom_scale > 1.0:
+            out = _zoom(out, params)
         if params.color:
             for key in ("tgt", "srcs", "right"):
                 out[key] = _recolour(out[key], params)
@@ -155,3 +181,42 @@ class Augment:
                                "needs 'gt_depth_right'")
             out["gt_depth"] = _hflip(item["gt_depth_right"])
         return out
+
+
+def zoom_window(height: int, width: int, params: AugmentParams) -> tuple[int, int, int, int]:
+    """``(y0, x0, h, w)``: the integer window a zoom of ``params`` cuts from a ``height x width`` image."""
+    h = max(1, min(height, int(round(height / params.zoom_scale))))
+    w = max(1, min(width, int(round(width / params.zoom_scale))))
+    return int(round(params.zoom_y * (height - h))), int(round(params.zoom_x * (width - w))), h, w
+
+
+def _zoom(item: dict, params: AugmentParams) -> dict:
+    """Cut the window of :func:`zoom_window` from every frame, resize it back, rescale ``K``."""
+    H, W = item["tgt"].shape[-2:]
+    y0, x0, h, w = zoom_window(H, W, params)
+    sy, sx = H / h, W / w
+
+    def resize(t: torch.Tensor, mode: str) -> torch.Tensor:
+        flat = t.reshape(-1, *t.shape[-3:]) if t.dim() >= 3 else t[None, None]
+        wy0, wx0, wh, ww = y0, x0, h, w
+        if tuple(t.shape[-2:]) != (H, W):  # ground truth at its own resolution: the same fraction of it
+            gh, gw = t.shape[-2:]
+            wy0, wx0 = int(round(y0 * gh / H)), int(round(x0 * gw / W))
+            wh, ww = max(1, int(round(h * gh / H))), max(1, int(round(w * gw / W)))
+        crop = flat[..., wy0:wy0 + wh, wx0:wx0 + ww]
+        kw = {"align_corners": False} if mode == "bilinear" else {}
+        return F.interpolate(crop, size=tuple(t.shape[-2:]), mode=mode, **kw).reshape(t.shape)
+
+    out = dict(item)
+    for key in ("tgt", "srcs", "right"):
+        out[key] = resize(item[key], "bilinear")
+    if "gt_depth" in item:
+        out["gt_depth"] = resize(item["gt_depth"], "nearest")
+    K = item["K"].clone()
+    K[0, 0], K[1, 1] = K[0, 0] * sx, K[1, 1] * sy
+    K[0, 2] = (K[0, 2] - x0 + 0.5) * sx - 0.5
+    K[1, 2] = (K[1, 2] - y0 + 0.5) * sy - 0.5
+    out["K"] = K
+    if "focal" in item:
+        out["focal"] = K[0, 0].clone().to(item["focal"].dtype).reshape(item["focal"].shape)
+    return out
