@@ -469,3 +469,14 @@ def test_disparity_fraction_gives_the_same_depth_at_every_scale():
 def test_disparity_to_depth_zero_disparity_stays_finite():
     depth = disparity_to_depth_m(torch.zeros(1, 1, 2, 2), 700.0, 0.54)
     assert torch.isfinite(depth).all() and (depth > 0).all()
+
+
+def test_translation_scale_scales_the_translation_alone():
+    net = PoseMaskNet().eval()
+    inputs = pose_inputs(2, 3)
+    pose = net(*inputs).pose
+    metric = PoseMaskNet(translation_scale=0.5).eval()
+    metric.load_state_dict(net.state_dict())  # no new parameters or buffers: old checkpoints load
+    out = metric(*inputs).pose
+    torch.testing.assert_close(out[..., :3], pose[..., :3] * (0.5 / net.pose_scale), rtol=1e-4, atol=1e-7)
+    torch.testing.assert_close(out[..., 3:], pose[..., 3:])

@@ -196,17 +196,22 @@ class PoseMaskNet(nn.Module):
 
     Input: target and ``N-1`` sources concatenated on channels. Pose: 7 stride-2 convolutions, a 1x1
     convolution to ``6 (N-1)`` channels and global average pooling, scaled by ``pose_scale`` (0.01 as
-    in SfMLearner, so the untrained network predicts near-identity motion). Mask: 5 transposed
+    in SfMLearner, so the untrained network predicts near-identity motion). ``translation_scale``
+    (None = ``pose_scale``) scales the translation alone: SfMLearner's 0.01 suits its scale-free
+    depth, but with metric depth a 1 m step between frames needs a raw output near 100, which Adam
+    takes hundreds of steps to reach; rotations between frames stay small either way. Mask: 5 transposed
     convolutions on the first 5 encoder layers (with skips), 4 scales of ``2 (N-1)`` channels with a
     softmax over each pair; the second channel of each pair is the mask (eq. 9).
     Inputs: multiples of 32 in height and width (others are padded and cropped back).
     """
 
-    def __init__(self, n_frames: int = 3, with_mask: bool = True, pose_scale: float = 0.01, init_std: float = 0.0):
+    def __init__(self, n_frames: int = 3, with_mask: bool = True, pose_scale: float = 0.01, init_std: float = 0.0,
+                 translation_scale: float | None = None):
         super().__init__()
         if n_frames < 2:
             raise ValueError(f"PoseMaskNet: n_frames must be >= 2, got {n_frames}")
         self.n_src, self.with_mask, self.pose_scale = n_frames - 1, bool(with_mask), float(pose_scale)
+        self.translation_scale = float(pose_scale if translation_scale is None else translation_scale)
         chans = [16, 32, 64, 128, 256, 256, 256]
         kernels = [7, 5, 3, 3, 3, 3, 3]
         self.enc = nn.ModuleList()
@@ -241,7 +246,8 @@ class PoseMaskNet(nn.Module):
         for conv in self.enc:
             x = conv(x)
             feats.append(x)
-        pose = self.pose_scale * self.pose_pred(x).mean(dim=(2, 3)).view(-1, self.n_src, 6)
+        raw = self.pose_pred(x).mean(dim=(2, 3)).view(-1, self.n_src, 6)
+        pose = torch.cat([self.translation_scale * raw[..., :3], self.pose_scale * raw[..., 3:]], dim=-1)
         masks = None
         if self.with_mask:
             x, masks = feats[4], []
