@@ -251,3 +251,31 @@ def test_prepare_checks_the_kitti_subset(tmp_path, monkeypatch):
     prep = demo.prepare_data(cfg, kind)
     assert prep["train_drives"] == ["2011_09_26_drive_0001_sync"] and prep["train_frames"] == {"2011_09_26_drive_0001_sync": 108}
     assert prep["eval_gt_frames"] == {"2011_09_26_drive_sfnd_sync": 20} and prep["gt_source"] == "Velodyne scans"
+
+
+def test_holdout_against_sgbm_on_a_tiny_kitti_tree(tmp_path):
+    """The demo's classical-stereo check of the held-out frames: every held-out frame is scored, the
+    model and the untrained network separately; the synthetic world and holdout_frames = 0 skip it."""
+    import dataclasses
+
+    import torch
+
+    from tiny_kitti import make_tiny_kitti
+    from vdepth import demo, train
+
+    root = tmp_path / "kitti"
+    make_tiny_kitti(root, drives=("0001",), n_frames=8, height=64, width=320)
+    name = kitti.find_drives(root)[0].name
+    cfg = train.load_config(None, [f"data.root={root}", f"data.train_drives=['{name}']", "data.holdout_frames=3",
+                                   "data.height=64", "data.width=128", "model.base_channels=4",
+                                   f"runtime.out_dir={tmp_path / 'run'}"])
+    net, _ = train.build_models(cfg)
+    ckpt = tmp_path / "model.pt"
+    torch.save({"config": dataclasses.asdict(cfg), "depth_net": net.state_dict()}, ckpt)
+    res = demo._holdout_against_sgbm(cfg, str(ckpt), net.eval(), "none")
+    h = res["drives"][name]
+    assert res["frames"] == 3 and h["frames"] == ["0000000005", "0000000007"]
+    assert h["model"]["n_frames"] == h["untrained"]["n_frames"] == 3
+    assert h["model"]["metric"]["abs_rel"] == pytest.approx(h["untrained"]["metric"]["abs_rel"])  # same weights
+    assert demo._holdout_against_sgbm(dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, holdout_frames=0)),
+                                      str(ckpt), net, "none") is None

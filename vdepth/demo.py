@@ -136,8 +136,41 @@ def _evaluate(cfg, checkpoint: str, post_process: str) -> dict:
     torch.manual_seed(cfg.runtime.seed)
     untrained_net, _ = build_models(cfg)
     untrained = evaluate_checkpoint(cfg, None, post_process, depth_net=untrained_net, with_pose=False)
-    return {"model": model, "post_process_variants": variants,
-            "untrained": {"mean": untrained["mean"], "median_ratio": untrained["median_ratio"]}}
+    out = {"model": model, "post_process_variants": variants,
+           "untrained": {"mean": untrained["mean"], "median_ratio": untrained["median_ratio"]}}
+    holdout = _holdout_against_sgbm(cfg, checkpoint, untrained_net, post_process)
+    if holdout is not None:
+        out["holdout_sgbm"] = holdout
+    return out
+
+
+def _holdout_against_sgbm(cfg, checkpoint: str, untrained_net, post_process: str) -> dict | None:
+    """Real KITTI with ``data.holdout_frames``: the model and the untrained network against SGBM's depth
+    (``vdepth.stereo_reference``, a classical reference, not ground truth) on the held-out end of each
+    training drive, at full resolution. None on the synthetic world (its held-out drive has exact depth)."""
+    from .data.kitti import find_drives, left_path, read_calib, read_image_uint8, right_path
+    from .evaluate import load_for_inference
+    from .stereo_reference import depth_against_sgbm
+
+    d = cfg.data
+    if d.root == "synthetic" or not d.holdout_frames:
+        return None
+    root = data_root(cfg)
+    drives = {dr.name: dr for dr in find_drives(root)}
+    net = load_for_inference(checkpoint, "cpu")[0]
+    result = {"drives": {}, "frames": 0}
+    for name in d.train_drives:
+        drive = drives[name]
+        frames = drive.frames[len(drive.frames) - d.holdout_frames:]
+        calib = read_calib(Path(drive.path).parent)
+        lefts = [read_image_uint8(left_path(drive, f)) for f in frames]
+        rights = [read_image_uint8(right_path(drive, f)) for f in frames]
+        focal = float(calib.K(2)[0, 0]) * lefts[0].shape[1] / float(calib.image_size_hw[1])
+        args = (lefts, rights, focal, float(calib.baseline_m), d.height, d.width, post_process)
+        result["drives"][name] = {"frames": [frames[0], frames[-1]], "model": depth_against_sgbm(net, *args),
+                                  "untrained": depth_against_sgbm(untrained_net, *args)}
+        result["frames"] += len(frames)
+    return result
 
 
 # --------------------------------------------------------------------------------------------
@@ -282,6 +315,18 @@ def write_report(out: Path, results: dict) -> str:
     L.append(_metric_row("untrained network, metric", ev["untrained"]["mean"]["metric"]))
     L.append(_metric_row("untrained network, median-scaled", ev["untrained"]["mean"]["median_scaled"]))
     L += ["", *_verdicts(prep["kind"], ev), ""]
+    for name, h in (ev.get("holdout_sgbm") or {}).get("drives", {}).items():
+        L += ["### The held-out end of the training drive, against classical stereo", "",
+              f"Frames {int(h['frames'][0])}-{int(h['frames'][1])} of {name}, which no training snippet touched "
+              f"(`data.holdout_frames`), against the depth of OpenCV's SGBM on the full-size stereo pair "
+              f"(`vdepth.stereo_reference`: a classical reference with holes and its own errors, not ground truth). "
+              f"It tells how well the network learned depth on the road it was trained on; the LiDAR clip above "
+              f"tells how well that transfers to another scene.", "",
+              "| " + " | ".join(_TABLE_HEADS) + " |", "|" + "---|" * len(_TABLE_HEADS),
+              _metric_row("model, metric (no scaling)", h["model"]["metric"]),
+              _metric_row("model, median-scaled", h["model"]["median_scaled"]),
+              _metric_row("constant depth = SGBM median", h["model"]["constant_ref_median"]),
+              _metric_row("untrained network, metric", h["untrained"]["metric"]), ""]
     L += ["### Flip post-processing (sec. IV-B, GUIDE sec. 4)", "",
           "| post-processing | Abs Rel metric | Abs Rel median-scaled | d<1.25 metric |", "|---|---|---|---|"]
     for mode, v in ev["post_process_variants"].items():
