@@ -121,6 +121,11 @@ def prepare_data(cfg, kind: str) -> dict:
 # Stage 3: evaluation
 # --------------------------------------------------------------------------------------------
 
+# Bumped when the evaluation stage computes something new, so that a finished demo re-evaluates
+# (and re-draws) on its next run instead of reusing results of the older protocol.
+EVALUATION_PROTOCOL = 2  # 2: the held-out end of the training drive against SGBM
+
+
 def _evaluate(cfg, checkpoint: str, post_process: str) -> dict:
     """The model with every post-processing variant, and the untrained network (seeded like fit's)."""
     import torch
@@ -340,7 +345,9 @@ def write_report(out: Path, results: dict) -> str:
               f"{pose['mean']:.4f} +- {pose['std']:.4f}.", ""]
     L += ["## Training", "",
           f"- Config: `{results['config_path']}`" + (f" with `--set {' '.join(results['overrides'])}`" if results["overrides"] else ""),
-          f"- Data: trained on {', '.join(f'{n} ({c} frames)' for n, c in prep['train_frames'].items())}; "
+          f"- Data: trained on {', '.join(f'{n} ({c} frames)' for n, c in prep['train_frames'].items())}"
+          + (f" but the last {results['config']['data']['holdout_frames']} of each, held out"
+             if results["config"]["data"].get("holdout_frames") else "") + "; "
           f"evaluated on {', '.join(f'{n} ({c} frames with ground truth)' for n, c in prep['eval_gt_frames'].items())}.",
           f"- Input {results['config']['data']['width']}x{results['config']['data']['height']}, batch "
           f"{results['config']['optim']['batch_size']}, lr {results['config']['optim']['lr']}, DepthNet base channels "
@@ -437,7 +444,7 @@ def run_demo(out_dir: str | os.PathLike = "runs/demo", data: str = "auto", confi
         ckpt = train_rec["checkpoints"][checkpoint]
         if ckpt is None:
             raise JobError(f"--checkpoint best: the run wrote no best.pt (no validation metric); use --checkpoint last")
-        eval_key = {"config": config_fingerprint(cfg), "step": train_rec["step"],
+        eval_key = {"config": config_fingerprint(cfg), "step": train_rec["step"], "protocol": EVALUATION_PROTOCOL,
                     "train_seconds": train_rec["train_seconds"], "checkpoint": checkpoint, "post_process": post_process}
         evaluation = stage("evaluate", eval_key, lambda: _evaluate(cfg, ckpt, post_process))
         figures = stage("figures", {**eval_key, "n_examples": n_examples},
