@@ -242,22 +242,20 @@ def make_figures(cfg, evaluation: dict, train_rec: dict, out: Path, n_examples: 
         records = viz.read_train_log(log_path)
         train_recs = [r for r in records if r.get("kind") == "train"]
         terms = _loss_terms(train_recs)
-        if train_recs and terms:
-            fig = viz.plot_loss_curves(train_recs, keys=terms)
-            fig.axes[0].set_title("training loss per term (unweighted, summed over scales); lr = L_lr of eq. 3",
-                                  fontsize=8)
-            viz.save_figure(fig, out / "loss_curves.png")
-            figures["loss_curves"] = "loss_curves.png"
         val_recs = [r for r in records if r.get("kind") == "val"]
         val_keys = [k for k in ("abs_rel", "abs_rel_med", "photometric", "photo_temporal", "photo_stereo",
                                 "holdout_photo_stereo", "holdout_photo_temporal")
                     if any(k in r for r in val_recs)]
-        if val_recs and val_keys:
-            fig = viz.plot_loss_curves(val_recs, keys=val_keys)
-            fig.axes[0].set_title("validation (abs_rel: metric; _med: median-scaled; holdout_: end of the training drive)",
-                                  fontsize=8)
-            viz.save_figure(fig, out / "val_curves.png")
-            figures["val_curves"] = "val_curves.png"
+        for name, recs, keys, title in (
+                ("loss_curves", train_recs, terms,
+                 "training loss per term (unweighted, summed over scales); lr = L_lr of eq. 3"),
+                ("val_curves", val_recs, val_keys,
+                 "validation (abs_rel: metric; _med: median-scaled; holdout_: end of the training drive)")):
+            if recs and keys:
+                fig = viz.plot_loss_curves(recs, keys=keys)
+                fig.axes[0].set_title(title, fontsize=8)
+                viz.save_figure(fig, out / f"{name}.png")
+                figures[name] = f"{name}.png"
     samples = sorted((Path(train_rec["log_path"]).parent / "samples").glob("disp_step*.png"))
     if samples:
         tmp = out / f".training_sample.png.tmp{os.getpid()}"
