@@ -475,6 +475,8 @@ def test_holdout_frames_are_disjoint_from_training_and_validated(tmp_path, tiny_
     assert sorted(held_frames) == ["0000000003", "0000000004", "0000000005"]
     assert "right" in held[0] and held[0]["tgt"].shape == tr[0]["tgt"].shape
     assert train.build_holdout_dataset(world_config(tmp_path / "b", tiny_world)) is None
+    fraction = world_config(tmp_path / "d", tiny_world, **{"data.holdout_frames": 3, "data.train_fraction": 0.5})
+    assert len(train.build_holdout_dataset(fraction)) == len(held)  # the held-out set ignores train_fraction
     with pytest.raises(train.ConfigError, match="holdout_frames"):
         train.build_holdout_dataset(world_config(tmp_path / "c", tiny_world, **{"data.holdout_frames": 2}))
     train.fit(cfg, train_dataset=FakeSnippets(4))  # one training snippet is less than a batch of 2

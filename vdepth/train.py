@@ -618,12 +618,13 @@ def build_holdout_dataset(cfg: Config) -> Dataset | None:
     shares a frame with them, out of training. Validated with the stereo photometric error of eq. 2,
     since these frames have a right image, under the ``holdout_`` keys (``05_training``)."""
     from .data.kitti import find_drives
-    from .data.snippets import SnippetDataset
 
     d = cfg.data
     if not d.holdout_frames:
         return None
-    train, _ = build_datasets(dataclasses.replace(cfg, data=dataclasses.replace(d, holdout_frames=0, augment=False)))
+    # every snippet of the training drives, whatever fraction of them trains (the 3/5 ablation validates alike)
+    whole = dataclasses.replace(d, holdout_frames=0, augment=False, train_fraction=1.0)
+    train, _ = build_datasets(dataclasses.replace(cfg, data=whole))
     root = _synthetic_root(cfg) if d.root == "synthetic" else _expand_path(d.root, "data.root")
     by_name = {dr.name: dr for dr in find_drives(root)}
     _, holdout = _split_holdout(train, by_name, d.holdout_frames)
