@@ -156,17 +156,16 @@ def _holdout_against_sgbm(cfg, checkpoint: str, untrained_net, post_process: str
     from .data.kitti import find_drives, left_path, read_calib, read_image_uint8, right_path
     from .evaluate import load_for_inference
     from .stereo_reference import depth_against_sgbm
+    from .train import holdout_frames_by_drive
 
     d = cfg.data
     if d.root == "synthetic" or not d.holdout_frames:
         return None
-    root = data_root(cfg)
-    drives = {dr.name: dr for dr in find_drives(root)}
+    drives = {dr.name: dr for dr in find_drives(data_root(cfg))}
     net = load_for_inference(checkpoint, "cpu")[0]
     result = {"drives": {}, "frames": 0}
-    for name in d.train_drives:
+    for name, frames in holdout_frames_by_drive(cfg).items():
         drive = drives[name]
-        frames = drive.frames[len(drive.frames) - d.holdout_frames:]
         calib = read_calib(Path(drive.path).parent)
         lefts = [read_image_uint8(left_path(drive, f)) for f in frames]
         rights = [read_image_uint8(right_path(drive, f)) for f in frames]

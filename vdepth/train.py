@@ -622,8 +622,9 @@ def build_holdout_dataset(cfg: Config) -> Dataset | None:
     d = cfg.data
     if not d.holdout_frames:
         return None
-    # every snippet of the training drives, whatever fraction of them trains (the 3/5 ablation validates alike)
-    whole = dataclasses.replace(d, holdout_frames=0, augment=False, train_fraction=1.0)
+    # every snippet of the training drives, whatever fraction of them trains (the 3/5 ablation validates
+    # alike) and whatever val_fraction takes from their end
+    whole = dataclasses.replace(d, holdout_frames=0, augment=False, train_fraction=1.0, val_fraction=0.0)
     train, _ = build_datasets(dataclasses.replace(cfg, data=whole))
     root = _synthetic_root(cfg) if d.root == "synthetic" else _expand_path(d.root, "data.root")
     by_name = {dr.name: dr for dr in find_drives(root)}
@@ -632,6 +633,17 @@ def build_holdout_dataset(cfg: Config) -> Dataset | None:
         raise ConfigError(f"data.holdout_frames: {d.holdout_frames} frames hold no complete "
                           f"{d.snippet_length}-frame snippet; hold out at least {d.snippet_length}")
     return _even_subset(holdout, d.val_max_snippets)
+
+
+def holdout_frames_by_drive(cfg: Config) -> dict[str, list[str]]:
+    """``{drive name: sorted frame ids}`` that the snippets of :func:`build_holdout_dataset` cover
+    (empty when ``data.holdout_frames`` is 0): the frames ``vdepth demo`` scores against SGBM."""
+    held = build_holdout_dataset(cfg)
+    frames: dict[str, set[str]] = {}
+    for i in range(len(held) if held is not None else 0):
+        rel, ids = _snippet_info(held, i)
+        frames.setdefault(rel.split("/")[-1], set()).update(ids)
+    return {name: sorted(ids) for name, ids in frames.items()}
 
 
 def _set_epoch(ds, epoch: int) -> None:
