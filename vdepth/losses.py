@@ -193,13 +193,16 @@ def total(batch: dict, depth: DepthOutput, pose: PoseMaskOutput | None, cfg: Los
     """Eq. 11, ``L_final = L_syth + sum lambda_s L_smooth + lambda_e sum L_reg``, summed over 4 scales.
 
     ``batch`` holds ``tgt`` (left t), ``srcs`` (``B x S x 3 x H x W``, left t-1, t+1), ``right``
-    (right t), ``K`` (``B x 3 x 3`` at H x W) and ``baseline`` (``B``, metres). Disparity consensus: the
+    (right t), ``K`` (``B x 3 x 3`` at H x W) and ``baseline`` (``B``, metres), optionally
+    ``temporal_weight`` (``B x 1 x H x W``, multiplies eq. 7/9 per pixel: 0 on pasted occluders,
+    ``vdepth.data.occluder``). Disparity consensus: the
     left disparity drives the stereo warp and, as depth ``f b / d``, the temporal warp.
     Returns every term by name (each summed over scales, unweighted) and ``"total"`` (weighted).
     """
     tgt, right, K = batch["tgt"], batch["right"], batch["K"]
     srcs = batch["srcs"]
     baseline = batch["baseline"].reshape(-1)
+    temporal_weight = batch.get("temporal_weight")
     B, _, H, W = tgt.shape
     zero = tgt.new_zeros(())
     terms = {k: zero for k in ("vs", "ap", "lr", "smooth", "reg")}
@@ -232,7 +235,10 @@ def total(batch: dict, depth: DepthOutput, pose: PoseMaskOutput | None, cfg: Los
             if cfg.use_mask and pose.masks is not None:
                 mask = _resize(pose.masks[r], (h, w))
                 terms["reg"] = terms["reg"] + mask_regularization(pose.masks[r])
-            terms["vs"] = terms["vs"] + temporal_photometric(img_l, warped, mask, ssim_weight=cfg.ssim_weight)
+            valid = None
+            if temporal_weight is not None:
+                valid = [_resize(temporal_weight, (h, w))] * len(warped)
+            terms["vs"] = terms["vs"] + temporal_photometric(img_l, warped, mask, valid, ssim_weight=cfg.ssim_weight)
         # Smoothness at the scale's own resolution (image resized to it), on the left disparity and
         # on the right one when the stereo branch trains it.
         dl_r, dr_r = depth.disp_left[r], depth.disp_right[r]

@@ -109,6 +109,8 @@ class DataConfig:
     augment: bool = True             # sec. IV-A: flip swapping the cameras (p 0.5) and colour jitter (p 0.5)
     zoom_prob: float = 0.0           # with augment: probability of a random zoom-in crop, K rescaled (not in the paper; vdepth.data.augment)
     zoom_max: float = 1.3            # largest zoom factor (window 1/zoom_max of the image)
+    occluder_prob: float = 0.0       # with augment: probability of pasting a plate standing on the road into both views (not in the paper; vdepth.data.occluder); off when loss.use_stereo is false (only eq. 2-3 can supervise the plate)
+    camera_height_m: float = 1.65    # camera height above the road the occluders stand on (KITTI's, and the synthetic world's)
     cache: bool = True               # keep decoded, resized frames in memory
     on_error: str = "raise"          # "raise" on a bad snippet, or "skip" it (and report how many)
     synthetic_dir: str = ""          # where root="synthetic" writes its world; "" = <out_dir>/synthetic_world
@@ -129,6 +131,9 @@ class DataConfig:
         if not 0.0 <= self.zoom_prob <= 1.0 or self.zoom_max < 1.0:
             raise ValueError(f"data.zoom_prob, data.zoom_max: expected a probability and a factor >= 1, got "
                              f"{self.zoom_prob}, {self.zoom_max}")
+        if not 0.0 <= self.occluder_prob <= 1.0 or not self.camera_height_m > 0:
+            raise ValueError(f"data.occluder_prob, data.camera_height_m: expected a probability and metres > 0, got "
+                             f"{self.occluder_prob}, {self.camera_height_m}")
         if not 0.0 < self.train_fraction <= 1.0:
             raise ValueError(f"data.train_fraction: expected a fraction in (0, 1], got {self.train_fraction}")
 
@@ -572,7 +577,8 @@ def build_datasets(cfg: Config) -> tuple[Dataset, Dataset | None]:
     static = _expand_path(d.static_frames, "data.static_frames") if d.static_frames else None
     train = SnippetDataset(root, drives=train_drives, static_frames=static, min_motion=d.min_motion,
                            train_fraction=d.train_fraction, seed=cfg.runtime.seed,
-                           augment=Augment(zoom_prob=d.zoom_prob, zoom=(1.0, d.zoom_max)) if d.augment else None,
+                           augment=Augment(zoom_prob=d.zoom_prob, zoom=(1.0, d.zoom_max), occluder_prob=d.occluder_prob if cfg.loss.use_stereo else 0.0,
+                                           camera_height_m=d.camera_height_m) if d.augment else None,
                            **common)
     if train_targets is not None:
         train = _filter_targets(train, train_targets, f"data.train_split {d.train_split}")
