@@ -28,17 +28,21 @@ def make_item(seed=0) -> dict:
 def test_contact_row_lies_on_the_rendered_road_at_the_plates_depth():
     """The synthetic world's exact road depth at the plate's bottom row is the plate's depth (to half a row)."""
     view = render_view(build_drive(seed=0, drive_index=0, n_frames=5), 0, 2, H, W)
-    for contact in (0.6, 0.8, 1.0):  # rows 42-63: the road, in the middle column of frame 0
+    for contact in (0.2, 0.4, 0.6):  # rows 42-63: the road, in the middle column of frame 0
         box = occluder_box(K, BASELINE_M, CAMERA_HEIGHT_M, H, W, params(contact=contact))
         row = box["y1"] - 1
         inv = 1.0 / view.depth[row - 1:row + 1, W // 2].astype(np.float64)  # linear in the row on the road
         half_row = abs(inv[1] - inv[0]) / 2
         assert half_row > 0 and abs(1.0 / box["depth_m"] - inv[1]) <= half_row * 1.001
         assert box["disp_px"] == pytest.approx(float(K[0, 0]) * BASELINE_M / box["depth_m"])
-    near = occluder_box(K, BASELINE_M, CAMERA_HEIGHT_M, H, W, params(contact=1.0))
+    near = occluder_box(K, BASELINE_M, CAMERA_HEIGHT_M, H, W, params(contact=0.6))
     far = occluder_box(K, BASELINE_M, CAMERA_HEIGHT_M, H, W, params(contact=0.0))
     assert near["depth_m"] < far["depth_m"] and near["y1"] > far["y1"]
     assert near["y1"] - near["y0"] > far["y1"] - far["y0"]  # the same metres look larger near
+    # the nearest plates stand below the image: cut off by its bottom, nearer than the bottom row's road
+    cut = occluder_box(K, BASELINE_M, CAMERA_HEIGHT_M, H, W, params(contact=1.0))
+    road_bottom_m = float(view.depth[H - 1, W // 2])
+    assert cut["y1"] == H and cut["depth_m"] < road_bottom_m / 1.4
 
 
 def test_paste_is_an_exact_stereo_pair_and_leaves_the_rest_untouched():

@@ -249,6 +249,40 @@ def test_resume_gives_the_same_weights(tmp_path, tiny_world):
     assert not all(torch.equal(a[k], v) for k, v in _weights(other["checkpoints"]["last"]).items())
 
 
+def test_weight_average_resumes_and_is_what_inference_loads(tmp_path, tiny_world):
+    """optim.ema_decay: the moving average survives a resume bit for bit, differs from the trained
+    weights, and is what load_depth_net and inference_state hand to evaluation. Zoom and occluders on
+    (their temporal_weight goes through the collation and the loss)."""
+    common = {"optim.epochs": 3, "optim.ema_decay": 0.9, "data.zoom_prob": 0.5, "data.occluder_prob": 0.5}
+    straight = train.fit(world_config(tmp_path / "a", tiny_world, **common))
+    train.fit(world_config(tmp_path / "b", tiny_world, **common, **{"optim.max_steps": 3}))
+    resumed = train.fit(world_config(tmp_path / "b", tiny_world, **common), resume="last")
+    a = torch.load(straight["checkpoints"]["last"], weights_only=True)
+    b = torch.load(resumed["checkpoints"]["last"], weights_only=True)
+    assert a["ema_n_averaged"] == b["ema_n_averaged"] == 6
+    for key in ("depth_net_ema", "pose_net_ema", "depth_net"):
+        assert all(torch.equal(a[key][k], b[key][k]) for k in a[key]), key
+    moved = [k for k, v in a["depth_net"].items() if v.is_floating_point() and not torch.equal(v, a["depth_net_ema"][k])]
+    assert moved  # the average lags the trained weights
+    net, _ = train.load_depth_net(straight["checkpoints"]["last"])
+    assert all(torch.equal(v, a["depth_net_ema"][k]) for k, v in net.state_dict().items())
+    assert train.inference_state(a, "pose_net") is a["pose_net_ema"]
+    assert train.inference_state({"pose_net": a["pose_net"]}, "pose_net") is a["pose_net"]
+    with pytest.raises(ValueError, match="ema"):  # resuming an average-free run with an average asked for
+        plain = train.fit(world_config(tmp_path / "c", tiny_world, **{"optim.max_steps": 2}))
+        train.fit(world_config(tmp_path / "c", tiny_world, **common), resume=plain["checkpoints"]["last"])
+
+
+def test_weight_average_warm_up():
+    avg = train._ema_avg_fn(0.99)
+    ema, cur = torch.tensor([1.0]), torch.tensor([0.0])
+    assert float(avg(ema, cur, torch.tensor(0))) == pytest.approx(0.1)        # decay 1/10 after the first update
+    assert float(avg(ema, cur, torch.tensor(10_000))) == pytest.approx(0.99)  # then the configured decay
+    assert torch.equal(avg(torch.tensor([3]), torch.tensor([7]), torch.tensor(5)), torch.tensor([7]))  # counters copied
+    with pytest.raises(ValueError, match="ema_decay"):
+        train.load_config(None, ["optim.ema_decay=1.0"])
+
+
 def test_dataloader_workers_do_not_change_the_result(tmp_path, tiny_world):
     """Persistent workers get (epoch, index) keys, so their augmentation draws match the in-process run."""
     a = train.fit(world_config(tmp_path / "a", tiny_world, **{"optim.epochs": 2}))

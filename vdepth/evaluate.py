@@ -759,9 +759,9 @@ def run_cli(args: argparse.Namespace) -> int:
         r = result["median_ratio"]
         print(f"median-scaling ratio: {r['mean']:.3f} +- {r['std']:.3f} (1.0 = metric scale)")
     if args.pose:
-        from .train import build_models, load_checkpoint
+        from .train import build_models, inference_state, load_checkpoint
 
-        state = load_checkpoint(args.checkpoint).get("pose_net")
+        state = inference_state(load_checkpoint(args.checkpoint), "pose_net")
         _, pose_net = build_models(config)
         if state is None or pose_net is None:
             print("vdepth evaluate: --pose: the checkpoint has no pose network", file=sys.stderr)

@@ -373,7 +373,7 @@ def evaluate_checkpoint(cfg, checkpoint: str | os.PathLike, post_process: str, d
     predictor (:func:`vdepth.evaluate.evaluate_drives`), plus the pose network's ATE on 5-frame
     snippets where the drives have exact poses (the synthetic world). JSON-ready."""
     from .evaluate import evaluate_drives, evaluate_pose
-    from .train import build_models, load_checkpoint, load_depth_net
+    from .train import build_models, inference_state, load_checkpoint, load_depth_net
 
     t0 = time.time()
     root, drives = evaluation_drives(cfg)
@@ -392,7 +392,7 @@ def evaluate_checkpoint(cfg, checkpoint: str | os.PathLike, post_process: str, d
            "frames": [{"drive": f["drive"], "frame": f["frame"], "abs_rel_metric": f["metric"]["abs_rel"],
                        "abs_rel_median_scaled": f["median_scaled"]["abs_rel"]} for f in res["frames"]],
            "pose": None}
-    state = load_checkpoint(checkpoint).get("pose_net") if with_pose and checkpoint else None
+    state = inference_state(load_checkpoint(checkpoint), "pose_net") if with_pose and checkpoint else None
     _, pose_net = build_models(cfg)
     if state is not None and pose_net is not None:
         pose_net.load_state_dict(state)

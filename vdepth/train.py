@@ -66,7 +66,7 @@ from .atomic import atomic_path, atomic_write_text
 __all__ = [
     "DataConfig", "ModelConfig", "OptimConfig", "RuntimeConfig", "Config", "ConfigError",
     "NonFiniteLossError", "load_config", "config_from_dict", "config_to_toml", "apply_overrides",
-    "build_datasets", "build_models", "fit", "validate", "load_depth_net", "load_checkpoint",
+    "build_datasets", "build_models", "fit", "validate", "load_depth_net", "load_checkpoint", "inference_state",
     "add_cli_arguments", "run_cli", "main",
 ]
 
@@ -176,6 +176,7 @@ class OptimConfig:
     micro_batches: int = 1           # sequential chunks per process with gradient accumulation (see the module docstring)
     grad_clip: float | None = None   # clip the global gradient norm to this (None = no clipping)
     max_nonfinite: int = 5           # this many non-finite steps in a row stop the run (each one is skipped and counted)
+    ema_decay: float = 0.0           # > 0: validate, sample and evaluate an exponential moving average of the weights (not in the paper); 0 = off
 
     def __post_init__(self):
         _check("optim", batch_size=(self.batch_size, 1), micro_batches=(self.micro_batches, 1), epochs=(self.epochs, 0),
@@ -183,6 +184,8 @@ class OptimConfig:
                max_steps=(self.max_steps, 0))
         if not self.lr > 0:
             raise ValueError(f"optim.lr: expected > 0, got {self.lr}")
+        if not 0.0 <= self.ema_decay < 1.0:
+            raise ValueError(f"optim.ema_decay: expected a decay in [0, 1), got {self.ema_decay}")
 
 
 @dataclass
@@ -848,6 +851,29 @@ def _train_step(ddp, module, params, optimizer, batch, n_chunks, grad_clip, stop
 _atomic_write_text = atomic_write_text
 
 
+def _ema_avg_fn(decay: float):
+    """EMA step for ``torch.optim.swa_utils.AveragedModel`` with a warm-up: the decay is
+    ``min(decay, (1 + n) / (10 + n))`` after ``n`` updates, so early averages do not drag the
+    random initialisation along. Integer buffers (BatchNorm's batch counter) are copied."""
+    def avg(ema: torch.Tensor, current: torch.Tensor, n_averaged: torch.Tensor) -> torch.Tensor:
+        if not ema.is_floating_point():
+            return current
+        n = float(n_averaged)
+        d = min(decay, (1.0 + n) / (10.0 + n))
+        return d * ema + (1.0 - d) * current
+    return avg
+
+
+def _build_ema(net: nn.Module | None, decay: float):
+    """PyTorch's ``AveragedModel`` of ``net`` (parameters and buffers), or None when off."""
+    if net is None or decay <= 0:
+        return None
+    from torch.optim.swa_utils import AveragedModel
+    ema = AveragedModel(net, avg_fn=_ema_avg_fn(decay), use_buffers=True)
+    ema.module.eval()
+    return ema
+
+
 def _atomic_save(obj, path: Path) -> None:
     with atomic_path(path) as tmp:
         torch.save(obj, tmp)
@@ -887,12 +913,20 @@ def load_checkpoint(path: str | os.PathLike, map_location="cpu") -> dict:
     return ckpt
 
 
+def inference_state(ckpt: dict, net: str = "depth_net") -> dict | None:
+    """The weights of ``net`` (``"depth_net"`` or ``"pose_net"``) to evaluate: the moving average
+    (``optim.ema_decay``) when the checkpoint has one, else the trained weights."""
+    ema = ckpt.get(f"{net}_ema")
+    return ema if ema is not None else ckpt.get(net)
+
+
 def load_depth_net(path: str | os.PathLike, map_location="cpu") -> tuple[DepthNet, Config]:
-    """``(DepthNet in eval mode with the checkpoint's weights, its Config)`` from ``last.pt``/``best.pt``."""
+    """``(DepthNet in eval mode with the checkpoint's weights, its Config)`` from ``last.pt``/``best.pt``:
+    the moving average of the weights when the run kept one (``optim.ema_decay``)."""
     ckpt = load_checkpoint(path, map_location)
     cfg = config_from_dict(ckpt["config"], source=f"{path} (config)")
     depth_net = _build_depth_net(cfg)
-    depth_net.load_state_dict(ckpt["depth_net"])
+    depth_net.load_state_dict(inference_state(ckpt, "depth_net"))
     if isinstance(map_location, (str, torch.device)):
         depth_net.to(map_location)
     return depth_net.eval(), cfg
@@ -1191,6 +1225,9 @@ def fit(config: Config, *, resume: str | bool | None = None, train_dataset: Data
         scheduler = torch.optim.lr_scheduler.StepLR(optimizer, step_size=max(1, opt_cfg.lr_decay_every_epochs),
                                                     gamma=opt_cfg.lr_decay_factor)
 
+        # the moving averages that validation, samples and evaluation use (None: the trained weights)
+        depth_ema, pose_ema = _build_ema(depth_net, opt_cfg.ema_decay), _build_ema(pose_net, opt_cfg.ema_decay)
+
         step, epoch, batches_done, best_metric, best_name = 0, 0, 0, None, None
         nonfinite_total, elapsed_before = 0, 0.0
         resume_path = _resolve_resume(resume, out_dir)
@@ -1203,6 +1240,13 @@ def fit(config: Config, *, resume: str | bool | None = None, train_dataset: Data
                 pose_net.load_state_dict(ckpt["pose_net"])
             optimizer.load_state_dict(ckpt["optimizer"])
             scheduler.load_state_dict(ckpt["scheduler"])
+            for ema, key in ((depth_ema, "depth_net"), (pose_ema, "pose_net")):
+                if ema is not None:
+                    if ckpt.get(f"{key}_ema") is None:
+                        raise ValueError(f"{resume_path}: checkpoint has no {key}_ema but optim.ema_decay is "
+                                         f"{opt_cfg.ema_decay}; resume with the run's own config")
+                    ema.module.load_state_dict(ckpt[f"{key}_ema"])
+                    ema.n_averaged.fill_(int(ckpt["ema_n_averaged"]))
             step, epoch = int(ckpt["step"]), int(ckpt["epoch"])
             sampler_state = ckpt["rng"]["sampler"]
             batches_done = int(sampler_state["batches_done"])
@@ -1228,7 +1272,12 @@ def fit(config: Config, *, resume: str | bool | None = None, train_dataset: Data
             sample_img = src[0]["tgt"] if val_dataset is not None else _EpochIndexed(src)[(0, 0)]["tgt"]
 
         def checkpoint_state() -> dict:
-            return {"config": asdict(cfg), "depth_net": depth_net.state_dict(),
+            ema_state = {}
+            if depth_ema is not None:
+                ema_state = {"depth_net_ema": depth_ema.module.state_dict(),
+                             "pose_net_ema": pose_ema.module.state_dict() if pose_ema is not None else None,
+                             "ema_n_averaged": int(depth_ema.n_averaged)}
+            return {"config": asdict(cfg), "depth_net": depth_net.state_dict(), **ema_state,
                     "pose_net": pose_net.state_dict() if pose_net is not None else None,
                     "optimizer": optimizer.state_dict(), "scheduler": scheduler.state_dict(),
                     "epoch": epoch, "step": step,
@@ -1242,12 +1291,15 @@ def fit(config: Config, *, resume: str | bool | None = None, train_dataset: Data
         final_metrics: dict = {}
         last_val_step = -1
 
+        eval_depth = depth_ema.module if depth_ema is not None else depth_net
+        eval_pose = pose_ema.module if pose_ema is not None else pose_net
+
         def run_validation():
             nonlocal best_metric, best_name, saved_best, final_metrics, last_val_step
             if is_main and (val_loader is not None or holdout_loader is not None):
-                metrics = validate(depth_net, pose_net, val_loader, cfg.loss, device) if val_loader is not None else {}
+                metrics = validate(eval_depth, eval_pose, val_loader, cfg.loss, device) if val_loader is not None else {}
                 if holdout_loader is not None:
-                    held = validate(depth_net, pose_net, holdout_loader, cfg.loss, device)
+                    held = validate(eval_depth, eval_pose, holdout_loader, cfg.loss, device)
                     metrics.update({f"holdout_{k}": v for k, v in held.items()})
                 final_metrics = metrics
                 logger.write({"kind": "val", "step": step, "epoch": epoch, **metrics,
@@ -1258,7 +1310,7 @@ def fit(config: Config, *, resume: str | bool | None = None, train_dataset: Data
                     _atomic_save(checkpoint_state(), best_path)
                     saved_best = best_path
                 if sample_img is not None:
-                    _save_sample(depth_net, sample_img.to(device), out_dir / "samples" / f"disp_step{step:07d}.png")
+                    _save_sample(eval_depth, sample_img.to(device), out_dir / "samples" / f"disp_step{step:07d}.png")
             last_val_step = step
             _barrier()
 
@@ -1308,6 +1360,9 @@ def fit(config: Config, *, resume: str | bool | None = None, train_dataset: Data
                                 f"finite weights; try a lower optim.lr or optim.grad_clip")
                     else:
                         streak = 0
+                        for ema, net in ((depth_ema, depth_net), (pose_ema, pose_net)):
+                            if ema is not None:
+                                ema.update_parameters(net)
                     now = time.time()
                     if is_main and (step % max(1, rt.log_every) == 0 or step == 1):
                         dt = max(now - window_t, 1e-9)
@@ -1322,7 +1377,7 @@ def fit(config: Config, *, resume: str | bool | None = None, train_dataset: Data
                     if bar is not None:
                         bar.update(1)
                     if is_main and rt.sample_every and step % rt.sample_every == 0:
-                        _save_sample(depth_net, sample_img.to(device), out_dir / "samples" / f"disp_step{step:07d}.png")
+                        _save_sample(eval_depth, sample_img.to(device), out_dir / "samples" / f"disp_step{step:07d}.png")
                     if rt.checkpoint_every and step % rt.checkpoint_every == 0:
                         save_last()
                     if outcome.stop:

@@ -33,7 +33,8 @@ N_OCCLUDER_DRAWS = 8  #: uniforms one draw consumes (Augment keeps its count fix
 
 _HEIGHT_M = (1.0, 4.0)   # plate height in metres (a car to a truck)
 _WIDTH_M = (1.0, 4.0)    # plate width in metres
-_TOP_ROWS = 0.15         # contact rows are drawn from the lower (1 - 0.15) of the rows below c_y (no far dots)
+_TOP_ROWS = 0.15         # contact rows start this fraction of the way from c_y to the bottom row (no far dots) ...
+_BELOW = 0.5             # ... and end this fraction of those rows below the image (near plates cut off by its bottom)
 
 
 @dataclass(frozen=True)
@@ -66,6 +67,8 @@ def occluder_box(K: torch.Tensor, baseline_m: float, camera_height_m: float, hei
                  p: OccluderParams) -> dict | None:
     """Where the plate of ``p`` lands in a ``height x width`` left view with intrinsics ``K``.
 
+    The contact row is drawn from ``c_y + 0.15 (y_max - c_y)`` (far) to ``y_max + 0.5 (y_max - c_y)``
+    (1.5 times the bottom row's disparity: a plate that near stands below the image, which cuts it off).
     Returns ``{"y0", "y1", "x0", "x1"}`` (left view, half-open, clipped to the image),
     ``"disp_px"`` (whole pixels, right view at ``x - disp_px``) and ``"depth_m"``; None when the
     horizon ``c_y`` is below the image or the plate would have no pixel.
@@ -75,20 +78,15 @@ def occluder_box(K: torch.Tensor, baseline_m: float, camera_height_m: float, hei
     lowest = height - 1.0
     if cy >= lowest - 1:
         return None
-    y_contact = cy + (_TOP_ROWS + (1 - _TOP_ROWS) * p.contact) * (lowest - cy)
+    y_contact = cy + (_TOP_ROWS + (1 + _BELOW - _TOP_ROWS) * p.contact) * (lowest - cy)
     per_row = fx * baseline_m / (fy * camera_height_m)  # disparity (px) per row below the horizon
     disp_px = max(1, int(round(per_row * (y_contact - cy))))
     y_contact = cy + disp_px / per_row
-    if y_contact > lowest + 0.5:  # rounding pushed the contact below the image
-        disp_px -= 1
-        y_contact = cy + disp_px / per_row
-        if disp_px < 1:
-            return None
     depth_m = fx * baseline_m / disp_px
     h_px = max(1, int(round(fy * _lerp(p.height, _HEIGHT_M) / depth_m)))
     w_px = max(1, int(round(fx * _lerp(p.width, _WIDTH_M) / depth_m)))
-    y1 = min(height, int(round(y_contact)) + 1)
-    y0 = max(0, y1 - h_px)
+    bottom = int(round(y_contact)) + 1  # one past the plate's bottom row, maybe below the image
+    y1, y0 = min(height, bottom), max(0, bottom - h_px)
     w_px = min(w_px, width)
     x0 = int(round(p.x * (width - w_px)))
     if y1 <= y0:
