@@ -279,3 +279,13 @@ def test_holdout_against_sgbm_on_a_tiny_kitti_tree(tmp_path):
     assert h["model"]["metric"]["abs_rel"] == pytest.approx(h["untrained"]["metric"]["abs_rel"])  # same weights
     assert demo._holdout_against_sgbm(dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, holdout_frames=0)),
                                       str(ckpt), net, "none") is None
+
+
+def test_report_names_the_choices_beyond_the_paper():
+    from vdepth.demo import _beyond_paper_line
+
+    plain = {"data": {"zoom_prob": 0.0, "occluder_prob": 0.0}, "optim": {"ema_decay": 0.0}}
+    assert _beyond_paper_line(plain) == "- Beyond the paper: none."
+    line = _beyond_paper_line({"data": {"zoom_prob": 0.5, "zoom_max": 1.3, "occluder_prob": 0.5},
+                               "optim": {"ema_decay": 0.99}})
+    assert "zoom-in p 0.5 (up to 1.3x)" in line and "occluders p 0.5" in line and "decay 0.99" in line

@@ -295,6 +295,16 @@ def _verdicts(kind: str, evaluation: dict) -> list[str]:
     return lines
 
 
+def _beyond_paper_line(config: dict) -> str:
+    """The report's line on the training choices that are not the paper's (zoom, occluders, weight average)."""
+    d, o = config["data"], config["optim"]
+    parts = [f"zoom-in p {d.get('zoom_prob', 0)} (up to {d.get('zoom_max', 1.3)}x)" if d.get("zoom_prob") else None,
+             f"occluders p {d.get('occluder_prob', 0)}" if d.get("occluder_prob") else None,
+             f"weights evaluated as their moving average (decay {o.get('ema_decay', 0)})" if o.get("ema_decay") else None]
+    parts = [p for p in parts if p]
+    return "- Beyond the paper: " + ("; ".join(parts) if parts else "none") + "."
+
+
 def write_report(out: Path, results: dict) -> str:
     """``out/report.md`` from the demo's results (atomic); returns the text."""
     ev, tr, prep, hw = results["evaluation"], results["train"], results["data"], results["hardware"]
@@ -349,6 +359,7 @@ def write_report(out: Path, results: dict) -> str:
           f"- Input {results['config']['data']['width']}x{results['config']['data']['height']}, batch "
           f"{results['config']['optim']['batch_size']}, lr {results['config']['optim']['lr']}, DepthNet base channels "
           f"{results['config']['model']['base_channels']}, SSIM weight {results['config']['loss']['ssim_weight']}.",
+          _beyond_paper_line(results["config"]),
           f"- Stopped: `{tr['status']}` after {tr['step']} steps ({tr['epoch']} epochs) and "
           f"{fmt(tr['train_seconds'] / 60, 1)} minutes of training"
           + (f" (resumed from step {tr['resumed_from_step']})" if tr.get("resumed_from_step") else "")
