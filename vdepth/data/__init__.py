@@ -1,6 +1,6 @@
 """Data: the KITTI raw reader (:mod:`.kitti`), training snippets (:mod:`.snippets`), the augmentation of
-sec. IV-A (:mod:`.augment`, with the occluders of :mod:`.occluder`), and the one-off preparation steps behind ``vdepth prepare``
-(:mod:`.prepare`, :mod:`.download`). Taught in ``00_data_tour``."""
+sec. IV-A (:mod:`.augment`, with the occluders of :mod:`.occluder`), and the one-off preparation steps
+behind ``vdepth prepare`` (:mod:`.prepare`, :mod:`.download`). Taught in ``00_data_tour``."""
 from .augment import Augment, AugmentParams
 from .kitti import (CalibError, Drive, ImageReadError, KittiCalib, check_split, find_drives, frame_id, get_drive,
                     left_path, load_gt_depth, load_image, read_calib, read_split, read_velodyne, right_path,
