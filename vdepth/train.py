@@ -109,7 +109,7 @@ class DataConfig:
     augment: bool = True             # sec. IV-A: flip swapping the cameras (p 0.5) and colour jitter (p 0.5)
     zoom_prob: float = 0.0           # with augment: probability of a random zoom-in crop, K rescaled (not in the paper; vdepth.data.augment)
     zoom_max: float = 1.3            # largest zoom factor (window 1/zoom_max of the image)
-    occluder_prob: float = 0.0       # with augment: probability of pasting a plate standing on the road into both views (not in the paper; vdepth.data.occluder); off when loss.use_stereo is false (only eq. 2-3 can supervise the plate)
+    occluder_prob: float = 0.0       # with augment: probability of a plate on the road pasted into both views (not in the paper; vdepth.data.occluder); 0 without loss.use_stereo
     camera_height_m: float = 1.65    # camera height above the road the occluders stand on (KITTI's, and the synthetic world's)
     cache: bool = True               # keep decoded, resized frames in memory
     on_error: str = "raise"          # "raise" on a bad snippet, or "skip" it (and report how many)
@@ -578,11 +578,12 @@ def build_datasets(cfg: Config) -> tuple[Dataset, Dataset | None]:
         val_keys = {v.strip("/").split("/")[-1] for v in val_drives}
         train_drives = [dr.name for dr in drives if dr.has_right and dr.name not in val_keys]
     static = _expand_path(d.static_frames, "data.static_frames") if d.static_frames else None
+    augment = None
+    if d.augment:  # occluders only where eq. 2-3 can supervise them
+        augment = Augment(zoom_prob=d.zoom_prob, zoom=(1.0, d.zoom_max), camera_height_m=d.camera_height_m,
+                          occluder_prob=d.occluder_prob if cfg.loss.use_stereo else 0.0)
     train = SnippetDataset(root, drives=train_drives, static_frames=static, min_motion=d.min_motion,
-                           train_fraction=d.train_fraction, seed=cfg.runtime.seed,
-                           augment=Augment(zoom_prob=d.zoom_prob, zoom=(1.0, d.zoom_max), occluder_prob=d.occluder_prob if cfg.loss.use_stereo else 0.0,
-                                           camera_height_m=d.camera_height_m) if d.augment else None,
-                           **common)
+                           train_fraction=d.train_fraction, seed=cfg.runtime.seed, augment=augment, **common)
     if train_targets is not None:
         train = _filter_targets(train, train_targets, f"data.train_split {d.train_split}")
     if d.holdout_frames:
