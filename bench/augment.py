@@ -4,7 +4,8 @@
 
 Frames are decoded once (the dataset's cache) before timing, so what is timed is building the item
 and augmenting it: sec. IV-A's flip and colour alone, then with the zoom-ins, the occluders
-(``vdepth.data.occluder``) and both, at the probabilities of the CPU presets (0.5). One JSON line per
+(``vdepth.data.occluder``) and both, at the probabilities of the CPU presets (0.5), then the presets'
+SGBM depth hints on top (``vdepth.data.hints``). One JSON line per
 variant (median over passes of the mean ms per item, peak resident memory, load average); one thread.
 """
 from __future__ import annotations
@@ -26,6 +27,7 @@ VARIANTS = {
     "+zoom": {"zoom_prob": 0.5},
     "+occluder": {"occluder_prob": 0.5},
     "+zoom+occluder": {"zoom_prob": 0.5, "occluder_prob": 0.5},
+    "+zoom+occluder+hints": {"zoom_prob": 0.5, "occluder_prob": 0.5, "stereo_hints": True},
 }
 
 
@@ -42,7 +44,9 @@ def main(argv=None) -> int:
         return 2
     torch.set_num_threads(1)
     for name, kwargs in VARIANTS.items():
-        ds = SnippetDataset(args.root, args.height, args.width, drives=[args.drive], augment=Augment(**kwargs))
+        aug_kwargs = {k: v for k, v in kwargs.items() if k != "stereo_hints"}
+        ds = SnippetDataset(args.root, args.height, args.width, drives=[args.drive], augment=Augment(**aug_kwargs),
+                            stereo_hints=kwargs.get("stereo_hints", False))
         for i in range(len(ds)):  # decode and cache every frame
             ds[i]
         per_item = []

@@ -289,3 +289,5 @@ def test_report_names_the_choices_beyond_the_paper():
     line = _beyond_paper_line({"data": {"zoom_prob": 0.5, "zoom_max": 1.3, "occluder_prob": 0.5},
                                "optim": {"ema_decay": 0.99}})
     assert "zoom-in p 0.5 (up to 1.3x)" in line and "occluders p 0.5" in line and "decay 0.99" in line
+    assert "hints" not in line
+    assert "SGBM depth hints (weight 1.0)" in _beyond_paper_line({**plain, "loss": {"hint_weight": 1.0}})

@@ -6,7 +6,7 @@ import pytest
 import torch
 
 from vdepth.data.augment import Augment, AugmentParams
-from vdepth.data.occluder import N_OCCLUDER_DRAWS, OccluderParams, occluder_box, paste_occluder
+from vdepth.data.occluder import N_OCCLUDER_DRAWS, OccluderParams, occluder_box, paste_occluder, paste_occluders
 from vdepth.losses import LossConfig, total
 from vdepth.nets import DepthOutput, PoseMaskOutput
 from vdepth.synthetic import BASELINE_M, CAMERA_HEIGHT_M, build_drive, intrinsics_for_size, render_view
@@ -79,6 +79,46 @@ def test_ground_truth_gets_the_plate_depth_and_mirror_flips_the_texture():
     assert torch.equal(mirrored["tgt"][sl], out["tgt"][sl].flip(-1))
 
 
+def test_plain_plates_are_untextured_still_an_exact_stereo_pair():
+    item = make_item()
+    box = occluder_box(item["K"], float(item["baseline"]), CAMERA_HEIGHT_M, H, W, params())
+    y0, y1, x0, x1, d = box["y0"], box["y1"], box["x0"], box["x1"], box["disp_px"]
+    textured = paste_occluder(item, params(), CAMERA_HEIGHT_M, plain_prob=0.5)  # plain 1.0 by default: textured
+    p = OccluderParams(*params().__dict__.values())
+    plate = paste_occluder(item, OccluderParams(**{**p.__dict__, "plain": 0.2, "shade": 0.6}), CAMERA_HEIGHT_M,
+                           plain_prob=0.5)
+    win, window = plate["tgt"][:, y0:y1, x0:x1], textured["tgt"][:, y0:y1, x0:x1]  # the same source window
+    assert torch.equal(win, plate["right"][:, y0:y1, x0 - d:x1 - d])  # left(x) = right(x - d)
+    assert win.std(dim=2).max() == 0  # constant along each row: nothing to match inside
+    mean = window.mean(dim=(1, 2))
+    assert torch.allclose(win[:, 0, 0], mean + 0.6 * (1 - mean))  # lightened towards white by the shade
+    assert torch.allclose(win[:, -1, 0], 0.75 * win[:, 0, 0])  # a quarter darker at the bottom
+    assert torch.equal(plate["occluder_disp"], textured["occluder_disp"])
+
+
+def test_several_plates_the_nearer_one_covers_the_farther_in_both_views():
+    item = make_item()
+    far, near = params(contact=0.2, x=0.5, width=1.0), params(contact=0.7, x=0.5, width=0.2, source=0.6)
+    b_far = occluder_box(item["K"], float(item["baseline"]), CAMERA_HEIGHT_M, H, W, far)
+    b_near = occluder_box(item["K"], float(item["baseline"]), CAMERA_HEIGHT_M, H, W, near)
+    assert b_near["depth_m"] < b_far["depth_m"]
+    for order in ((far, near), (near, far)):  # the order of the draws does not matter
+        out = paste_occluders(item, order, CAMERA_HEIGHT_M)
+        alone = paste_occluder(item, near, CAMERA_HEIGHT_M)
+        y0, y1, x0, x1, d = b_near["y0"], b_near["y1"], b_near["x0"], b_near["x1"], b_near["disp_px"]
+        assert torch.equal(out["tgt"][:, y0:y1, x0:x1], alone["tgt"][:, y0:y1, x0:x1])
+        assert torch.equal(out["right"][:, y0:y1, x0 - d:x1 - d], alone["right"][:, y0:y1, x0 - d:x1 - d])
+        assert torch.allclose(out["occluder_disp"][0, y0:y1, x0:x1], torch.tensor(d / W))
+        fy0, fy1, fx0, fx1 = b_far["y0"], b_far["y1"], b_far["x0"], b_far["x1"]
+        far_only = torch.zeros(H, W, dtype=torch.bool)
+        far_only[fy0:fy1, fx0:fx1] = True
+        far_only[y0:y1, x0:x1] = False
+        assert far_only.any() and torch.allclose(out["occluder_disp"][0][far_only], torch.tensor(b_far["disp_px"] / W))
+        assert torch.equal(out["temporal_weight"][0] == 0, out["occluder_disp"][0] > 0)
+    empty = paste_occluders(item, (), CAMERA_HEIGHT_M)
+    assert torch.equal(empty["tgt"], item["tgt"]) and empty["temporal_weight"].all() and not empty["occluder_disp"].any()
+
+
 def test_no_plate_when_the_horizon_is_below_the_image():
     K_low = K.clone()
     K_low[1, 2] = H + 5
@@ -91,12 +131,18 @@ def test_augment_draws_a_fixed_count_and_every_item_gets_a_weight():
     plain = Augment().draw(torch.Generator().manual_seed(3))
     occ = Augment(occluder_prob=1.0).draw(torch.Generator().manual_seed(3))
     assert (plain.flip, plain.gamma, plain.channel_gains) == (occ.flip, occ.gamma, occ.channel_gains)
-    assert plain.occluder is None and isinstance(occ.occluder, OccluderParams)
+    assert plain.occluders == () and len(occ.occluders) == 1 and isinstance(occ.occluders[0], OccluderParams)
     g = torch.Generator().manual_seed(3)
     Augment(occluder_prob=1.0).draw(g)
     g2 = torch.Generator().manual_seed(3)
     torch.rand(7 + 1 + N_OCCLUDER_DRAWS, generator=g2, dtype=torch.float64)
     assert torch.equal(torch.rand(2, generator=g), torch.rand(2, generator=g2))  # exactly that many consumed
+    g, g2 = torch.Generator().manual_seed(4), torch.Generator().manual_seed(4)
+    three = Augment(occluder_prob=1.0, occluders_max=3).draw(g)
+    torch.rand(7 + 3 * (1 + N_OCCLUDER_DRAWS), generator=g2, dtype=torch.float64)
+    assert len(three.occluders) == 3 and torch.equal(torch.rand(2, generator=g), torch.rand(2, generator=g2))
+    with pytest.raises(ValueError, match="occluders_max"):
+        Augment(occluder_prob=0.5, occluders_max=0)
     none = AugmentParams(flip=False, color=False, gamma=1.0, brightness=1.0, channel_gains=(1.0, 1.0, 1.0))
     out = Augment(occluder_prob=0.3).apply(make_item(), none)
     assert torch.equal(out["temporal_weight"], torch.ones(1, H, W))

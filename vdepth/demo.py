@@ -296,10 +296,12 @@ def _verdicts(kind: str, evaluation: dict) -> list[str]:
 
 
 def _beyond_paper_line(config: dict) -> str:
-    """The report's line on the training choices that are not the paper's (zoom, occluders, weight average)."""
-    d, o = config["data"], config["optim"]
+    """The report's line on the training choices that are not the paper's (zoom, occluders, depth hints,
+    weight average)."""
+    d, o, lo = config["data"], config["optim"], config.get("loss", {})
     parts = [f"zoom-in p {d.get('zoom_prob', 0)} (up to {d.get('zoom_max', 1.3)}x)" if d.get("zoom_prob") else None,
              f"occluders p {d.get('occluder_prob', 0)}" if d.get("occluder_prob") else None,
+             f"SGBM depth hints (weight {lo.get('hint_weight', 0)})" if lo.get("hint_weight") else None,
              f"weights evaluated as their moving average (decay {o.get('ema_decay', 0)})" if o.get("ema_decay") else None]
     parts = [p for p in parts if p]
     return "- Beyond the paper: " + ("; ".join(parts) if parts else "none") + "."

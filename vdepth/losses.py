@@ -15,7 +15,10 @@ literal reading.
 
 Photometric error: the paper uses L1 (``ssim_weight=0``); ``ssim_weight=alpha`` mixes in SSIM as
 monodepth does, ``alpha (1 - SSIM) / 2 + (1 - alpha) |a - b|``.
-Taught in ``01_stereo_geometry`` (eq. 2-3), ``02_ego_motion_warping`` (eq. 7),
+Beyond the paper, :func:`hint_loss` (depth hints, Watson et al. 2019; ``LossConfig.hint_weight``)
+pulls the disparity towards SGBM's where that explains the pair better (``vdepth.data.hints``).
+
+Taught in ``01_stereo_geometry`` (eq. 2-3 and the hints), ``02_ego_motion_warping`` (eq. 7),
 ``03_explainability_masks`` (eq. 9, L_reg), ``04_smoothness`` (eq. 10) and ``05_training`` (eq. 11).
 """
 from __future__ import annotations
@@ -83,6 +86,33 @@ def lr_consistency(disp_left_px: torch.Tensor, disp_right_px: torch.Tensor, padd
     right_on_left, _ = shift_horizontal(disp_right_px, -disp_left_px, padding_mode)
     left_on_right, _ = shift_horizontal(disp_left_px, disp_right_px, padding_mode)
     return (disp_left_px - right_on_left).abs().mean() + (disp_right_px - left_on_right).abs().mean()
+
+
+def hint_loss(left: torch.Tensor, right: torch.Tensor, disp_left_px: torch.Tensor, hint_px: torch.Tensor,
+              focal_px: torch.Tensor, baseline_m: torch.Tensor, ssim_weight: float = 0.0,
+              padding_mode: str = "border", exact: torch.Tensor | None = None) -> torch.Tensor:
+    """Depth hints (Watson et al. 2019; not in the paper): ``mean_p [e(h) < e(d)] log(1 + |z(d) - z(h)|)``.
+
+    ``e`` is the per-pixel error of reconstructing the left image from the right one (as in eq. 2)
+    with the predicted disparity ``d`` or the hint ``h`` (``vdepth.data.hints``; 0 = no hint, never
+    used); ``z = f b / d`` in metres (eq. 1). Only where the hint explains the images better does it
+    pull the prediction, so a wrong hint costs nothing once the network has found a better match;
+    ``exact`` (``B x 1 x H x W``, 1 = a hint known by construction, a pasted occluder) is used wherever
+    it is set.
+    """
+    check_shape("disp_left_px", disp_left_px, (left.shape[0], 1, left.shape[2], left.shape[3]))
+    check_shape("hint_px", hint_px, tuple(disp_left_px.shape))
+    with torch.no_grad():
+        err_pred = photometric_error(left, shift_horizontal(right, -disp_left_px, padding_mode)[0], ssim_weight)
+        err_hint = photometric_error(left, shift_horizontal(right, -hint_px, padding_mode)[0], ssim_weight)
+        better = err_hint < err_pred
+        if exact is not None:
+            better = better | (exact > 0)
+        use = ((hint_px > 0) & better).to(disp_left_px.dtype)
+    fb = (focal_px.reshape(-1, 1, 1, 1) * baseline_m.reshape(-1, 1, 1, 1)).to(disp_left_px.dtype)
+    z_pred = fb / disp_left_px.clamp(min=1e-3)
+    z_hint = fb / hint_px.clamp(min=1e-3)
+    return (use * torch.log1p((z_pred - z_hint).abs())).mean()
 
 
 def temporal_photometric(tgt: torch.Tensor, warped_srcs: list[torch.Tensor], mask: torch.Tensor | None = None,
@@ -168,6 +198,7 @@ class LossConfig:
     use_mask: bool = True           # explainability mask in eq. 9 with L_reg
     scale_mode: str = "upsample"    # "upsample": disparities upsampled to full resolution; "downscale": images and K downscaled
     padding_mode: str = "border"    # grid_sample padding for both warps
+    hint_weight: float = 0.0        # depth hints from SGBM on the training pair (Watson et al. 2019; not in the paper), 0: off
     lr_units: str = "width"         # L_lr's disparity unit: "width" (fractions of image width, monodepth's code, which lambda_c = 0.5 comes from) or "pixels"
 
     def __post_init__(self):
@@ -177,6 +208,8 @@ class LossConfig:
             raise ValueError(f"LossConfig.scale_mode: expected 'upsample' or 'downscale', got {self.scale_mode!r}")
         if self.lr_units not in ("width", "pixels"):
             raise ValueError(f"LossConfig.lr_units: expected 'width' or 'pixels', got {self.lr_units!r}")
+        if not self.hint_weight >= 0:
+            raise ValueError(f"LossConfig.hint_weight: expected a weight >= 0, got {self.hint_weight}")
         if not (self.use_temporal or self.use_stereo):
             raise ValueError("LossConfig: at least one of use_temporal and use_stereo must be true")
 
@@ -195,7 +228,8 @@ def total(batch: dict, depth: DepthOutput, pose: PoseMaskOutput | None, cfg: Los
     ``batch`` holds ``tgt`` (left t), ``srcs`` (``B x S x 3 x H x W``, left t-1, t+1), ``right``
     (right t), ``K`` (``B x 3 x 3`` at H x W) and ``baseline`` (``B``, metres), optionally
     ``temporal_weight`` (``B x 1 x H x W``, multiplies eq. 7/9 per pixel: 0 on pasted occluders,
-    ``vdepth.data.occluder``). Disparity consensus: the
+    ``vdepth.data.occluder``) and ``hint_disp``, ``hint_exact`` (``B x 1 x H x W``, ``vdepth.data.hints``:
+    :func:`hint_loss`, weighted by ``cfg.hint_weight``). Disparity consensus: the
     left disparity drives the stereo warp and, as depth ``f b / d``, the temporal warp.
     Returns every term by name (each summed over scales, unweighted) and ``"total"`` (weighted).
     """
@@ -206,6 +240,9 @@ def total(batch: dict, depth: DepthOutput, pose: PoseMaskOutput | None, cfg: Los
     B, _, H, W = tgt.shape
     zero = tgt.new_zeros(())
     terms = {k: zero for k in ("vs", "ap", "lr", "smooth", "reg")}
+    hint = batch.get("hint_disp") if cfg.use_stereo and cfg.hint_weight > 0 else None
+    if hint is not None:
+        terms["hint"] = zero
     weighted_smooth = zero
     T_src_tgt = None
     if cfg.use_temporal:
@@ -228,6 +265,13 @@ def total(batch: dict, depth: DepthOutput, pose: PoseMaskOutput | None, cfg: Los
             # L1 is homogeneous: dividing by w gives eq. 3 on width fractions (lr_units "width")
             l_lr = lr_consistency(dl_px, dr_px, cfg.padding_mode)
             terms["lr"] = terms["lr"] + (l_lr / w if cfg.lr_units == "width" else l_lr)
+            if hint is not None:  # nearest: a hint is never blended with the holes beside it
+                hint_r, exact_r = hint, batch.get("hint_exact")
+                if (h, w) != (H, W):
+                    hint_r = F.interpolate(hint, size=(h, w), mode="nearest")
+                    exact_r = None if exact_r is None else F.interpolate(exact_r, size=(h, w), mode="nearest")
+                terms["hint"] = terms["hint"] + hint_loss(img_l, img_r, dl_px, hint_r * w, K_r[:, 0, 0], baseline,
+                                                          cfg.ssim_weight, cfg.padding_mode, exact_r)
         if cfg.use_temporal:
             depth_m = disparity_to_depth_m(dl, K_r[:, 0, 0], baseline)
             warped = [inverse_warp(img_s[:, s], depth_m, T, K_r, cfg.padding_mode)[0] for s, T in enumerate(T_src_tgt)]
@@ -250,4 +294,6 @@ def total(batch: dict, depth: DepthOutput, pose: PoseMaskOutput | None, cfg: Los
         weighted_smooth = weighted_smooth + (cfg.lambda_s if cfg.smooth_scale_rule == "constant" else cfg.lambda_s / 2 ** r) * sm
     terms["syth"] = synthesis(terms["vs"], terms["ap"], terms["lr"], cfg.lambda_a, cfg.lambda_c)
     terms["total"] = terms["syth"] + weighted_smooth + cfg.lambda_e * terms["reg"]
+    if hint is not None:
+        terms["total"] = terms["total"] + cfg.hint_weight * terms["hint"]
     return terms

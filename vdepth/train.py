@@ -110,6 +110,8 @@ class DataConfig:
     zoom_prob: float = 0.0           # with augment: probability of a random zoom-in crop, K rescaled (not in the paper; vdepth.data.augment)
     zoom_max: float = 1.3            # largest zoom factor (window 1/zoom_max of the image)
     occluder_prob: float = 0.0       # with augment: probability of a plate on the road pasted into both views (not in the paper; vdepth.data.occluder); 0 without loss.use_stereo
+    occluders_max: int = 1           # plates drawn per item, each with occluder_prob (nearer ones pasted over farther ones)
+    occluder_plain_prob: float = 0.0  # fraction of the occluders that are plain (untextured, like a van's side; vdepth.data.occluder)
     camera_height_m: float = 1.65    # camera height above the road the occluders stand on (KITTI's, and the synthetic world's)
     cache: bool = True               # keep decoded, resized frames in memory
     on_error: str = "raise"          # "raise" on a bad snippet, or "skip" it (and report how many)
@@ -131,6 +133,10 @@ class DataConfig:
         if not 0.0 <= self.zoom_prob <= 1.0 or self.zoom_max < 1.0:
             raise ValueError(f"data.zoom_prob, data.zoom_max: expected a probability and a factor >= 1, got "
                              f"{self.zoom_prob}, {self.zoom_max}")
+        if self.occluders_max < 1:
+            raise ValueError(f"data.occluders_max: expected at least 1 plate per item, got {self.occluders_max}")
+        if not 0.0 <= self.occluder_plain_prob <= 1.0:
+            raise ValueError(f"data.occluder_plain_prob: expected a probability in [0, 1], got {self.occluder_plain_prob}")
         if not 0.0 <= self.occluder_prob <= 1.0 or not self.camera_height_m > 0:
             raise ValueError(f"data.occluder_prob, data.camera_height_m: expected a probability and metres > 0, got "
                              f"{self.occluder_prob}, {self.camera_height_m}")
@@ -581,9 +587,12 @@ def build_datasets(cfg: Config) -> tuple[Dataset, Dataset | None]:
     augment = None
     if d.augment:  # occluders only where eq. 2-3 can supervise them
         augment = Augment(zoom_prob=d.zoom_prob, zoom=(1.0, d.zoom_max), camera_height_m=d.camera_height_m,
-                          occluder_prob=d.occluder_prob if cfg.loss.use_stereo else 0.0)
+                          occluder_prob=d.occluder_prob if cfg.loss.use_stereo else 0.0,
+                          occluder_plain_prob=d.occluder_plain_prob, occluders_max=d.occluders_max)
+    stereo_hints = cfg.loss.use_stereo and cfg.loss.hint_weight > 0  # vdepth.data.hints, on the training pairs only
     train = SnippetDataset(root, drives=train_drives, static_frames=static, min_motion=d.min_motion,
-                           train_fraction=d.train_fraction, seed=cfg.runtime.seed, augment=augment, **common)
+                           train_fraction=d.train_fraction, seed=cfg.runtime.seed, augment=augment,
+                           stereo_hints=stereo_hints, **common)
     if train_targets is not None:
         train = _filter_targets(train, train_targets, f"data.train_split {d.train_split}")
     if d.holdout_frames:

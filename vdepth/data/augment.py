@@ -21,12 +21,13 @@ well: that depth is a function of the image row.
 
 Occluder (probability ``occluder_prob``, 0 by default; not in the paper): a plate standing on the
 road, pasted into both views with the disparity its contact row implies (``vdepth.data.occluder``),
-after the flip and the zoom; the item gains ``temporal_weight`` (0 on the plate) whenever
-``occluder_prob > 0``, so every item of a batch has it.
+after the flip and the zoom, a plain one (a van's side) with probability ``occluder_plain_prob``; the
+item gains ``temporal_weight`` (0 on the plate) and ``occluder_disp`` (its disparity, 0 elsewhere)
+whenever ``occluder_prob > 0``, so every item of a batch has them.
 
 Every call consumes exactly seven uniform numbers from the generator (four more when
-``zoom_prob > 0``, then nine more when ``occluder_prob > 0``), so a seed fixes the whole sequence of
-draws whatever the coins show. Taught in ``00_data_tour``.
+``zoom_prob > 0``, then eleven more per plate of ``occluders_max`` when ``occluder_prob > 0``), so a
+seed fixes the whole sequence of draws whatever the coins show. Taught in ``00_data_tour``.
 """
 from __future__ import annotations
 
@@ -37,7 +38,7 @@ import torch
 import torch.nn.functional as F
 
 from ..geometry import check_shape
-from .occluder import N_OCCLUDER_DRAWS, OccluderParams, paste_occluder
+from .occluder import N_OCCLUDER_DRAWS, OccluderParams, paste_occluders
 
 __all__ = ["Augment", "AugmentParams", "zoom_window"]
 
@@ -57,7 +58,7 @@ class AugmentParams:
     zoom_scale: float = 1.0            # s >= 1: the window is 1/s of the image in each direction
     zoom_x: float = 0.0                # window position in [0, 1] (left .. right of the free range)
     zoom_y: float = 0.0                # (top .. bottom)
-    occluder: OccluderParams | None = None  # the plate to paste (None: no paste this time)
+    occluders: tuple[OccluderParams, ...] = ()  # the plates to paste (none this time: empty)
 
 
 def _uniform(u: torch.Tensor, lo_hi: tuple[float, float]) -> float:
@@ -105,9 +106,10 @@ class Augment:
 
     def __init__(self, flip_prob: float = 0.5, color_prob: float = 0.5, gamma=(0.8, 1.2),
                  brightness=(0.5, 2.0), color=(0.8, 1.2), zoom_prob: float = 0.0, zoom=(1.0, 1.3),
-                 occluder_prob: float = 0.0, camera_height_m: float = 1.65):
+                 occluder_prob: float = 0.0, camera_height_m: float = 1.65, occluder_plain_prob: float = 0.0,
+                 occluders_max: int = 1):
         for name, p in (("flip_prob", flip_prob), ("color_prob", color_prob), ("zoom_prob", zoom_prob),
-                        ("occluder_prob", occluder_prob)):
+                        ("occluder_prob", occluder_prob), ("occluder_plain_prob", occluder_plain_prob)):
             if not 0.0 <= float(p) <= 1.0:
                 raise ValueError(f"Augment {name}: expected a probability in [0, 1], got {p!r}")
         self.flip_prob = float(flip_prob)
@@ -120,6 +122,10 @@ class Augment:
         if self.zoom[0] < 1.0:
             raise ValueError(f"Augment zoom: expected scales >= 1 (a window inside the image), got {zoom!r}")
         self.occluder_prob = float(occluder_prob)
+        self.occluder_plain_prob = float(occluder_plain_prob)
+        if int(occluders_max) < 1:
+            raise ValueError(f"Augment occluders_max: expected at least 1 plate, got {occluders_max!r}")
+        self.occluders_max = int(occluders_max)
         if not float(camera_height_m) > 0:
             raise ValueError(f"Augment camera_height_m: expected metres > 0, got {camera_height_m!r}")
         self.camera_height_m = float(camera_height_m)
@@ -132,21 +138,27 @@ class Augment:
     def __repr__(self) -> str:
         return (f"Augment(flip_prob={self.flip_prob}, color_prob={self.color_prob}, gamma={self.gamma}, "
                 f"brightness={self.brightness}, color={self.color}, zoom_prob={self.zoom_prob}, zoom={self.zoom}, "
-                f"occluder_prob={self.occluder_prob}, camera_height_m={self.camera_height_m})")
+                f"occluder_prob={self.occluder_prob}, camera_height_m={self.camera_height_m}, "
+                f"occluder_plain_prob={self.occluder_plain_prob}, occluders_max={self.occluders_max})")
 
     def draw(self, generator: torch.Generator | None = None) -> AugmentParams:
         """Draw one set of parameters: seven uniforms, in the order flip, colour, gamma, brightness, r, g,
-        b, then four more (zoom, scale, x, y) when ``zoom_prob > 0``, then nine (a coin and
-        :class:`~vdepth.data.occluder.OccluderParams`) when ``occluder_prob > 0``."""
+        b, then four more (zoom, scale, x, y) when ``zoom_prob > 0``, then eleven per plate of
+        ``occluders_max`` (a coin and :class:`~vdepth.data.occluder.OccluderParams`) when
+        ``occluder_prob > 0``."""
         n_zoom = 4 if self.zoom_prob > 0 else 0
-        n_occ = 1 + N_OCCLUDER_DRAWS if self.occluder_prob > 0 else 0
+        n_occ = (1 + N_OCCLUDER_DRAWS) * self.occluders_max if self.occluder_prob > 0 else 0
         u = torch.rand(7 + n_zoom + n_occ, generator=generator, dtype=torch.float64)
         extra = {}
         if n_zoom:
             extra = dict(zoom=bool(u[7] < self.zoom_prob), zoom_scale=_uniform(u[8], self.zoom),
                         zoom_x=float(u[9]), zoom_y=float(u[10]))
-        if n_occ and u[7 + n_zoom] < self.occluder_prob:
-            extra["occluder"] = OccluderParams.from_uniforms(u[8 + n_zoom:].tolist())
+        plates = []
+        for k in range(self.occluders_max if n_occ else 0):  # a coin and a plate each
+            at = 7 + n_zoom + k * (1 + N_OCCLUDER_DRAWS)
+            if u[at] < self.occluder_prob:
+                plates.append(OccluderParams.from_uniforms(u[at + 1:at + 1 + N_OCCLUDER_DRAWS].tolist()))
+        extra["occluders"] = tuple(plates)
         return AugmentParams(
             flip=bool(u[0] < self.flip_prob),
             color=bool(u[1] < self.color_prob),
@@ -161,7 +173,8 @@ class Augment:
 
     def apply(self, item: dict, params: AugmentParams) -> dict:
         """Apply ``params`` to ``item``: flip + swap cameras (and mirror cx), zoom (and rescale K), paste
-        the occluder (and add ``temporal_weight`` when ``occluder_prob > 0``), then recolour all frames."""
+        the occluder (and add ``temporal_weight`` and ``occluder_disp`` when ``occluder_prob > 0``), then
+        recolour all frames."""
         for key in ("tgt", "srcs", "right", "K"):
             if key not in item:
                 raise KeyError(f"Augment: item lacks {key!r} (expected a SnippetDataset item)")
@@ -176,10 +189,8 @@ class Augment:
         out.pop("gt_depth_right", None)
         if params.zoom and params.zoom_scale > 1.0:
             out = _zoom(out, params)
-        if params.occluder is not None:
-            out = paste_occluder(out, params.occluder, self.camera_height_m)
-        elif self.occluder_prob > 0:
-            out["temporal_weight"] = torch.ones(1, *out["tgt"].shape[-2:], dtype=out["tgt"].dtype)
+        if params.occluders or self.occluder_prob > 0:  # the keys even without a plate: every item of a batch has them
+            out = paste_occluders(out, params.occluders, self.camera_height_m, self.occluder_plain_prob)
         if params.color:
             for key in ("tgt", "srcs", "right"):
                 out[key] = _recolour(out[key], params)

@@ -17,7 +17,8 @@ contact row follows from it.
 
 The plate does not move with the scene in the temporal neighbours, so eq. 7/9 cannot explain it:
 ``temporal_weight`` (``1 x H x W``, 0 on the plate) removes it from the temporal loss
-(``vdepth.losses.total``). Exact ground truth (``gt_depth``), when present, gets ``Z`` on the plate.
+(``vdepth.losses.total``); ``occluder_disp`` holds its disparity, which the depth hints use as an
+exact hint (``vdepth.data.hints``). Exact ground truth (``gt_depth``), when present, gets ``Z`` on the plate.
 """
 from __future__ import annotations
 
@@ -27,9 +28,9 @@ import torch
 
 from ..geometry import check_shape
 
-__all__ = ["OccluderParams", "occluder_box", "paste_occluder", "N_OCCLUDER_DRAWS"]
+__all__ = ["OccluderParams", "occluder_box", "paste_occluder", "paste_occluders", "plain_texture", "N_OCCLUDER_DRAWS"]
 
-N_OCCLUDER_DRAWS = 8  #: uniforms one draw consumes (Augment keeps its count fixed whatever the coins show)
+N_OCCLUDER_DRAWS = 10  #: uniforms one draw consumes (Augment keeps its count fixed whatever the coins show)
 
 _HEIGHT_M = (1.0, 4.0)   # plate height in metres (a car to a truck)
 _WIDTH_M = (1.0, 4.0)    # plate width in metres
@@ -41,7 +42,8 @@ _BELOW = 0.5             # ... and end this fraction of those rows below the ima
 class OccluderParams:
     """One draw in [0, 1): ``contact`` (row of the bottom edge), ``x`` (left edge), ``height``,
     ``width`` (metres, within their ranges), ``source`` (which frame gives the texture), ``src_x``,
-    ``src_y`` (where its window is cut); ``mirror`` > 0.5 mirrors the texture."""
+    ``src_y`` (where its window is cut); ``mirror`` > 0.5 mirrors the texture; ``plain`` below the
+    paste's ``plain_prob`` makes it a plain plate, lightened towards white by ``shade``."""
 
     contact: float
     x: float
@@ -51,6 +53,8 @@ class OccluderParams:
     src_x: float
     src_y: float
     mirror: float
+    plain: float = 1.0
+    shade: float = 0.0
 
     @classmethod
     def from_uniforms(cls, u) -> "OccluderParams":
@@ -94,18 +98,35 @@ def occluder_box(K: torch.Tensor, baseline_m: float, camera_height_m: float, hei
     return {"y0": y0, "y1": y1, "x0": x0, "x1": x0 + w_px, "disp_px": disp_px, "depth_m": depth_m}
 
 
-def paste_occluder(item: dict, p: OccluderParams, camera_height_m: float) -> dict:
-    """Paste the plate of ``p`` into ``item``'s ``tgt`` and ``right`` (a new dict; the input is kept).
+def plain_texture(window: torch.Tensor, shade: float) -> torch.Tensor:
+    """A plain plate the size of ``window`` (``3 x h x w``): the window's mean colour, lightened towards
+    white by ``shade`` in [0, 1), darkening by a quarter from top to bottom (a van's or a tanker's
+    side: nothing for a matcher or eq. 2 to lock onto inside it, only its outline)."""
+    colour = window.mean(dim=(1, 2), keepdim=True)
+    colour = colour + shade * (1 - colour)
+    h = window.shape[1]
+    fall = 1 - 0.25 * torch.arange(h, dtype=window.dtype).reshape(1, h, 1) / max(h - 1, 1)
+    return (colour * fall).expand_as(window).clone()
 
-    Adds ``temporal_weight`` (``1 x H x W``, 0 where the target shows the plate) and writes the
-    plate's depth into ``gt_depth`` when the item has it (at the ground truth's own resolution).
+
+def paste_occluder(item: dict, p: OccluderParams, camera_height_m: float, plain_prob: float = 0.0) -> dict:
+    """Paste the plate of ``p`` into ``item``'s ``tgt`` and ``right`` (a new dict; the input is kept); a
+    plain one (:func:`plain_texture`) when ``p.plain < plain_prob``.
+
+    Adds ``temporal_weight`` (``1 x H x W``, 0 where the target shows the plate) and
+    ``occluder_disp`` (``1 x H x W``, the plate's disparity as a fraction of the width, 0 elsewhere:
+    known by construction, an exact depth hint, ``vdepth.data.hints``), and writes the plate's depth
+    into ``gt_depth`` when the item has it (at the ground truth's own resolution). An item that has
+    these keys already (an earlier plate) keeps them outside the new plate.
     """
     tgt, right, srcs = item["tgt"], item["right"], item["srcs"]
     check_shape("tgt", tgt, (3, "H", "W"))
     H, W = tgt.shape[-2:]
     out = dict(item)
-    weight = torch.ones(1, H, W, dtype=tgt.dtype)
+    weight = item["temporal_weight"].clone() if "temporal_weight" in item else torch.ones(1, H, W, dtype=tgt.dtype)
     box = occluder_box(item["K"], float(item["baseline"]), camera_height_m, H, W, p)
+    out["occluder_disp"] = (item["occluder_disp"].clone() if "occluder_disp" in item
+                            else torch.zeros(1, H, W, dtype=tgt.dtype))
     if box is None:
         out["temporal_weight"] = weight
         return out
@@ -117,6 +138,8 @@ def paste_occluder(item: dict, p: OccluderParams, camera_height_m: float) -> dic
     texture = src[:, sy:sy + h, sx:sx + w]
     if p.mirror > 0.5:
         texture = texture.flip(-1)
+    if p.plain < plain_prob:
+        texture = plain_texture(texture, p.shade)
     left = tgt.clone()
     left[:, y0:y1, x0:x1] = texture
     new_right = right.clone()
@@ -126,6 +149,7 @@ def paste_occluder(item: dict, p: OccluderParams, camera_height_m: float) -> dic
         new_right[:, y0:y1, c0:c1] = texture[:, :, c0 - rx0:c1 - rx0]
     weight[:, y0:y1, x0:x1] = 0
     out["tgt"], out["right"], out["temporal_weight"] = left, new_right, weight
+    out["occluder_disp"][:, y0:y1, x0:x1] = d / W
     if "gt_depth" in item:
         gt = item["gt_depth"].clone()
         gh, gw = gt.shape[-2:]
@@ -133,4 +157,21 @@ def paste_occluder(item: dict, p: OccluderParams, camera_height_m: float) -> dic
         gx0, gx1 = int(round(x0 * gw / W)), int(round(x1 * gw / W))
         gt[..., gy0:gy1, gx0:gx1] = box["depth_m"]
         out["gt_depth"] = gt
+    return out
+
+
+def paste_occluders(item: dict, plates, camera_height_m: float, plain_prob: float = 0.0) -> dict:
+    """Paste several plates (:func:`paste_occluder`), the farthest first: a nearer plate covers a farther
+    one in both views, as it would in a real pair. An empty ``plates`` still adds the (empty) keys."""
+    H, W = item["tgt"].shape[-2:]
+
+    def depth_of(p: OccluderParams) -> float:
+        box = occluder_box(item["K"], float(item["baseline"]), camera_height_m, H, W, p)
+        return float("inf") if box is None else box["depth_m"]
+
+    out = dict(item)
+    out.setdefault("temporal_weight", torch.ones(1, H, W, dtype=item["tgt"].dtype))
+    out.setdefault("occluder_disp", torch.zeros(1, H, W, dtype=item["tgt"].dtype))
+    for p in sorted(plates, key=depth_of, reverse=True):
+        out = paste_occluder(out, p, camera_height_m, plain_prob)
     return out

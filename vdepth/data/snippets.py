@@ -25,6 +25,7 @@ from torch.utils.data import Dataset
 
 from ..geometry import scale_intrinsics
 from .augment import Augment
+from .hints import add_stereo_hint
 from .kitti import (Drive, KittiCalib, camera_path, find_drives, frame_id, get_drive, load_gt_depth, read_calib,
                     read_image_uint8)
 
@@ -113,6 +114,7 @@ class SnippetDataset(Dataset):
     ``on_error="raise"`` raises :class:`SnippetError` naming the file (missing right frames at
     construction, all at once; unreadable or mis-sized images when first read); ``"skip"`` checks
     every frame at construction, drops the bad snippets, and counts them in :attr:`skipped`.
+    ``stereo_hints``: add SGBM's disparity of the (augmented) pair as ``hint_disp`` (``vdepth.data.hints``).
 
     Items: ``tgt`` 3xHxW, ``srcs`` (N-1)x3xHxW (time order), ``right`` 3xHxW, ``K`` 3x3 at HxW,
     ``baseline`` (m) and ``focal`` (px) scalars, and ``gt_depth`` 1xH0xW0 at the original
@@ -121,7 +123,8 @@ class SnippetDataset(Dataset):
 
     def __init__(self, root, height: int, width: int, drives: Iterable[str] | None = None, snippet_length: int = 3,
                  static_frames=None, min_motion: float | None = None, train_fraction: float = 1.0, seed: int = 0,
-                 augment: Augment | None = None, cache: bool = True, on_error: str = "raise"):
+                 augment: Augment | None = None, cache: bool = True, on_error: str = "raise",
+                 stereo_hints: bool = False):
         if on_error not in ("raise", "skip"):
             raise ValueError(f"on_error: expected 'raise' or 'skip', got {on_error!r}")
         if snippet_length < 3 or snippet_length % 2 == 0:
@@ -134,6 +137,7 @@ class SnippetDataset(Dataset):
         self.height, self.width = int(height), int(width)
         self.snippet_length = snippet_length
         self.augment = augment
+        self.stereo_hints = bool(stereo_hints)
         self.cache = cache
         self.on_error = on_error
         self.seed = int(seed)
@@ -350,4 +354,6 @@ class SnippetDataset(Dataset):
             state = np.random.SeedSequence([self.seed, self.epoch, index % len(self)]).generate_state(2)
             g = torch.Generator().manual_seed(int(state[0]) << 32 | int(state[1]))
             item = self.augment(item, g)
+        if self.stereo_hints:
+            item = add_stereo_hint(item)
         return item

@@ -1,0 +1,158 @@
+"""vdepth.data.hints and losses.hint_loss: SGBM's disparity as a depth hint (Watson et al. 2019)."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from tiny_kitti import make_tiny_kitti
+from vdepth.data.augment import Augment
+from vdepth.data.hints import hint_num_disparities, stereo_hint
+from vdepth.data.snippets import SnippetDataset
+from vdepth.losses import LossConfig, hint_loss, total
+from vdepth.nets import DepthOutput, PoseMaskOutput
+from vdepth.synthetic import BASELINE_M, build_drive, intrinsics_for_size, render_view
+from vdepth.warp import shift_horizontal
+
+
+def test_search_range_is_a_multiple_of_16_covering_the_fraction():
+    assert hint_num_disparities(320) == 48 and hint_num_disparities(512) == 80 and hint_num_disparities(40) == 16
+    for w in (40, 320, 416, 1242):
+        n = hint_num_disparities(w)
+        assert n % 16 == 0 and 0.15 * w <= n < 0.15 * w + 16
+
+
+def test_hint_matches_the_synthetic_worlds_exact_disparity():
+    H, W = 96, 320
+    scene = build_drive(seed=0, drive_index=0, n_frames=5)
+    left, right = render_view(scene, 2, 2, H, W), render_view(scene, 2, 3, H, W)
+    to_t = lambda v: torch.from_numpy(np.ascontiguousarray(v.image.transpose(2, 0, 1))).float()  # noqa: E731
+    hint_px = stereo_hint(to_t(left), to_t(right))[0].numpy() * W
+    true_px = intrinsics_for_size(H, W)[0, 0] * BASELINE_M / left.depth
+    valid = hint_px > 0
+    assert valid[:, hint_num_disparities(W):].mean() > 0.5
+    assert not valid[:, :hint_num_disparities(W)].any()  # the band the right camera cannot match over the range
+    err = np.abs(hint_px - true_px)[valid]
+    assert np.median(err) < 0.5 and np.mean(err < 2.0) > 0.85
+
+
+@pytest.mark.parametrize("flip", [0.0, 1.0])
+def test_dataset_adds_the_hint_of_the_augmented_pair(tmp_path, flip):
+    root = make_tiny_kitti(tmp_path, n_frames=5, height=48, width=96)  # left(x) = right(x - 3)
+    aug = Augment(flip_prob=flip, color_prob=0.0)
+    ds = SnippetDataset(root, 48, 96, augment=aug, stereo_hints=True)
+    item = ds[0]
+    assert item["hint_disp"].shape == (1, 48, 96)
+    hint_px = item["hint_disp"][0].numpy() * 96
+    valid = hint_px > 0
+    assert valid.mean() > 0.4 and np.median(np.abs(hint_px[valid] - 3.0)) < 0.5  # flipped and swapped: 3 px too
+    assert "hint_disp" not in SnippetDataset(root, 48, 96, augment=aug)[0]
+
+
+def _pair(d_px=4, B=1, H=24, W=64, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    right = torch.nn.functional.interpolate(torch.rand(B, 3, H // 2, W // 2, generator=g), size=(H, W), mode="bilinear")
+    disp = torch.full((B, 1, H, W), float(d_px))
+    left, _ = shift_horizontal(right, -disp)  # left(x) = right(x - d)
+    return left, right, disp
+
+
+def test_hint_loss_pulls_only_where_the_hint_explains_the_images_better():
+    left, right, true_px = _pair()
+    f, b = torch.tensor([50.0]), torch.tensor([0.5])
+    assert hint_loss(left, right, true_px, true_px, f, b).item() == 0.0  # prediction = hint
+    wrong = true_px + 3.0
+    assert hint_loss(left, right, wrong, true_px, f, b).item() > 0.1  # the hint reconstructs better: pulled
+    assert hint_loss(left, right, true_px, wrong, f, b).item() == 0.0  # a wrong hint loses to the right prediction
+    assert hint_loss(left, right, wrong, torch.zeros_like(wrong), f, b).item() == 0.0  # 0 = no hint
+    pred = wrong.clone().requires_grad_(True)
+    hint_loss(left, right, pred, true_px, f, b).backward()
+    assert (pred.grad > 0).float().mean() > 0.8  # too large a disparity: a descent step lowers it
+
+
+def _batch_and_outputs(hint_disp=None, B=2, H=32, W=64):
+    g = torch.Generator().manual_seed(0)
+    K = torch.from_numpy(intrinsics_for_size(H, W)).float().expand(B, 3, 3).clone()
+    batch = {"tgt": torch.rand(B, 3, H, W, generator=g), "srcs": torch.rand(B, 2, 3, H, W, generator=g),
+             "right": torch.rand(B, 3, H, W, generator=g), "K": K, "baseline": torch.full((B,), BASELINE_M)}
+    if hint_disp is not None:
+        batch["hint_disp"] = hint_disp
+    disp = [torch.full((B, 1, H // 2 ** r, W // 2 ** r), 0.02) for r in range(4)]
+    depth = DepthOutput(disp, [d.clone() for d in disp])
+    pose = PoseMaskOutput(torch.zeros(B, 2, 6), [torch.ones(B, 2, H // 2 ** r, W // 2 ** r) for r in range(4)])
+    return batch, depth, pose
+
+
+@pytest.mark.parametrize("scale_mode", ["upsample", "downscale"])
+def test_total_adds_the_weighted_hint_term_only_when_asked(scale_mode):
+    H, W = 32, 64
+    hint = torch.full((2, 1, H, W), 0.08)
+    off = total(*_batch_and_outputs(hint), LossConfig(scale_mode=scale_mode))
+    assert "hint" not in off
+    on = total(*_batch_and_outputs(hint), LossConfig(scale_mode=scale_mode, hint_weight=0.5))
+    assert on["hint"].item() > 0
+    assert on["total"].item() == pytest.approx(off["total"].item() + 0.5 * on["hint"].item(), rel=1e-5)
+    no_hint = total(*_batch_and_outputs(None), LossConfig(scale_mode=scale_mode, hint_weight=0.5))
+    assert "hint" not in no_hint  # validation batches carry no hint
+    stereo_off = total(*_batch_and_outputs(hint), LossConfig(scale_mode=scale_mode, hint_weight=0.5, use_stereo=False))
+    assert "hint" not in stereo_off
+
+
+def test_negative_hint_weight_is_refused():
+    with pytest.raises(ValueError, match="hint_weight"):
+        LossConfig(hint_weight=-1.0)
+
+
+def test_a_pasted_plate_is_an_exact_hint_and_its_pixels_skip_the_photometric_test():
+    from vdepth.data.hints import add_stereo_hint
+    from vdepth.data.occluder import OccluderParams, occluder_box, paste_occluder
+
+    H, W = 64, 208
+    K = torch.from_numpy(intrinsics_for_size(H, W)).float()
+    g = torch.Generator().manual_seed(0)
+    item = {"tgt": torch.rand(3, H, W, generator=g), "srcs": torch.rand(2, 3, H, W, generator=g),
+            "right": torch.rand(3, H, W, generator=g), "K": K, "baseline": torch.tensor(BASELINE_M)}
+    p = OccluderParams(0.5, 0.6, 0.5, 0.5, 0.0, 0.3, 0.2, 0.0)
+    box = occluder_box(K, BASELINE_M, 1.65, H, W, p)
+    pasted = paste_occluder(item, p, 1.65)
+    on_plate = torch.zeros(1, H, W, dtype=torch.bool)
+    on_plate[:, box["y0"]:box["y1"], box["x0"]:box["x1"]] = True
+    assert torch.equal(pasted["occluder_disp"] > 0, on_plate)
+    assert torch.allclose(pasted["occluder_disp"][on_plate], torch.tensor(box["disp_px"] / W))
+    hinted = add_stereo_hint(pasted)
+    assert torch.equal(hinted["hint_exact"] > 0, on_plate)
+    assert torch.equal(hinted["hint_disp"][on_plate], pasted["occluder_disp"][on_plate])
+    assert "hint_exact" in add_stereo_hint(item) and not add_stereo_hint(item)["hint_exact"].any()
+    # no draw this time: the same keys, empty, so items still collate into one batch
+    out = Augment(occluder_prob=1e-9, flip_prob=0.0, color_prob=0.0)(item, torch.Generator().manual_seed(0))
+    assert not out["occluder_disp"].any() and out["temporal_weight"].all()
+
+
+def test_exact_hints_pull_where_the_images_cannot_tell():
+    B, H, W = 1, 16, 48
+    flat = torch.full((B, 3, H, W), 0.5)  # an untextured plate: every disparity reconstructs it equally well
+    pred, hint = torch.full((B, 1, H, W), 2.0), torch.full((B, 1, H, W), 6.0)
+    f, b = torch.tensor([50.0]), torch.tensor([0.5])
+    assert hint_loss(flat, flat, pred, hint, f, b).item() == 0.0
+    exact = torch.zeros(B, 1, H, W)
+    exact[..., :, 10:20] = 1.0
+    z_pred, z_hint = 25.0 / 2.0, 25.0 / 6.0
+    expected = float(np.log1p(z_pred - z_hint)) * exact.mean().item()
+    assert hint_loss(flat, flat, pred, hint, f, b, exact=exact).item() == pytest.approx(expected, rel=1e-5)
+
+
+def test_build_datasets_adds_hints_to_training_items_only(tmp_path):
+    from vdepth.train import build_datasets, load_config
+
+    root = make_tiny_kitti(tmp_path, n_frames=8, height=32, width=96)
+    base = [f"data.root={root}", "data.height=32", "data.width=96", "data.val_fraction=0.3",
+            "data.occluder_prob=0.5", "data.occluders_max=2", "data.occluder_plain_prob=0.5"]
+    train, val = build_datasets(load_config(None, base + ["loss.hint_weight=1.0"]))
+    base_ds = train.dataset if hasattr(train, "dataset") else train
+    assert base_ds.stereo_hints and "hint_disp" in train[0] and "hint_exact" in train[0]
+    assert "hint_disp" not in val[0]
+    aug = base_ds.augment
+    assert (aug.occluders_max, aug.occluder_plain_prob) == (2, 0.5)
+    for off in (["loss.hint_weight=0"], ["loss.hint_weight=1.0", "loss.use_stereo=false"]):
+        train, _ = build_datasets(load_config(None, base + off))
+        assert "hint_disp" not in train[0]
