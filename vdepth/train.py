@@ -203,7 +203,7 @@ class RuntimeConfig:
     channels_last: bool = False      # channels_last memory format for networks and images
     sync_batchnorm: bool = False     # share batch-norm statistics across DDP processes (CUDA only)
     num_workers: int = 0             # DataLoader worker processes (persistent across epochs)
-    num_threads: int = 0             # torch intra-op threads (0 = PyTorch's default)
+    num_threads: int = 0             # torch intra-op and OpenCV threads (0 = their defaults)
     seed: int = 0                    # seeds model initialisation, data order and augmentation
     out_dir: str = "runs/train"      # where logs, checkpoints and samples go
     log_every: int = 10              # steps between train_log.jsonl records
@@ -1182,7 +1182,10 @@ def fit(config: Config, *, resume: str | bool | None = None, train_dataset: Data
     is_main = rank == 0
     try:
         if rt.num_threads > 0:
+            import cv2
+
             torch.set_num_threads(rt.num_threads)
+            cv2.setNumThreads(rt.num_threads)  # the data pipeline's decoding and SGBM hints: the same budget
         out_dir = Path(rt.out_dir)
         if opt_cfg.batch_size % (world * opt_cfg.micro_batches):
             raise ConfigError(f"optim.batch_size: {opt_cfg.batch_size} must be divisible by the number of processes "
