@@ -16,6 +16,7 @@ import sys
 import time
 from pathlib import Path
 
+import cv2
 import torch
 
 from prepare import default_root, emit, peak_rss_mib
@@ -43,6 +44,7 @@ def main(argv=None) -> int:
         print(f"bench/augment.py: KITTI root {args.root} not found (set VDEPTH_KITTI_ROOT)", file=sys.stderr)
         return 2
     torch.set_num_threads(1)
+    cv2.setNumThreads(1)  # decoding and SGBM too, as runtime.num_threads=1 does in training
     for name, kwargs in VARIANTS.items():
         aug_kwargs = {k: v for k, v in kwargs.items() if k != "stereo_hints"}
         ds = SnippetDataset(args.root, args.height, args.width, drives=[args.drive], augment=Augment(**aug_kwargs),
