@@ -116,7 +116,8 @@ def test_several_plates_the_nearer_one_covers_the_farther_in_both_views():
         assert far_only.any() and torch.allclose(out["occluder_disp"][0][far_only], torch.tensor(b_far["disp_px"] / W))
         assert torch.equal(out["temporal_weight"][0] == 0, out["occluder_disp"][0] > 0)
     empty = paste_occluders(item, (), CAMERA_HEIGHT_M)
-    assert torch.equal(empty["tgt"], item["tgt"]) and empty["temporal_weight"].all() and not empty["occluder_disp"].any()
+    assert torch.equal(empty["tgt"], item["tgt"]) and empty["temporal_weight"].all()
+    assert not empty["occluder_disp"].any()
 
 
 def test_no_plate_when_the_horizon_is_below_the_image():

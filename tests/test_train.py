@@ -147,8 +147,8 @@ def test_config_errors_name_file_field_and_type(tmp_path):
         train.load_config(None, ["optim.batch_size=0"])
     with pytest.raises(train.ConfigError, match=r"runtime\.device: expected one of \['auto', 'cpu', 'cuda'\]"):
         train.load_config(None, ["runtime.device=gpu"])
-    for override, field in (("data.occluders_max=0", "occluders_max"), ("data.occluder_plain_prob=2", "occluder_plain_prob"),
-                            ("loss.hint_weight=-1", "hint_weight")):
+    for override, field in (("data.occluders_max=0", "occluders_max"),
+                            ("data.occluder_plain_prob=2", "occluder_plain_prob"), ("loss.hint_weight=-1", "hint_weight")):
         with pytest.raises(train.ConfigError, match=field):
             train.load_config(None, [override])
     bad.write_text("[model]\ninit_disp = 0.5\n")

@@ -51,8 +51,6 @@ TARGETS = {
 
 _TABLE_HEADS = ["", "Abs Rel", "Sq Rel", "RMSE", "RMSE log", "d<1.25", "d<1.25^2", "d<1.25^3"]
 _NOT_TERMS = {"step", "epoch", "learning_rate", "seconds", "samples_per_s", "nonfinite_steps", "kind"}
-_TERM_NAMES = {"total": "L_final (eq. 11)", "syth": "L_syth (eq. 8)", "vs": "L_vs (eq. 7/9)", "ap": "L_ap (eq. 2)",
-               "lr": "L_lr (eq. 3)", "smooth": "L_smooth (eq. 10)", "reg": "L_reg"}
 
 
 def _log(msg: str) -> None:

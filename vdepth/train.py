@@ -136,7 +136,8 @@ class DataConfig:
         if self.occluders_max < 1:
             raise ValueError(f"data.occluders_max: expected at least 1 plate per item, got {self.occluders_max}")
         if not 0.0 <= self.occluder_plain_prob <= 1.0:
-            raise ValueError(f"data.occluder_plain_prob: expected a probability in [0, 1], got {self.occluder_plain_prob}")
+            raise ValueError(f"data.occluder_plain_prob: expected a probability in [0, 1], got "
+                             f"{self.occluder_plain_prob}")
         if not 0.0 <= self.occluder_prob <= 1.0 or not self.camera_height_m > 0:
             raise ValueError(f"data.occluder_prob, data.camera_height_m: expected a probability and metres > 0, got "
                              f"{self.occluder_prob}, {self.camera_height_m}")

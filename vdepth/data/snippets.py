@@ -114,7 +114,8 @@ class SnippetDataset(Dataset):
     ``on_error="raise"`` raises :class:`SnippetError` naming the file (missing right frames at
     construction, all at once; unreadable or mis-sized images when first read); ``"skip"`` checks
     every frame at construction, drops the bad snippets, and counts them in :attr:`skipped`.
-    ``stereo_hints``: add SGBM's disparity of the (augmented) pair as ``hint_disp`` (``vdepth.data.hints``).
+    ``stereo_hints``: add SGBM's disparity of the (augmented) pair as ``hint_disp``, and ``hint_exact``
+    (``vdepth.data.hints``).
 
     Items: ``tgt`` 3xHxW, ``srcs`` (N-1)x3xHxW (time order), ``right`` 3xHxW, ``K`` 3x3 at HxW,
     ``baseline`` (m) and ``focal`` (px) scalars, and ``gt_depth`` 1xH0xW0 at the original
