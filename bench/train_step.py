@@ -40,6 +40,10 @@ def random_batch(batch: int, height: int, width: int, n_src: int, device, seed: 
     b = {"tgt": torch.rand(batch, 3, height, width, generator=g), "srcs": torch.rand(batch, n_src, 3, height, width, generator=g),
          "right": torch.rand(batch, 3, height, width, generator=g), "K": K.expand(batch, 3, 3).clone(),
          "baseline": torch.full((batch,), 0.54), "focal": torch.full((batch,), 0.58 * width)}
+    # a hint (vdepth.data.hints) of 5-45 px with a quarter of holes, read only when loss.hint_weight > 0
+    hint_px = 5 + 40 * torch.rand(batch, 1, height, width, generator=g)
+    b["hint_disp"] = hint_px * (torch.rand(batch, 1, height, width, generator=g) > 0.25) / width
+    b["hint_exact"] = torch.zeros(batch, 1, height, width)
     return {k: v.to(device) for k, v in b.items()}
 
 

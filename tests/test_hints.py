@@ -98,6 +98,38 @@ def test_total_adds_the_weighted_hint_term_only_when_asked(scale_mode):
     assert "hint" not in stereo_off
 
 
+def test_total_hint_term_is_hint_loss_on_each_scale_with_the_shared_error():
+    """total passes eq. 2's left error map to hint_loss; the sum must equal hint_loss computed alone."""
+    from vdepth.geometry import scale_intrinsics
+    from vdepth.losses import _resize
+
+    H, W = 32, 64
+    g = torch.Generator().manual_seed(1)
+    hint = (0.02 + 0.1 * torch.rand(2, 1, H, W, generator=g)) * (torch.rand(2, 1, H, W, generator=g) > 0.3)
+    batch, depth, pose = _batch_and_outputs(hint)
+    depth = DepthOutput([d * (0.5 + torch.rand(d.shape, generator=g)) for d in depth.disp_left], depth.disp_right)
+    on = total(batch, depth, pose, LossConfig(scale_mode="downscale", hint_weight=1.0, ssim_weight=0.85))
+    expected = 0.0
+    for dl in depth.disp_left:
+        h, w = dl.shape[-2:]
+        K_r = scale_intrinsics(batch["K"], w / W, h / H)
+        hint_r = torch.nn.functional.interpolate(hint, size=(h, w), mode="nearest")
+        expected += hint_loss(_resize(batch["tgt"], (h, w)), _resize(batch["right"], (h, w)), dl * w, hint_r * w,
+                              K_r[:, 0, 0], batch["baseline"], 0.85).item()
+    assert on["hint"].item() > 0 and on["hint"].item() == pytest.approx(expected, rel=1e-6)
+
+
+def test_hint_loss_uses_the_error_map_it_is_handed():
+    left, right, true_px = _pair()
+    f, b = torch.tensor([50.0]), torch.tensor([0.5])
+    wrong = true_px + 3.0
+    assert hint_loss(left, right, wrong, true_px, f, b).item() > 0.1
+    # a prediction said to reconstruct perfectly is never pulled
+    assert hint_loss(left, right, wrong, true_px, f, b, err_pred=torch.zeros_like(wrong)).item() == 0.0
+    with pytest.raises(ValueError, match="err_pred"):
+        hint_loss(left, right, wrong, true_px, f, b, err_pred=torch.zeros(1, 1, 3, 3))
+
+
 def test_negative_hint_weight_is_refused():
     with pytest.raises(ValueError, match="hint_weight"):
         LossConfig(hint_weight=-1.0)

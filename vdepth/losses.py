@@ -33,8 +33,8 @@ from .nets import DepthOutput, PoseMaskOutput, disparity_to_depth_m
 from .warp import inverse_warp, shift_horizontal
 
 __all__ = [
-    "photometric_error", "ssim", "stereo_appearance", "lr_consistency", "temporal_photometric",
-    "mask_regularization", "smoothness", "synthesis", "LossConfig", "total",
+    "photometric_error", "ssim", "stereo_errors", "stereo_appearance", "lr_consistency", "temporal_photometric",
+    "mask_regularization", "smoothness", "synthesis", "hint_loss", "LossConfig", "total",
 ]
 
 
@@ -58,10 +58,10 @@ def photometric_error(a: torch.Tensor, b: torch.Tensor, ssim_weight: float = 0.0
     return ssim_weight * dssim + (1 - ssim_weight) * l1
 
 
-def stereo_appearance(left: torch.Tensor, right: torch.Tensor, disp_left_px: torch.Tensor,
-                      disp_right_px: torch.Tensor, ssim_weight: float = 0.0,
-                      padding_mode: str = "border") -> torch.Tensor:
-    """Eq. 2, ``L_ap = |I_l - Î_l| + |I_r - Î_r|``.
+def stereo_errors(left: torch.Tensor, right: torch.Tensor, disp_left_px: torch.Tensor,
+                  disp_right_px: torch.Tensor, ssim_weight: float = 0.0,
+                  padding_mode: str = "border") -> tuple[torch.Tensor, torch.Tensor]:
+    """Per-pixel errors of eq. 2, ``(|I_l - Î_l|, |I_r - Î_r|)``, each ``B x 1 x H x W``.
 
     ``Î_l`` samples the right image at ``x - d_l``; ``Î_r`` samples the left image at ``x + d_r``.
     Out-of-view samples repeat the border (``padding_mode="border"``) and are *not* masked out:
@@ -71,8 +71,16 @@ def stereo_appearance(left: torch.Tensor, right: torch.Tensor, disp_left_px: tor
     check_shape("right", right, tuple(left.shape))
     left_from_right, _ = shift_horizontal(right, -disp_left_px, padding_mode)
     right_from_left, _ = shift_horizontal(left, disp_right_px, padding_mode)
-    return (photometric_error(left, left_from_right, ssim_weight).mean()
-            + photometric_error(right, right_from_left, ssim_weight).mean())
+    return (photometric_error(left, left_from_right, ssim_weight),
+            photometric_error(right, right_from_left, ssim_weight))
+
+
+def stereo_appearance(left: torch.Tensor, right: torch.Tensor, disp_left_px: torch.Tensor,
+                      disp_right_px: torch.Tensor, ssim_weight: float = 0.0,
+                      padding_mode: str = "border") -> torch.Tensor:
+    """Eq. 2, ``L_ap = |I_l - Î_l| + |I_r - Î_r|``: the means of :func:`stereo_errors`."""
+    err_left, err_right = stereo_errors(left, right, disp_left_px, disp_right_px, ssim_weight, padding_mode)
+    return err_left.mean() + err_right.mean()
 
 
 def lr_consistency(disp_left_px: torch.Tensor, disp_right_px: torch.Tensor, padding_mode: str = "border") -> torch.Tensor:
@@ -90,7 +98,8 @@ def lr_consistency(disp_left_px: torch.Tensor, disp_right_px: torch.Tensor, padd
 
 def hint_loss(left: torch.Tensor, right: torch.Tensor, disp_left_px: torch.Tensor, hint_px: torch.Tensor,
               focal_px: torch.Tensor, baseline_m: torch.Tensor, ssim_weight: float = 0.0,
-              padding_mode: str = "border", exact: torch.Tensor | None = None) -> torch.Tensor:
+              padding_mode: str = "border", exact: torch.Tensor | None = None,
+              err_pred: torch.Tensor | None = None) -> torch.Tensor:
     """Depth hints (Watson et al. 2019; not in the paper): ``mean_p [e(h) < e(d)] log(1 + |z(d) - z(h)|)``.
 
     ``e`` is the per-pixel error of reconstructing the left image from the right one (as in eq. 2)
@@ -98,12 +107,15 @@ def hint_loss(left: torch.Tensor, right: torch.Tensor, disp_left_px: torch.Tenso
     used); ``z = f b / d`` in metres (eq. 1). Only where the hint explains the images better does it
     pull the prediction, so a wrong hint costs nothing once the network has found a better match;
     ``exact`` (``B x 1 x H x W``, 1 = a hint known by construction, a pasted occluder) is used wherever
-    it is set.
+    it is set. ``err_pred``, when given, is ``e(d)`` already computed (the left map of
+    :func:`stereo_errors` for the same images and disparity, as :func:`total` passes it).
     """
     check_shape("disp_left_px", disp_left_px, (left.shape[0], 1, left.shape[2], left.shape[3]))
     check_shape("hint_px", hint_px, tuple(disp_left_px.shape))
     with torch.no_grad():
-        err_pred = photometric_error(left, shift_horizontal(right, -disp_left_px, padding_mode)[0], ssim_weight)
+        if err_pred is None:
+            err_pred = photometric_error(left, shift_horizontal(right, -disp_left_px, padding_mode)[0], ssim_weight)
+        check_shape("err_pred", err_pred, tuple(disp_left_px.shape))
         err_hint = photometric_error(left, shift_horizontal(right, -hint_px, padding_mode)[0], ssim_weight)
         better = err_hint < err_pred
         if exact is not None:
@@ -261,7 +273,8 @@ def total(batch: dict, depth: DepthOutput, pose: PoseMaskOutput | None, cfg: Los
             img_s = _resize(srcs.flatten(0, 1), (h, w)).view(B, -1, 3, h, w)
         dl_px, dr_px = dl * w, dr * w
         if cfg.use_stereo:
-            terms["ap"] = terms["ap"] + stereo_appearance(img_l, img_r, dl_px, dr_px, cfg.ssim_weight, cfg.padding_mode)
+            err_l, err_r = stereo_errors(img_l, img_r, dl_px, dr_px, cfg.ssim_weight, cfg.padding_mode)
+            terms["ap"] = terms["ap"] + err_l.mean() + err_r.mean()
             # L1 is homogeneous: dividing by w gives eq. 3 on width fractions (lr_units "width")
             l_lr = lr_consistency(dl_px, dr_px, cfg.padding_mode)
             terms["lr"] = terms["lr"] + (l_lr / w if cfg.lr_units == "width" else l_lr)
@@ -271,7 +284,7 @@ def total(batch: dict, depth: DepthOutput, pose: PoseMaskOutput | None, cfg: Los
                     hint_r = F.interpolate(hint, size=(h, w), mode="nearest")
                     exact_r = None if exact_r is None else F.interpolate(exact_r, size=(h, w), mode="nearest")
                 terms["hint"] = terms["hint"] + hint_loss(img_l, img_r, dl_px, hint_r * w, K_r[:, 0, 0], baseline,
-                                                          cfg.ssim_weight, cfg.padding_mode, exact_r)
+                                                          cfg.ssim_weight, cfg.padding_mode, exact_r, err_l.detach())
         if cfg.use_temporal:
             depth_m = disparity_to_depth_m(dl, K_r[:, 0, 0], baseline)
             warped = [inverse_warp(img_s[:, s], depth_m, T, K_r, cfg.padding_mode)[0] for s, T in enumerate(T_src_tgt)]
