@@ -13,7 +13,7 @@ import torch
 from vdepth import ablate, cli, runs, train, viz
 from vdepth import evaluate as E
 
-TINY = ["data.synthetic_drives=2", "data.synthetic_frames=8", "data.synthetic_height=64", "data.synthetic_width=128",
+TINY = ["data.synthetic_drives=2", "data.val_drives=[]", "data.synthetic_frames=8", "data.synthetic_height=64", "data.synthetic_width=128",
         "data.height=64", "data.width=128", "model.base_channels=4", "optim.max_steps=2", "optim.batch_size=2",
         "runtime.progress=false", "runtime.num_threads=1", "runtime.val_at_start=false"]
 HEADS = ["variant", "scored as", "Abs Rel metric", "Abs Rel median-scaled", "Sq Rel", "RMSE", "a1", "steps done",

@@ -21,7 +21,7 @@ from vdepth.data import kitti
 
 REPO = Path(__file__).resolve().parents[1]
 KITTI_ROOT = os.environ.get("VDEPTH_KITTI_ROOT")  # read before the autouse fixture hides it
-TINY = ["data.synthetic_drives=2", "data.synthetic_frames=8", "data.synthetic_height=64", "data.synthetic_width=128",
+TINY = ["data.synthetic_drives=2", "data.val_drives=[]", "data.synthetic_frames=8", "data.synthetic_height=64", "data.synthetic_width=128",
         "data.height=64", "data.width=128", "model.base_channels=4", "optim.max_steps=2", "optim.batch_size=2",
         "runtime.progress=false", "runtime.num_threads=1", "runtime.val_at_start=false", "runtime.log_every=1"]
 

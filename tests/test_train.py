@@ -428,7 +428,7 @@ def test_vdepth_train_command_dispatches_here(capsys):
 
 # ------------------------------------------------------------------------------------ real datasets
 
-TINY_WORLD = ["data.synthetic_drives=2", "data.synthetic_frames=6", "data.synthetic_height=64",
+TINY_WORLD = ["data.synthetic_drives=2", "data.val_drives=[]", "data.synthetic_frames=6", "data.synthetic_height=64",
               "data.synthetic_width=128", "data.height=64", "data.width=128", "model.base_channels=4"]
 
 
