@@ -277,6 +277,37 @@ def test_weight_average_resumes_and_is_what_inference_loads(tmp_path, tiny_world
         train.fit(world_config(tmp_path / "c", tiny_world, **common), resume=plain["checkpoints"]["last"])
 
 
+def test_init_checkpoint_starts_from_the_pretrained_average(tmp_path, tiny_world):
+    """model.init_checkpoint: the networks start from the checkpoint's moving average (not its trained
+    weights), with a fresh step count; a resume ignores it; another architecture is a clear error."""
+    pre = train.fit(world_config(tmp_path / "pre", tiny_world, **{"optim.epochs": 2, "optim.ema_decay": 0.9}))
+    pre_ckpt = torch.load(pre["checkpoints"]["last"], weights_only=True)
+    path = pre["checkpoints"]["last"]
+    start = train.fit(world_config(tmp_path / "ft", tiny_world, **{"model.init_checkpoint": path, "optim.max_steps": 0}))
+    assert start["step"] == 0
+    got = torch.load(start["checkpoints"]["last"], weights_only=True)
+    assert all(torch.equal(v, pre_ckpt["depth_net_ema"][k]) for k, v in got["depth_net"].items())
+    assert all(torch.equal(v, pre_ckpt["pose_net_ema"][k]) for k, v in got["pose_net"].items())
+    assert any(not torch.equal(v, pre_ckpt["depth_net_ema"][k]) for k, v in pre_ckpt["depth_net"].items()
+               if v.is_floating_point())  # so the test tells the average from the trained weights
+    init = [r for r in read_log(start["log_path"]) if r["kind"] == "init"]
+    assert init == [{"kind": "init", "step": 0, "path": path, "checkpoint_step": pre["step"], "pose_net": True}]
+    # trained on from there, then resumed: the resume's weights win over the init's
+    ft = train.fit(world_config(tmp_path / "ft", tiny_world, **{"model.init_checkpoint": path}), resume="last")
+    assert ft["step"] == 4
+    scratch = train.fit(world_config(tmp_path / "scratch", tiny_world))
+    a, b = _weights(ft["checkpoints"]["last"]), _weights(scratch["checkpoints"]["last"])
+    assert not all(torch.equal(a[k], b[k]) for k in a)  # the same 4 steps from another start
+    # a stereo-only run has no pose net to load into: the depth net alone
+    stereo = train.fit(world_config(tmp_path / "st", tiny_world, **{"model.init_checkpoint": path, "optim.max_steps": 0,
+                                                                     "loss.use_temporal": "false"}))
+    assert [r["pose_net"] for r in read_log(stereo["log_path"]) if r["kind"] == "init"] == [False]
+    with pytest.raises(ValueError, match=r"last\.pt: model\.init_checkpoint has another architecture \(model\.base_channels: 4 there, 8 here"):
+        train.fit(world_config(tmp_path / "wide", tiny_world, **{"model.init_checkpoint": path, "model.base_channels": 8}))
+    with pytest.raises(FileNotFoundError, match="nothing.pt"):
+        train.fit(world_config(tmp_path / "none", tiny_world, **{"model.init_checkpoint": str(tmp_path / "nothing.pt")}))
+
+
 def test_weight_average_warm_up():
     avg = train._ema_avg_fn(0.99)
     ema, cur = torch.tensor([1.0]), torch.tensor([0.0])

@@ -10,7 +10,8 @@ What a run writes under ``runtime.out_dir``: ``train_log.jsonl``, one JSON objec
 name (``vs``, ``ap``, ``lr`` -- the L_lr term --, ``smooth``, ``reg``, ``syth``, ``total``; unweighted
 sums over scales except ``total``), ``learning_rate``, ``seconds``, ``samples_per_s``, ``nonfinite_steps``;
 ``"val"`` records hold what :func:`validate` returns (for ``data.holdout_frames``, also its numbers on
-the held-out end of the training drives, prefixed ``holdout_``); ``"nonfinite"`` records name the bad terms.
+the held-out end of the training drives, prefixed ``holdout_``); ``"nonfinite"`` records name the bad terms;
+an ``"init"`` record names the checkpoint a run started from (``model.init_checkpoint``).
 Also ``last.pt`` and ``best.pt`` (written atomically; best by ``abs_rel`` when ground truth exists,
 else the validation loss, else the photometric error), ``samples/disp_stepNNNNNNN.png`` (a fixed
 validation frame above its colourised disparity), ``config.toml`` (the resolved config) and, when
@@ -158,6 +159,7 @@ class ModelConfig:
     translation_scale: float = 0.0   # scale of the translation alone, metres per raw unit (0 = pose_scale; see nets.PoseMaskNet)
     residual: str = "none"           # "none": DispNetS heads (the paper); "detach"/"full": finer scales refine the up-sampled coarser logits (see nets.DepthNet)
     coord_channel: bool = False      # feed the normalised image row as a 4th input channel (not in the paper; see nets.DepthNet)
+    init_checkpoint: str = ""        # start from this checkpoint's weights (its moving average when it has one), e.g. a synthetic-world run; "" = random init; a resume ignores it
 
     def __post_init__(self):
         _check("model", base_channels=(self.base_channels, 1), n_levels=(self.n_levels, 4))
@@ -730,6 +732,41 @@ def build_models(cfg: Config) -> tuple[DepthNet, PoseMaskNet | None]:
     return depth_net, pose_net
 
 
+_ARCHITECTURE_FIELDS = ("base_channels", "n_levels", "residual", "coord_channel")
+
+
+def init_from_checkpoint(depth_net: DepthNet, pose_net: PoseMaskNet | None, path: str | os.PathLike,
+                         model: ModelConfig) -> dict:
+    """Load the weights a run starts from (``model.init_checkpoint``): pretraining, e.g. on the synthetic
+    world, then training on real frames with a fresh optimiser, schedule and step count.
+
+    The checkpoint's moving average is taken when it has one (:func:`inference_state`). The pose net is
+    loaded when both sides have one and left at its random init otherwise. Returns ``{"path", "step",
+    "pose_net": loaded?}``. Raises ``ValueError`` naming the file and the architecture fields of ``model``
+    that differ from the checkpoint's.
+    """
+    ckpt = load_checkpoint(path, map_location="cpu")
+    theirs = ckpt["config"].get("model", {})
+    differ = [f"model.{k}: {theirs[k]!r} there, {getattr(model, k)!r} here" for k in _ARCHITECTURE_FIELDS
+              if k in theirs and theirs[k] != getattr(model, k)]
+    if differ:
+        raise ValueError(f"{path}: model.init_checkpoint has another architecture ({'; '.join(differ)})")
+    try:
+        depth_net.load_state_dict(inference_state(ckpt, "depth_net"))
+    except RuntimeError as e:
+        raise ValueError(f"{path}: depth_net weights do not fit this model.* config ({e})") from None
+    pose_loaded = False
+    pose_state = inference_state(ckpt, "pose_net")
+    if pose_net is not None and pose_state is not None:
+        try:
+            pose_net.load_state_dict(pose_state)
+        except RuntimeError as e:
+            raise ValueError(f"{path}: pose_net weights do not fit this config (data.snippet_length, "
+                             f"model.with_mask, loss.use_mask) ({e})") from None
+        pose_loaded = True
+    return {"path": str(path), "checkpoint_step": int(ckpt.get("step", 0)), "pose_net": pose_loaded}
+
+
 def _rank() -> int:
     return dist.get_rank() if dist.is_available() and dist.is_initialized() else 0
 
@@ -1224,6 +1261,10 @@ def fit(config: Config, *, resume: str | bool | None = None, train_dataset: Data
             holdout_loader = DataLoader(holdout_dataset, batch_size=max(1, local_batch), shuffle=False)
 
         depth_net, pose_net = build_models(cfg)
+        init_record = None
+        if cfg.model.init_checkpoint and _resolve_resume(resume, out_dir) is None:
+            init_record = init_from_checkpoint(
+                depth_net, pose_net, _expand_path(cfg.model.init_checkpoint, "model.init_checkpoint"), cfg.model)
         params = list(depth_net.parameters()) + (list(pose_net.parameters()) if pose_net is not None else [])
         module = _TrainModule(depth_net, pose_net, cfg.loss, rt.bf16_autocast and device.type == "cuda",
                               rt.channels_last)
@@ -1280,6 +1321,8 @@ def fit(config: Config, *, resume: str | bool | None = None, train_dataset: Data
         logger = _Logger(out_dir, append=resume_path is not None, enabled=is_main)
         if is_main:
             _atomic_write_text(out_dir / "config.toml", config_to_toml(cfg))
+        if init_record is not None:
+            logger.write({"kind": "init", "step": 0, **init_record})
         sample_img = None
         if is_main:
             src = val_dataset if val_dataset is not None else train_dataset
