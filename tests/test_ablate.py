@@ -123,10 +123,21 @@ def test_claims_say_what_the_numbers_show():
                             "stereo_only": res(0.20, 0.19), "full": res(0.20, 0.25), "full_3of5": res(0.22, 0.27)})
     text = "\n".join(lines)
     assert "Abs Rel 0.250 vs 0.300: the full method beats it" in text  # median-scaled against temporal-only
-    assert "Abs Rel 0.200 vs 0.200: the full method does NOT beat it" in text  # a tie is no win
+    assert "Abs Rel 0.200 vs 0.200: the full method is level (within 3%) with it" in text  # a tie is no win
+    worse = "\n".join(ablate._claims({"stereo_only": res(0.20, 0.2), "full": res(0.21, 0.2)}))
+    assert "Abs Rel 0.210 vs 0.200: the full method does NOT beat it" in worse
     assert "(+10.0% relative)" in text
     assert "beaten by temporal_only, stereo_only, full, full_3of5" in text
     assert "no claim" in ablate._claims({"stereo_only": res(0.2, 0.2)})[0]
+
+
+def test_verdict_calls_differences_within_the_noise_level():
+    assert runs.verdict(0.113, 0.114) == "is level (within 3%) with"   # the synthetic world, step for step
+    assert runs.verdict(0.101, 0.113) == "beats"
+    assert runs.verdict(0.443, 0.352) == "does NOT beat"
+    assert runs.verdict(0.350, 0.352) == "is level (within 3%) with"   # not "clearly better"
+    assert runs.verdict(0.340, 0.352) == "beats"
+    assert runs.verdict(0.340, 0.352, level=0.05) == "is level (within 5%) with"
 
 
 def test_bad_input(tmp_path, capsys):

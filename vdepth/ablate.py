@@ -25,7 +25,7 @@ import time
 from pathlib import Path
 
 from .evaluate import DEFAULT_POST_PROCESS, POST_PROCESS_MODES
-from .runs import (Interrupted, JobError, beats, choose_data, command_line, config_fingerprint, evaluate_checkpoint, fmt, hardware,
+from .runs import (Interrupted, JobError, beats, verdict, choose_data, command_line, config_fingerprint, evaluate_checkpoint, fmt, hardware,
                    peak_rss_mb, eval_device, evaluation_drives, load_job_config, train_within_budget,
                    write_json_atomic, write_text_atomic)
 
@@ -84,13 +84,13 @@ def _claims(results: dict) -> list[str]:
     if t is not None:
         a, b = full["abs_rel_median_scaled"], t["abs_rel_median_scaled"]
         lines.append(f"- Full vs temporal only (both median-scaled, the only fair scale for the temporal baseline): "
-                     f"Abs Rel {a:.3f} vs {b:.3f}: the full method {'beats' if beats(a, b) else 'does NOT beat'} it. "
+                     f"Abs Rel {a:.3f} vs {b:.3f}: the full method {verdict(a, b)} it. "
                      f"Without scaling the temporal baseline scores {t['abs_rel_metric']:.3f}, the full method "
                      f"{full['abs_rel_metric']:.3f}.")
     if s is not None:
         a, b = full["abs_rel_metric"], s["abs_rel_metric"]
         lines.append(f"- Full vs stereo only (metric, no scaling): Abs Rel {a:.3f} vs {b:.3f}: the full method "
-                     f"{'beats' if beats(a, b) else 'does NOT beat'} it.")
+                     f"{verdict(a, b)} it.")
     if f35 is not None:
         a, b = full["abs_rel_metric"], f35["abs_rel_metric"]
         rel = (b - a) / a * 100 if a > 0 else float("nan")

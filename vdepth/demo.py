@@ -36,7 +36,7 @@ from pathlib import Path
 import numpy as np
 
 from .evaluate import DEFAULT_POST_PROCESS, METRIC_NAMES, POST_PROCESS_MODES
-from .runs import (MEMORY_LIMIT_MB, Interrupted, JobError, StageState, beats, choose_data, command_line, config_fingerprint,
+from .runs import (MEMORY_LIMIT_MB, Interrupted, JobError, StageState, beats, verdict, choose_data, command_line, config_fingerprint,
                    data_root, eval_device, evaluate_checkpoint, evaluation_drives, fmt, hardware, peak_rss_mb,
                    train_within_budget, write_json_atomic, write_text_atomic)
 
@@ -277,7 +277,7 @@ def _verdicts(kind: str, evaluation: dict) -> list[str]:
     metric, med, const = mean["metric"]["abs_rel"], mean["median_scaled"]["abs_rel"], mean["constant_gt_median"]["abs_rel"]
     untrained = evaluation["untrained"]["mean"]["metric"]["abs_rel"]
     lines = [
-        f"- Metric depth (no scaling) {'beats' if beats(metric, const) else 'does NOT beat'} the constant-depth predictor "
+        f"- Metric depth (no scaling) {verdict(metric, const)} the constant-depth predictor "
         f"handed each image's ground-truth median: Abs Rel {metric:.3f} vs {const:.3f} (median-scaled: {med:.3f}).",
         f"- Training {'improved on' if beats(metric, untrained) else 'did NOT improve on'} the untrained network: "
         f"metric Abs Rel {metric:.3f} vs {untrained:.3f}.",

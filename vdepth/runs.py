@@ -27,7 +27,7 @@ from typing import Any
 __all__ = [
     "PRESETS", "JobError", "Interrupted", "configs_dir", "choose_data", "load_job_config", "evaluation_drives",
     "data_root", "config_fingerprint", "train_within_budget", "StageState", "hardware", "peak_rss_mb", "write_text_atomic",
-    "write_json_atomic", "command_line", "beats", "fmt", "eval_device", "evaluate_checkpoint",
+    "write_json_atomic", "command_line", "beats", "verdict", "LEVEL_RELATIVE", "fmt", "eval_device", "evaluate_checkpoint",
 ]
 
 PRESETS = {"kitti": "kitti_subset_cpu.toml", "synthetic": "synthetic_cpu.toml"}  # the CPU presets in configs/
@@ -69,6 +69,22 @@ def command_line() -> str:
 def beats(a: float, b: float, digits: int = 3) -> bool:
     """``a`` is lower than ``b`` at the precision the tables print (a tie there is no win)."""
     return round(float(a), digits) < round(float(b), digits)
+
+
+# Errors within this fraction of each other are called level, not a win: two 14-minute runs of one recipe
+# differ by about 4% on the synthetic world (0.088 vs 0.092) and by 5-10% on the LiDAR clip (README "Results").
+LEVEL_RELATIVE = 0.03
+
+
+def verdict(a: float, b: float, level: float = LEVEL_RELATIVE) -> str:
+    """How error ``a`` compares with error ``b``: ``"beats"`` when lower by more than ``level`` of ``b``,
+    ``"does NOT beat"`` when higher by more than that, else ``"is level with"`` (the sentence's verb)."""
+    a, b = float(a), float(b)
+    if a < b * (1.0 - level):
+        return "beats"
+    if a > b * (1.0 + level):
+        return "does NOT beat"
+    return f"is level (within {level:.0%}) with"
 
 
 def fmt(value, digits: int = 3) -> str:
