@@ -78,7 +78,8 @@ LEVEL_RELATIVE = 0.03
 
 def verdict(a: float, b: float, level: float = LEVEL_RELATIVE) -> str:
     """How error ``a`` compares with error ``b``: ``"beats"`` when lower by more than ``level`` of ``b``,
-    ``"does NOT beat"`` when higher by more than that, else ``"is level with"`` (the sentence's verb)."""
+    ``"does NOT beat"`` when higher by more than that, else ``"is level (within 3%) with"`` (the verb of
+    the report's sentence)."""
     a, b = float(a), float(b)
     if a < b * (1.0 - level):
         return "beats"

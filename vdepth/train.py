@@ -732,7 +732,8 @@ def build_models(cfg: Config) -> tuple[DepthNet, PoseMaskNet | None]:
     return depth_net, pose_net
 
 
-_ARCHITECTURE_FIELDS = ("base_channels", "n_levels", "residual", "coord_channel")
+# what the weights mean: the layers (base_channels, n_levels, residual, coord_channel) and the output's scale (max_disp)
+_ARCHITECTURE_FIELDS = ("base_channels", "n_levels", "residual", "coord_channel", "max_disp")
 
 
 def init_from_checkpoint(depth_net: DepthNet, pose_net: PoseMaskNet | None, path: str | os.PathLike,
@@ -741,8 +742,8 @@ def init_from_checkpoint(depth_net: DepthNet, pose_net: PoseMaskNet | None, path
     world, then training on real frames with a fresh optimiser, schedule and step count.
 
     The checkpoint's moving average is taken when it has one (:func:`inference_state`). The pose net is
-    loaded when both sides have one and left at its random init otherwise. Returns ``{"path", "step",
-    "pose_net": loaded?}``. Raises ``ValueError`` naming the file and the architecture fields of ``model``
+    loaded when both sides have one and left at its random init otherwise. Returns ``{"path",
+    "checkpoint_step", "pose_net": loaded?}``. Raises ``ValueError`` naming the file and the architecture fields of ``model``
     that differ from the checkpoint's.
     """
     ckpt = load_checkpoint(path, map_location="cpu")
