@@ -151,9 +151,9 @@ def _holdout_against_sgbm(cfg, checkpoint: str, untrained_net, post_process: str
     """Real KITTI with ``data.holdout_frames``: the model and the untrained network against SGBM's depth
     (``vdepth.stereo_reference``, a classical reference, not ground truth) on the held-out end of each
     training drive, at full resolution. None on the synthetic world (its held-out drive has exact depth)."""
-    from .data.kitti import find_drives, left_path, read_calib, read_image_uint8, right_path
+    from .data.kitti import find_drives
     from .evaluate import load_for_inference
-    from .stereo_reference import depth_against_sgbm
+    from .stereo_reference import drive_against_sgbm
     from .train import holdout_frames_by_drive
 
     d = cfg.data
@@ -163,14 +163,11 @@ def _holdout_against_sgbm(cfg, checkpoint: str, untrained_net, post_process: str
     net = load_for_inference(checkpoint, "cpu")[0]
     result = {"drives": {}, "frames": 0}
     for name, frames in holdout_frames_by_drive(cfg).items():
-        drive = drives[name]
-        calib = read_calib(Path(drive.path).parent)
-        lefts = [read_image_uint8(left_path(drive, f)) for f in frames]
-        rights = [read_image_uint8(right_path(drive, f)) for f in frames]
-        focal = float(calib.K(2)[0, 0]) * lefts[0].shape[1] / float(calib.image_size_hw[1])
-        args = (lefts, rights, focal, float(calib.baseline_m), d.height, d.width, post_process)
-        result["drives"][name] = {"frames": [frames[0], frames[-1]], "model": depth_against_sgbm(net, *args),
-                                  "untrained": depth_against_sgbm(untrained_net, *args)}
+        args = (drives[name], frames, d.height, d.width, post_process)
+        model = drive_against_sgbm(net, *args)
+        result["drives"][name] = {"frames": model.pop("frames"), "model": model,
+                                  "untrained": {k: v for k, v in drive_against_sgbm(untrained_net, *args).items()
+                                                if k != "frames"}}
         result["frames"] += len(frames)
     return result
 

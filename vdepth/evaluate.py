@@ -645,7 +645,8 @@ def evaluate_pose(pose_net: torch.nn.Module, root, drives: Sequence[str] | None 
 # Reporting and the command line
 # --------------------------------------------------------------------------------------------
 
-_ROW_LABELS = {"metric": "metric (no scaling)", "median_scaled": "median-scaled", "constant_gt_median": "constant = GT median"}
+_ROW_LABELS = {"metric": "metric (no scaling)", "median_scaled": "median-scaled", "constant_gt_median": "constant = GT median",
+               "constant_ref_median": "constant = SGBM median"}
 
 
 def format_table(mean: dict, markdown: bool = False) -> str:
@@ -727,8 +728,61 @@ def add_cli_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--max-frames", type=int, default=None, help="evaluate at most this many frames (evenly spaced)")
     parser.add_argument("--pose", action="store_true",
                         help="also report the pose network's ATE on 5-frame snippets of drives with poses_02.txt (synthetic world)")
+    parser.add_argument("--reference", choices=["gt", "sgbm"], default="gt",
+                        help="gt (default): LiDAR or exact depth; sgbm: OpenCV's semi-global matching on the full-size "
+                             "stereo pair of drives with a right camera (a classical reference, not ground truth), "
+                             "e.g. the held-out end of a training drive (vdepth.stereo_reference)")
+    parser.add_argument("--frames", default=None, metavar="FIRST-LAST",
+                        help="with --reference sgbm: frame numbers to score, inclusive (default: all), e.g. 92-107")
     parser.add_argument("--device", default=None, help="torch device (default: cuda if available, else cpu)")
     parser.add_argument("--out", default=None, help="write the results as JSON here")
+
+
+def _frame_range(text: str | None) -> tuple[int, int] | None:
+    if text is None:
+        return None
+    parts = text.split("-")
+    if len(parts) != 2 or not all(p.strip().isdigit() for p in parts) or int(parts[0]) > int(parts[1]):
+        raise ValueError(f"--frames: expected FIRST-LAST frame numbers, FIRST <= LAST (e.g. 92-107), got {text!r}")
+    return int(parts[0]), int(parts[1])
+
+
+def _run_against_sgbm(args: argparse.Namespace, net, height: int, width: int) -> dict:
+    """``vdepth evaluate --reference sgbm``: per drive with a right camera, the network's depth against SGBM's."""
+    from .data.kitti import find_drives
+    from .stereo_reference import drive_against_sgbm
+
+    if args.split or args.pose or args.median_scaling or args.metric_only or args.crop != "garg" \
+            or (args.min_depth, args.max_depth) != (1e-3, 80.0):
+        raise ValueError("--reference sgbm: scored with the Garg crop in [1e-3, 80] m, metric and median-scaled; "
+                         "--split, --pose, --median-scaling, --metric-only, --crop and the depth range do not apply")
+    span = _frame_range(args.frames)
+    drives = find_drives(args.data)
+    by_name = {d.name: d for d in drives}
+    names = args.drives or [d.name for d in drives if d.has_right]
+    unknown = [n for n in names if n not in by_name]
+    if unknown or not names:
+        raise ValueError(f"{args.data}: drive(s) {unknown or '(none with a right camera)'} not found; "
+                         f"found {sorted(by_name)}")
+    out = {"reference": "sgbm", "drives": {},
+           "settings": {"checkpoint": str(args.checkpoint), "height": height, "width": width,
+                        "post_process": args.post_process, "crop": "garg", "frames": args.frames}}
+    for name in names:
+        drive = by_name[name]
+        frames = [f for f in drive.frames if span is None or span[0] <= int(f) <= span[1]]
+        if not frames:
+            raise ValueError(f"{drive.path}: no frame in --frames {args.frames} ({drive.frames[0]}..{drive.frames[-1]})")
+        if args.max_frames and len(frames) > args.max_frames:
+            frames = [frames[i] for i in np.linspace(0, len(frames) - 1, args.max_frames).round().astype(int)]
+        res = drive_against_sgbm(net, drive, frames, height, width, args.post_process)
+        out["drives"][name] = res
+        print(f"{res['n_frames']} frames {res['frames'][0]}..{res['frames'][-1]} of {name} against SGBM (a classical "
+              f"reference, not ground truth); input {width}x{height}; post-processing {args.post_process}; crop garg")
+        print(format_table({k: res[k] for k in ("metric", "median_scaled", "constant_ref_median")}))
+        ratio = res["median_scaled"].get("ratios")
+        if ratio:
+            print(f"median-scaling ratio: {np.mean(ratio):.3f} +- {np.std(ratio):.3f} (1.0 = metric scale)")
+    return out
 
 
 def run_cli(args: argparse.Namespace) -> int:
@@ -740,6 +794,19 @@ def run_cli(args: argparse.Namespace) -> int:
         net, config, height, width = load_for_inference(args.checkpoint, args.device, args.height, args.width)
     except ValueError as exc:
         print(f"vdepth evaluate: {exc}", file=sys.stderr)
+        return 2
+    if args.reference == "sgbm":
+        try:
+            result = _run_against_sgbm(args, net, int(height), int(width))
+        except (OSError, ValueError) as exc:
+            print(f"vdepth evaluate: {exc}", file=sys.stderr)
+            return 2
+        if args.out:
+            write_json_atomic(result, args.out)
+            print(f"wrote {args.out}")
+        return 0
+    if args.frames is not None:
+        print("vdepth evaluate: --frames applies to --reference sgbm only", file=sys.stderr)
         return 2
     scaling = True if args.median_scaling else (False if args.metric_only else "both")
     try:

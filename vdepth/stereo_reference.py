@@ -13,7 +13,7 @@ from typing import Sequence
 
 import numpy as np
 
-__all__ = ["sgbm_disparity", "sgbm_depth", "depth_against_sgbm"]
+__all__ = ["sgbm_disparity", "sgbm_depth", "depth_against_sgbm", "drive_against_sgbm"]
 
 
 def _gray_uint8(image: np.ndarray, name: str) -> np.ndarray:
@@ -78,3 +78,28 @@ def depth_against_sgbm(depth_net, images_left: Sequence[np.ndarray], images_righ
         preds.append(disparity_to_gt_depth(disp, refs[-1].shape, focal_px, baseline_m)[0, 0].numpy())
     return {"metric": depth_metrics(refs, preds), "median_scaled": depth_metrics(refs, preds, median_scaling=True),
             "constant_ref_median": constant_depth_baseline(refs), "n_frames": len(refs)}
+
+
+def drive_against_sgbm(depth_net, drive, frames: Sequence[str], height: int, width: int,
+                       post_process: str = "swapped") -> dict:
+    """:func:`depth_against_sgbm` on ``frames`` (10-digit ids) of a KITTI-layout ``drive``
+    (:class:`vdepth.data.kitti.Drive` with a right camera), with its date folder's calibration (focal
+    length of camera 2 at the images' width, the rig's baseline). Adds ``"frames": [first, last]``.
+    ``vdepth demo`` scores the held-out end of drive 0001 with it, ``vdepth evaluate --reference sgbm``
+    any frames of a stereo drive."""
+    from pathlib import Path
+
+    from .data.kitti import left_path, read_calib, read_image_uint8, right_path
+
+    if not drive.has_right:
+        raise ValueError(f"{drive.path}: no right camera (image_03/data), so no SGBM reference")
+    unknown = [f for f in frames if f not in set(drive.frames)]
+    if unknown or not frames:
+        raise ValueError(f"{drive.path}: frames {unknown[:3] or '(none)'} not in the drive "
+                         f"({drive.frames[0]}..{drive.frames[-1]})")
+    calib = read_calib(Path(drive.path).parent)
+    lefts = [read_image_uint8(left_path(drive, f)) for f in frames]
+    rights = [read_image_uint8(right_path(drive, f)) for f in frames]
+    focal = float(calib.K(2)[0, 0]) * lefts[0].shape[1] / float(calib.image_size_hw[1])
+    result = depth_against_sgbm(depth_net, lefts, rights, focal, float(calib.baseline_m), height, width, post_process)
+    return {"frames": [frames[0], frames[-1]], **result}
