@@ -164,10 +164,9 @@ def _holdout_against_sgbm(cfg, checkpoint: str, untrained_net, post_process: str
     result = {"drives": {}, "frames": 0}
     for name, frames in holdout_frames_by_drive(cfg).items():
         args = (drives[name], frames, d.height, d.width, post_process)
-        model = drive_against_sgbm(net, *args)
-        result["drives"][name] = {"frames": model.pop("frames"), "model": model,
-                                  "untrained": {k: v for k, v in drive_against_sgbm(untrained_net, *args).items()
-                                                if k != "frames"}}
+        model, untrained = drive_against_sgbm(net, *args), drive_against_sgbm(untrained_net, *args)
+        untrained.pop("frames")
+        result["drives"][name] = {"frames": model.pop("frames"), "model": model, "untrained": untrained}
         result["frames"] += len(frames)
     return result
 
