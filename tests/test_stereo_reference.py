@@ -105,6 +105,7 @@ def test_drive_against_sgbm_reads_frames_and_calibration(stereo_drives):
 
 def test_evaluate_cli_against_sgbm(stereo_drives, tmp_path, capsys):
     import json
+    from dataclasses import asdict
 
     import torch
 
@@ -114,8 +115,6 @@ def test_evaluate_cli_against_sgbm(stereo_drives, tmp_path, capsys):
     root, _ = stereo_drives
     cfg = load_config(None, ["data.height=64", "data.width=128", "model.base_channels=4", "loss.use_temporal=false"])
     ckpt = tmp_path / "net.pt"
-    from dataclasses import asdict
-
     torch.save({"config": asdict(cfg), "depth_net": build_models(cfg)[0].state_dict()}, ckpt)
     out = tmp_path / "sgbm.json"
     rc = cli.main(["evaluate", "--checkpoint", str(ckpt), "--data", str(root), "--reference", "sgbm",
