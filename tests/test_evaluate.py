@@ -508,10 +508,8 @@ def test_lidar_clip_constant_baseline_and_self_evaluation():
     from vdepth.data import kitti
 
     root = os.environ["VDEPTH_KITTI_ROOT"]
-    drives = [d for d in kitti.find_drives(root) if d.velodyne_frames]
-    if not drives:
-        pytest.skip(f"no drive with Velodyne scans under {root}")
-    d = drives[0]
+    d = kitti.get_drive(kitti.find_drives(root), "2011_09_26_drive_sfnd_sync")  # the LiDAR clip, by name
+    assert len(d.velodyne_frames) == 20
     calib = kitti.read_calib(Path(d.path).parent)
     gts = [kitti.load_gt_depth(d, f, calib) for f in d.velodyne_frames]
     self_eval = E.depth_metrics(gts, gts)

@@ -113,8 +113,10 @@ def test_find_drives_errors(tmp_path):
 
 @needs_kitti
 def test_find_drives_real_subset():
-    drives = {d.drive_id: d for d in find_drives(KITTI_ROOT)}
-    assert set(drives) == {"0001", "sfnd"}
+    # the drives this test is about, by name: adding drives to the subset must not break it
+    drives = {d.name: d for d in find_drives(KITTI_ROOT)}
+    assert {"2011_09_26_drive_0001_sync", "2011_09_26_drive_sfnd_sync"} <= set(drives)
+    drives = {d.drive_id: d for d in drives.values() if d.date == "2011_09_26"}
     assert len(drives["0001"].frames) == 108 and drives["0001"].has_right and drives["0001"].ext_left == ".jpg"
     assert len(drives["sfnd"].frames) == 78 and not drives["sfnd"].has_right
     assert drives["sfnd"].velodyne_frames == [f"{i:010d}" for i in range(0, 39, 2)]
@@ -304,8 +306,24 @@ def test_read_real_splits():
 
 @needs_kitti
 @needs_splits
-def test_check_split_real_eigen_test_lists_all_missing():
+def test_check_split_real_eigen_test_frames_of_named_drives():
     entries = read_split(Path(SPLITS_DIR) / "eigen_test_files.txt")
+    drive_0016 = "2011_09_30/2011_09_30_drive_0016_sync"
+    if not (Path(KITTI_ROOT) / drive_0016).is_dir():
+        pytest.skip(f"{drive_0016} is not in the subset")
+    # the subset holds frames 0-50 of drive 0016: check_split finds its five Eigen test frames among them
+    of_0016 = [e for e in entries if e[0] == drive_0016]
+    present = sorted((e for e in of_0016 if int(e[1]) <= 50), key=lambda e: int(e[1]))
+    assert [int(f) for _, f, _ in present] == [0, 11, 22, 33, 44]
+    found = check_split(KITTI_ROOT, present, require_gt=True)
+    assert [Path(p).stem for p in found] == [f for _, f, _ in present]
     with pytest.raises(FileNotFoundError) as err:
-        check_split(KITTI_ROOT, entries)
-    assert str(err.value).startswith("697 split entries")  # none of the test drives is in the subset
+        check_split(KITTI_ROOT, of_0016)
+    assert str(err.value).startswith(f"{len(of_0016) - 5} split entries")
+    # the entries of drives the subset does not hold: each one is reported missing, by path
+    of_absent = [e for e in entries if not (Path(KITTI_ROOT) / e[0]).is_dir()]
+    assert len(of_absent) > 600  # the subset holds at most a few of the 28 Eigen test drives
+    with pytest.raises(FileNotFoundError) as err:
+        check_split(KITTI_ROOT, of_absent + present)
+    assert str(err.value).startswith(f"{len(of_absent)} split entries")
+    assert f"{of_absent[0][0]}/image_02/data/{of_absent[0][1]}" in str(err.value)

@@ -233,7 +233,7 @@ def test_cache_switch(tiny):
 
 @needs_kitti
 def test_real_subset_snippets():
-    ds = SnippetDataset(KITTI_ROOT, 128, 416)
+    ds = SnippetDataset(KITTI_ROOT, 128, 416, drives=["2011_09_26_drive_0001_sync"])
     assert len(ds) == 106 and [d.drive_id for d in ds.drives] == ["0001"]
     item = ds[50]
     K0 = torch.from_numpy(read_calib(Path(KITTI_ROOT) / "2011_09_26").K_02)
