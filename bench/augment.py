@@ -11,6 +11,7 @@ variant (median over passes of the mean ms per item, peak resident memory, load 
 from __future__ import annotations
 
 import argparse
+import os
 import statistics
 import sys
 import time
@@ -19,7 +20,7 @@ from pathlib import Path
 import cv2
 import torch
 
-from prepare import default_root, emit, peak_rss_mib
+from prepare import emit, peak_rss_mib
 from vdepth.data.augment import Augment
 from vdepth.data.snippets import SnippetDataset
 
@@ -34,13 +35,13 @@ VARIANTS = {
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--root", default=default_root())
+    p.add_argument("--root", default=os.environ.get("VDEPTH_KITTI_ROOT", ""), help="KITTI raw root")
     p.add_argument("--height", type=int, default=96)
     p.add_argument("--width", type=int, default=320)
     p.add_argument("--drive", default="2011_09_26_drive_0001_sync")
     p.add_argument("--passes", type=int, default=3)
     args = p.parse_args(argv)
-    if not Path(args.root).is_dir():
+    if not args.root or not Path(args.root).is_dir():
         print(f"bench/augment.py: KITTI root {args.root} not found (set VDEPTH_KITTI_ROOT)", file=sys.stderr)
         return 2
     torch.set_num_threads(1)
