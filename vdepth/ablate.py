@@ -24,7 +24,7 @@ import sys
 import time
 from pathlib import Path
 
-from .evaluate import DEFAULT_POST_PROCESS, POST_PROCESS_MODES
+from .inference import DEFAULT_POST_PROCESS, POST_PROCESS_MODES
 from .runs import (Interrupted, JobError, beats, verdict, choose_data, command_line, config_fingerprint, evaluate_checkpoint, fmt, hardware,
                    peak_rss_mb, eval_device, evaluation_drives, load_job_config, train_within_budget,
                    write_json_atomic, write_text_atomic)

@@ -35,7 +35,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .evaluate import DEFAULT_POST_PROCESS, METRIC_NAMES, POST_PROCESS_MODES
+from .inference import DEFAULT_POST_PROCESS, POST_PROCESS_MODES
+from .metrics import METRIC_NAMES
 from .runs import (MEMORY_LIMIT_MB, Interrupted, JobError, StageState, beats, verdict, choose_data, command_line, config_fingerprint,
                    data_root, eval_device, evaluate_checkpoint, evaluation_drives, fmt, hardware, peak_rss_mb,
                    train_within_budget, write_json_atomic, write_text_atomic)
@@ -152,7 +153,7 @@ def _holdout_against_sgbm(cfg, checkpoint: str, untrained_net, post_process: str
     (``vdepth.stereo_reference``, a classical reference, not ground truth) on the held-out end of each
     training drive, at full resolution. None on the synthetic world (its held-out drive has exact depth)."""
     from .data.kitti import find_drives
-    from .evaluate import load_for_inference
+    from .inference import load_for_inference
     from .stereo_reference import drive_against_sgbm
     from .train import holdout_frames_by_drive
 
@@ -203,7 +204,8 @@ def make_figures(cfg, evaluation: dict, train_rec: dict, out: Path, n_examples: 
     ``loss_curves.png`` (every non-zero term of eq. 11 per logged step), ``val_curves.png``
     (held-out metrics per validation) and ``training_sample.png`` (fit's last disparity sample)."""
     from . import viz
-    from .evaluate import evaluate_drives, resize_image
+    from .evaluate import evaluate_drives
+    from .image import resize_image
     from .train import load_depth_net
 
     model = evaluation["model"]

@@ -1,28 +1,14 @@
-"""Evaluation of sec. IV-B: Eigen depth metrics, crops, metric vs median-scaled depth, flip
-post-processing, pose ATE, and the ``vdepth evaluate`` command. Taught in ``06_evaluation``.
+"""Evaluation of sec. IV-B on KITTI-layout drives, and the ``vdepth evaluate`` command.
 
-Depth metrics (Eigen et al. 2014, as every KITTI paper reports them): for the valid pixels of one
-image (ground truth inside ``(min_depth, max_depth)`` and inside the crop)::
+:func:`evaluate_drives` runs a depth network over the frames of a split (or every frame with ground
+truth), turns its disparity into metric depth at the ground truth's resolution
+(:func:`vdepth.inference.disparity_to_gt_depth`) and scores it with the Eigen metrics of
+:mod:`vdepth.metrics`, metric and median-scaled, beside the constant-depth baseline;
+:func:`evaluate_pose` scores a pose network's snippet trajectories with the ATE of
+:func:`vdepth.metrics.pose_ate`. Taught in ``06_evaluation``.
 
-    abs_rel  = mean(|gt - pred| / gt)          sq_rel = mean((gt - pred)^2 / gt)
-    rmse     = sqrt(mean((gt - pred)^2))       rmse_log = sqrt(mean((log gt - log pred)^2))
-    a_k      = mean(max(gt / pred, pred / gt) < 1.25^k),  k = 1, 2, 3
-
-computed per image, then averaged over images. The prediction is first (optionally) median
-scaled, ``pred *= median(gt) / median(pred)`` over the valid pixels (scale-less methods), and then
-clamped to ``[min_depth, max_depth]``.
-
-Metric depth (the paper's claim: no scaling needed). The network predicts a disparity ``d`` as a
-fraction of image width; that fraction is resized (bilinear) to the ground truth's resolution
-``H0 x W0`` -- the disparity, not the depth, as sec. IV-B says -- and converted with eq. 1 at that
-resolution: ``z = f0 b / (d W0)``, ``f0`` the focal length in pixels of the ``W0``-wide image.
-
-Flip post-processing (sec. IV-B, GUIDE sec. 4): the network also sees the mirrored image; its
-disparity, mirrored back, has its disocclusion ramps on the other side. The two are blended with
-monodepth's ramp masks: a pure 5% band at each border, a linear 5% transition, the mean in the
-middle. ``"paper"`` keeps the *original* disparity in the left band (the text's assignment);
-``"swapped"`` keeps the *mirrored-back* one there (monodepth's code; a left disparity's ramps lie
-on its left side, so this is the assignment that removes them); ``"mean"`` is the plain average.
+The metrics (:mod:`vdepth.metrics`) and prediction helpers (:mod:`vdepth.inference`) this module
+used to define are re-exported here, so ``from vdepth.evaluate import depth_metrics`` keeps working.
 """
 from __future__ import annotations
 
@@ -35,282 +21,32 @@ from typing import Iterable, Sequence
 
 import numpy as np
 import torch
-import torch.nn.functional as F
 
-from .geometry import check_shape
-from .nets import disparity_to_depth_m
 from .atomic import atomic_write_text
+from .image import resize_image
+from .inference import (DEFAULT_POST_PROCESS, POST_PROCESS_MODES, config_input_size, disparity_to_gt_depth,
+                        flip_blend_masks, image_tensor, load_for_inference, net_device_dtype, predict_disparity,
+                        predict_snippet_trajectory)
+from .metrics import (CROPS, METRIC_NAMES, constant_depth_baseline, crop_mask, depth_metrics, image_depth_metrics,
+                      mean_metrics, mean_pose_ate, pose_ate)
 
 __all__ = [
-    "METRIC_NAMES",
-    "CROPS",
-    "POST_PROCESS_MODES",
-    "DEFAULT_POST_PROCESS",
-    "crop_mask",
-    "image_depth_metrics",
-    "depth_metrics",
-    "constant_depth_baseline",
-    "flip_blend_masks",
-    "predict_disparity",
-    "disparity_to_gt_depth",
-    "resize_image",
+    # re-exported from vdepth.metrics
+    "METRIC_NAMES", "CROPS", "crop_mask", "image_depth_metrics", "depth_metrics", "constant_depth_baseline",
+    "pose_ate", "mean_pose_ate",
+    # re-exported from vdepth.inference and vdepth.image
+    "POST_PROCESS_MODES", "DEFAULT_POST_PROCESS", "flip_blend_masks", "predict_disparity", "disparity_to_gt_depth",
+    "predict_snippet_trajectory", "config_input_size", "load_for_inference", "resize_image",
+    # this module
     "resolve_split",
     "evaluate_drives",
     "read_poses",
-    "pose_ate",
-    "mean_pose_ate",
-    "predict_snippet_trajectory",
     "evaluate_pose",
-    "config_input_size",
     "format_table",
     "write_json_atomic",
     "add_cli_arguments",
     "run_cli",
 ]
-
-METRIC_NAMES = ("abs_rel", "sq_rel", "rmse", "rmse_log", "a1", "a2", "a3")
-
-# Crops as fractions (top, bottom, left, right) of the ground truth's height and width,
-# applied like monodepth/monodepth2: rows int(top H):int(bottom H), cols int(left W):int(right W).
-CROPS = {
-    "garg": (0.40810811, 0.99189189, 0.03594771, 0.96405229),
-    "eigen": (0.3324324, 0.91351351, 0.0359477, 0.96405229),
-}
-
-POST_PROCESS_MODES = ("none", "paper", "swapped", "mean")
-# GUIDE sec. 4: default to the variant that measures better. Until the measurement of notebook 06
-# says otherwise, the one that by construction removes left-side disocclusion ramps.
-DEFAULT_POST_PROCESS = "swapped"
-
-
-# --------------------------------------------------------------------------------------------
-# Depth metrics
-# --------------------------------------------------------------------------------------------
-
-def crop_mask(height: int, width: int, crop: str | Sequence[float] | None = "garg") -> np.ndarray:
-    """Boolean ``height x width`` mask of the evaluation crop (sec. IV-B; ``06_evaluation``).
-
-    ``crop`` is ``"garg"`` (Garg et al. 2016, the crop of the Eigen-split tables), ``"eigen"``
-    (Eigen et al. 2014), a tuple of fractions ``(top, bottom, left, right)``, or None (all pixels).
-    """
-    mask = np.zeros((int(height), int(width)), dtype=bool)
-    if crop is None:
-        mask[:] = True
-        return mask
-    if isinstance(crop, str):
-        if crop not in CROPS:
-            raise ValueError(f"crop: expected one of {sorted(CROPS)} or None or (top, bottom, left, right), got {crop!r}")
-        crop = CROPS[crop]
-    if len(crop) != 4 or not all(0.0 <= c <= 1.0 for c in crop):
-        raise ValueError(f"crop: expected 4 fractions (top, bottom, left, right) in [0, 1], got {crop!r}")
-    top, bottom, left, right = crop
-    mask[int(top * height): int(bottom * height), int(left * width): int(right * width)] = True
-    return mask
-
-
-def _to_numpy(x, name: str) -> np.ndarray:
-    if isinstance(x, torch.Tensor):
-        x = x.detach().cpu().numpy()
-    arr = np.asarray(x, dtype=np.float64)
-    return arr
-
-
-def _as_image_list(x, name: str) -> list[np.ndarray]:
-    """One image (H x W), a batch (N x H x W or N x 1 x H x W) or a list of images -> list of H x W."""
-    if isinstance(x, (list, tuple)):
-        out = []
-        for i, item in enumerate(x):
-            arr = np.squeeze(_to_numpy(item, name))
-            if arr.ndim != 2:
-                raise ValueError(f"{name}[{i}]: expected an H x W depth map, got shape {np.shape(item)}")
-            out.append(arr)
-        return out
-    arr = _to_numpy(x, name)
-    if arr.ndim == 2:
-        return [arr]
-    if arr.ndim == 3:
-        return list(arr)
-    if arr.ndim == 4 and arr.shape[1] == 1:
-        return list(arr[:, 0])
-    raise ValueError(f"{name}: expected H x W, N x H x W, N x 1 x H x W or a list of H x W maps, got shape {arr.shape}")
-
-
-def image_depth_metrics(gt, pred, min_depth: float = 1e-3, max_depth: float = 80.0,
-                        crop: str | Sequence[float] | None = "garg", median_scaling: bool = False,
-                        index: int | None = None) -> dict:
-    """Eigen metrics of one ``H x W`` prediction against its ground truth (module docstring).
-
-    Returns the 7 metrics, ``n_valid`` (pixels used) and ``ratio`` (the median-scaling factor,
-    or None without median scaling). Raises ``ValueError`` on shape mismatch, on an empty valid
-    set and on non-finite predictions at valid pixels.
-    """
-    where = "" if index is None else f" (image {index})"
-    gt = np.asarray(_to_numpy(gt, "gt"))
-    pred = np.asarray(_to_numpy(pred, "pred"))
-    if gt.ndim != 2 or gt.shape != pred.shape:
-        raise ValueError(f"depth_metrics{where}: gt and pred must be H x W maps of one shape, got gt {gt.shape} and pred {pred.shape}")
-    if not 0 <= min_depth < max_depth:
-        raise ValueError(f"depth_metrics: expected 0 <= min_depth < max_depth, got {min_depth}, {max_depth}")
-    valid = np.isfinite(gt) & (gt > min_depth) & (gt < max_depth) & crop_mask(*gt.shape, crop)
-    n_valid = int(valid.sum())
-    if n_valid == 0:
-        raise ValueError(
-            f"depth_metrics{where}: no valid ground-truth pixel (gt in ({min_depth}, {max_depth}) m inside crop {crop!r}); "
-            f"gt has {int((gt > 0).sum())} positive pixels of {gt.size}")
-    g, p = gt[valid], pred[valid]
-    if not np.all(np.isfinite(p)):
-        raise ValueError(f"depth_metrics{where}: pred has {int((~np.isfinite(p)).sum())} non-finite values at valid pixels")
-    ratio = None
-    if median_scaling:
-        med_p = float(np.median(p))
-        if med_p <= 0:
-            raise ValueError(f"depth_metrics{where}: median of pred over valid pixels is {med_p:.3g}; cannot median-scale")
-        ratio = float(np.median(g)) / med_p
-        p = p * ratio
-    p = np.clip(p, min_depth, max_depth)
-    p = np.maximum(p, 1e-12)  # min_depth may be 0
-    thresh = np.maximum(g / p, p / g)
-    diff = g - p
-    out = {
-        "abs_rel": float(np.mean(np.abs(diff) / g)),
-        "sq_rel": float(np.mean(diff ** 2 / g)),
-        "rmse": float(np.sqrt(np.mean(diff ** 2))),
-        "rmse_log": float(np.sqrt(np.mean((np.log(g) - np.log(p)) ** 2))),
-        "a1": float(np.mean(thresh < 1.25)),
-        "a2": float(np.mean(thresh < 1.25 ** 2)),
-        "a3": float(np.mean(thresh < 1.25 ** 3)),
-        "n_valid": n_valid,
-        "ratio": ratio,
-    }
-    return out
-
-
-def _mean_metrics(per_image: list[dict]) -> dict:
-    return {k: float(np.mean([m[k] for m in per_image])) for k in METRIC_NAMES}
-
-
-def depth_metrics(gt, pred, min_depth: float = 1e-3, max_depth: float = 80.0,
-                  crop: str | Sequence[float] | None = "garg", median_scaling: bool = False) -> dict:
-    """Eigen depth metrics (sec. IV-B, Tables 1-2), per image and averaged over images.
-
-    ``gt`` and ``pred``: depth in metres, one ``H x W`` map, a batch ``N x H x W`` /
-    ``N x 1 x H x W`` (numpy or torch), or lists of maps (sizes may differ between images);
-    ground truth 0 (or outside ``(min_depth, max_depth)``) means "no measurement".
-    Returns ``abs_rel, sq_rel, rmse, rmse_log, a1, a2, a3`` (means over images), ``n_images``,
-    and with ``median_scaling`` also ``ratios`` (one ``median(gt) / median(pred)`` per image:
-    their spread says how far a prediction is from one consistent metric scale).
-    Taught in ``06_evaluation``.
-    """
-    gts, preds = _as_image_list(gt, "gt"), _as_image_list(pred, "pred")
-    if len(gts) != len(preds):
-        raise ValueError(f"depth_metrics: got {len(gts)} ground-truth maps but {len(preds)} predictions")
-    if not gts:
-        raise ValueError("depth_metrics: no images given")
-    per = [image_depth_metrics(g, p, min_depth, max_depth, crop, median_scaling, index=i)
-           for i, (g, p) in enumerate(zip(gts, preds))]
-    out = _mean_metrics(per)
-    out["n_images"] = len(per)
-    if median_scaling:
-        out["ratios"] = [m["ratio"] for m in per]
-    return out
-
-
-def constant_depth_baseline(gt, min_depth: float = 1e-3, max_depth: float = 80.0,
-                            crop: str | Sequence[float] | None = "garg") -> dict:
-    """Metrics of a predictor handed each image's ground-truth median (over its valid pixels).
-
-    A floor any depth network must clear: it knows the scale of every image exactly and nothing
-    else (about 0.35 Abs Rel on the KITTI subset's LiDAR clip). Same inputs as :func:`depth_metrics`.
-    """
-    gts = _as_image_list(gt, "gt")
-    return depth_metrics(gts, [np.ones_like(g) for g in gts], min_depth, max_depth, crop, median_scaling=True)
-
-
-# --------------------------------------------------------------------------------------------
-# Prediction and flip post-processing
-# --------------------------------------------------------------------------------------------
-
-def flip_blend_masks(width: int, device=None, dtype=None) -> tuple[torch.Tensor, torch.Tensor]:
-    """monodepth's ramp masks ``(left, right)``, each of shape ``width``.
-
-    ``left`` is 1 on the leftmost 5% of columns, falls linearly to 0 at 10%, 0 beyond;
-    ``right`` is its mirror image. The blend is ``left * A + right * B + (1 - left - right) * mean``.
-    """
-    x = torch.linspace(0.0, 1.0, int(width), device=device, dtype=dtype)
-    left = 1.0 - torch.clamp(20.0 * (x - 0.05), 0.0, 1.0)
-    return left, left.flip(0)
-
-
-@torch.no_grad()
-def predict_disparity(depth_net: torch.nn.Module, images: torch.Tensor, post_process: str = "none") -> torch.Tensor:
-    """Left disparity (fraction of image width), ``B x 1 x H x W``, of ``B x 3 x H x W`` images.
-
-    Any input size (the network pads internally). The network is run in evaluation mode (its
-    training flag is restored afterwards) without gradients. ``post_process`` (sec. IV-B, module
-    docstring): ``"none"``, ``"paper"`` (original disparity in the left 5%, mirrored-back in the
-    right 5%), ``"swapped"`` (the opposite), ``"mean"`` (plain average); the flip variants cost a
-    second forward pass (done in one batch with the first). Taught in ``06_evaluation``.
-    """
-    check_shape("images", images, ("B", 3, "H", "W"))
-    if post_process not in POST_PROCESS_MODES:
-        raise ValueError(f"post_process: expected one of {POST_PROCESS_MODES}, got {post_process!r}")
-    was_training = depth_net.training
-    depth_net.eval()
-    try:
-        if post_process == "none":
-            return depth_net(images).disp_left[0]
-        B = images.shape[0]
-        both = depth_net(torch.cat([images, images.flip(-1)], dim=0)).disp_left[0]
-        disp, disp_flipped_back = both[:B], both[B:].flip(-1)
-    finally:
-        depth_net.train(was_training)
-    mean = 0.5 * (disp + disp_flipped_back)
-    if post_process == "mean":
-        return mean
-    left, right = flip_blend_masks(disp.shape[-1], disp.device, disp.dtype)
-    left, right = left.view(1, 1, 1, -1), right.view(1, 1, 1, -1)
-    if post_process == "paper":
-        on_left, on_right = disp, disp_flipped_back
-    else:  # swapped
-        on_left, on_right = disp_flipped_back, disp
-    return left * on_left + right * on_right + (1.0 - left - right) * mean
-
-
-def disparity_to_gt_depth(disp_frac: torch.Tensor, gt_hw: tuple[int, int], focal_px_gt, baseline_m,
-                          min_disp_px: float = 1e-3) -> torch.Tensor:
-    """Metric depth at the ground truth's resolution from a network disparity (sec. IV-B, eq. 1).
-
-    ``disp_frac`` (``B x 1 x h x w``, fraction of width) is resized bilinearly to ``gt_hw`` --
-    the disparity, not the depth -- then ``z = f0 b / (d W0)`` with ``f0 = focal_px_gt`` the focal
-    length in pixels of the ``W0``-wide ground-truth image. Returns ``B x 1 x H0 x W0`` metres.
-    """
-    check_shape("disp_frac", disp_frac, ("B", 1, "h", "w"))
-    H0, W0 = int(gt_hw[0]), int(gt_hw[1])
-    if tuple(disp_frac.shape[-2:]) != (H0, W0):
-        disp_frac = F.interpolate(disp_frac, size=(H0, W0), mode="bilinear", align_corners=False)
-    return disparity_to_depth_m(disp_frac, focal_px_gt, baseline_m, min_disp_px=min_disp_px)
-
-
-def resize_image(image: np.ndarray, height: int, width: int) -> np.ndarray:
-    """``H x W x 3`` image (uint8 or float) resized to ``height x width``: area interpolation when
-    shrinking, bilinear otherwise (the rule of ``vdepth.data.snippets.resize_image``)."""
-    import cv2
-
-    if image.shape[:2] == (height, width):
-        return image
-    shrink = height <= image.shape[0] and width <= image.shape[1]
-    return cv2.resize(image, (int(width), int(height)), interpolation=cv2.INTER_AREA if shrink else cv2.INTER_LINEAR)
-
-
-def _image_tensor(images: Sequence[np.ndarray], device, dtype) -> torch.Tensor:
-    arr = np.stack([np.ascontiguousarray(im, dtype=np.float32) for im in images])
-    return torch.from_numpy(arr).permute(0, 3, 1, 2).to(device=device, dtype=dtype)
-
-
-def _net_device_dtype(net: torch.nn.Module):
-    for p in net.parameters():
-        return p.device, p.dtype
-    return torch.device("cpu"), torch.float32
 
 
 # --------------------------------------------------------------------------------------------
@@ -426,13 +162,13 @@ def evaluate_drives(depth_net: torch.nn.Module, root, drives: Sequence[str] | No
         raise ValueError(f"median_scaling: expected True, False or 'both', got {median_scaling!r}")
     modes = {"both": ("metric", "median_scaled"), True: ("median_scaled",), False: ("metric",)}[median_scaling]
     entries = _evaluation_entries(root, drives, split, max_frames)
-    device, dtype = _net_device_dtype(depth_net)
+    device, dtype = net_device_dtype(depth_net)
     calibs: dict = {}
     frames_out, examples, skipped = [], [], []
 
     def flush(batch):
         # resized as uint8, then scaled to [0, 1]: exactly what SnippetDataset feeds the network in training
-        imgs = _image_tensor([resize_image(b["image"], height, width).astype(np.float32) / 255.0 for b in batch],
+        imgs = image_tensor([resize_image(b["image"], height, width).astype(np.float32) / 255.0 for b in batch],
                              device, dtype)
         disp = predict_disparity(depth_net, imgs, post_process)
         for b, d in zip(batch, disp):
@@ -478,7 +214,7 @@ def evaluate_drives(depth_net: torch.nn.Module, root, drives: Sequence[str] | No
     if not frames_out:
         raise ValueError(f"evaluate: none of the {len(entries)} selected frames has ground truth")
 
-    mean = {m: _mean_metrics([f[m] for f in frames_out]) for m in (*modes, "constant_gt_median")}
+    mean = {m: mean_metrics([f[m] for f in frames_out]) for m in (*modes, "constant_gt_median")}
     result = {
         "settings": {"root": str(root), "drives": sorted({f["drive"] for f in frames_out}),
                      "split": None if split is None else str(split), "height": int(height), "width": int(width),
@@ -495,7 +231,7 @@ def evaluate_drives(depth_net: torch.nn.Module, root, drives: Sequence[str] | No
 
 
 # --------------------------------------------------------------------------------------------
-# Pose: absolute trajectory error on snippets (Zhou et al. 2017, SfMLearner's protocol)
+# Pose: absolute trajectory error on snippets (vdepth.metrics.pose_ate)
 # --------------------------------------------------------------------------------------------
 
 def read_poses(path) -> np.ndarray:
@@ -512,99 +248,6 @@ def read_poses(path) -> np.ndarray:
     return T
 
 
-def _as_poses(T, name: str) -> np.ndarray:
-    T = _to_numpy(T, name)
-    if T.ndim != 3 or T.shape[1:] not in ((4, 4), (3, 4)) or T.shape[0] < 2:
-        raise ValueError(f"{name}: expected N x 4 x 4 (or N x 3 x 4) camera poses with N >= 2, got shape {T.shape}")
-    if T.shape[1] == 3:
-        full = np.tile(np.eye(4), (T.shape[0], 1, 1))
-        full[:, :3] = T
-        T = full
-    return T
-
-
-def _positions_in_first_frame(T: np.ndarray) -> np.ndarray:
-    """Camera centres of ``T_ref_cam_i`` expressed in camera 0's frame: translations of ``T_0_i``."""
-    return (np.linalg.inv(T[0]) @ T)[:, :3, 3]
-
-
-def pose_ate(pred_T, gt_T) -> float:
-    """Absolute trajectory error of one snippet with scale alignment (Zhou et al. 2017, Table 3).
-
-    ``pred_T``, ``gt_T``: ``N x 4 x 4`` camera poses ``T_ref_cam_i`` (camera i -> any common frame,
-    e.g. KITTI's ``T_world_cam``; each trajectory may use its own reference frame). Both are
-    re-expressed in the first camera's frame (this aligns the first frames), the predicted
-    positions are scaled by the least-squares factor ``s = sum(gt . pred) / sum(pred . pred)``, and
-    the error is SfMLearner's ``sqrt(sum_i |s pred_i - gt_i|^2) / N`` in the ground truth's units
-    (note: divided by N outside the root, exactly as SfMLearner's ``compute_ate``, so that numbers
-    compare with the literature). Taught in ``06_evaluation``.
-    """
-    pred_T, gt_T = _as_poses(pred_T, "pred_T"), _as_poses(gt_T, "gt_T")
-    if pred_T.shape != gt_T.shape:
-        raise ValueError(f"pose_ate: pred_T and gt_T must have the same number of poses, got {pred_T.shape[0]} and {gt_T.shape[0]}")
-    gt_xyz = _positions_in_first_frame(gt_T)
-    pred_xyz = _positions_in_first_frame(pred_T)
-    denom = float(np.sum(pred_xyz ** 2))
-    scale = float(np.sum(gt_xyz * pred_xyz)) / denom if denom > 0 else 0.0
-    err = scale * pred_xyz - gt_xyz
-    return float(np.sqrt(np.sum(err ** 2)) / gt_xyz.shape[0])
-
-
-def mean_pose_ate(pred_snippets, gt_snippets) -> dict:
-    """:func:`pose_ate` over ``S`` snippets (``S x N x 4 x 4`` or lists): ``mean``, ``std``, ``n``, ``per_snippet``."""
-    if len(pred_snippets) != len(gt_snippets) or len(pred_snippets) == 0:
-        raise ValueError(f"mean_pose_ate: expected the same non-zero number of snippets, got {len(pred_snippets)} and {len(gt_snippets)}")
-    errs = [pose_ate(p, g) for p, g in zip(pred_snippets, gt_snippets)]
-    return {"mean": float(np.mean(errs)), "std": float(np.std(errs)), "n": len(errs), "per_snippet": errs}
-
-
-@torch.no_grad()
-def predict_snippet_trajectory(pose_net: torch.nn.Module, frames: torch.Tensor) -> torch.Tensor:
-    """Camera poses ``T_0_i`` (``N x 4 x 4``, camera i -> camera 0) of an ``N x 3 x H x W`` snippet.
-
-    A pose network over ``N`` frames (``pose_net.n_src == N - 1``) sees the snippet at once with the
-    middle frame as target. A 3-frame network is run on every triple centred inside the snippet and
-    its frame-to-frame motions are chained: ``T_0_i = T_0_1 T_1_2 ... T_{i-1}_i``, taking
-    ``T_{j}_{j+1}`` from the triple centred at ``j+1`` (source ``t-1``) and, for the last pair, the
-    inverse of ``T_{j+1}_{j}`` from the triple centred at ``j`` (source ``t+1``).
-    """
-    from .geometry import invert_pose, pose_vec2mat
-
-    check_shape("frames", frames, ("N", 3, "H", "W"))
-    N = frames.shape[0]
-    n_src = int(getattr(pose_net, "n_src", 2))
-    was_training = pose_net.training
-    pose_net.eval()
-    try:
-        eye = torch.eye(4, dtype=torch.float64)
-        if n_src == N - 1:
-            m = (N - 1) // 2
-            srcs = torch.cat([frames[:m], frames[m + 1:]])[None]
-            T_src_tgt = pose_vec2mat(pose_net(frames[m:m + 1], srcs).pose[0].double())
-            T_i_m = [*T_src_tgt[:m], eye, *T_src_tgt[m:]]
-            T_0_m = T_i_m[0]
-            return torch.stack([T_0_m @ invert_pose(T[None])[0] for T in T_i_m])
-        if n_src != 2:
-            raise ValueError(f"predict_snippet_trajectory: the pose network takes {n_src + 1} frames; snippets must have 3 or {n_src + 1} frames, got {N}")
-        if N < 3:
-            raise ValueError(f"predict_snippet_trajectory: a snippet needs at least 3 frames, got {N}")
-        centres = list(range(1, N - 1))
-        tgt = frames[centres]
-        srcs = torch.stack([torch.stack([frames[c - 1], frames[c + 1]]) for c in centres])
-        T = pose_vec2mat(pose_net(tgt, srcs).pose.reshape(-1, 6).double()).view(len(centres), 2, 4, 4)
-        # T[k, 0] = T_{c-1}_c, T[k, 1] = T_{c+1}_c for centre c = k + 1.
-        chain = [eye]
-        for j in range(N - 1):
-            if j + 1 <= N - 2:
-                step = T[j, 0]  # centre j+1: T_j_{j+1}
-            else:
-                step = invert_pose(T[j - 1, 1][None])[0]  # centre j: T_{j+1}_j, inverted
-            chain.append(chain[-1] @ step)
-        return torch.stack(chain)
-    finally:
-        pose_net.train(was_training)
-
-
 def evaluate_pose(pose_net: torch.nn.Module, root, drives: Sequence[str] | None = None, *, height: int, width: int,
                   snippet_length: int = 5, stride: int | None = None, max_snippets: int | None = None,
                   pose_file: str = "poses_02.txt") -> dict:
@@ -619,7 +262,7 @@ def evaluate_pose(pose_net: torch.nn.Module, root, drives: Sequence[str] | None 
     chosen = [d for d in found if (Path(d.path) / pose_file).is_file() and (drives is None or d.name in drives)]
     if not chosen:
         raise FileNotFoundError(f"evaluate_pose: no drive under {root} has {pose_file}" + (f" among {list(drives)}" if drives else ""))
-    device, dtype = _net_device_dtype(pose_net)
+    device, dtype = net_device_dtype(pose_net)
     stride = stride or snippet_length
     preds, gts = [], []
     for d in chosen:
@@ -628,7 +271,7 @@ def evaluate_pose(pose_net: torch.nn.Module, root, drives: Sequence[str] | None 
             raise ValueError(f"{Path(d.path) / pose_file}: {T_world_cam.shape[0]} poses for {len(d.frames)} frames")
         for start in range(0, len(d.frames) - snippet_length + 1, stride):
             ids = d.frames[start:start + snippet_length]
-            imgs = _image_tensor([resize_image(kitti.load_image(kitti.left_path(d, f)), height, width) for f in ids], device, dtype)
+            imgs = image_tensor([resize_image(kitti.load_image(kitti.left_path(d, f)), height, width) for f in ids], device, dtype)
             preds.append(predict_snippet_trajectory(pose_net, imgs).cpu().numpy())
             gts.append(T_world_cam[start:start + snippet_length])
             if max_snippets is not None and len(preds) >= max_snippets:
@@ -665,46 +308,6 @@ def format_table(mean: dict, markdown: bool = False) -> str:
 def write_json_atomic(obj, path) -> None:
     """Write ``obj`` as indented JSON to ``path`` atomically."""
     atomic_write_text(path, json.dumps(obj, indent=1) + "\n")
-
-
-def _config_get(config, key, default=None):
-    if config is None:
-        return default
-    if isinstance(config, dict):
-        return config.get(key, default)
-    return getattr(config, key, default)
-
-
-def config_input_size(config) -> tuple[int | None, int | None]:
-    """Training ``(height, width)`` of a ``vdepth.train.Config`` (``data.height``, ``data.width``) or a flat dict."""
-    data = _config_get(config, "data")
-    h = _config_get(data, "height") or _config_get(config, "height")
-    w = _config_get(data, "width") or _config_get(config, "width")
-    return (int(h) if h else None), (int(w) if w else None)
-
-
-def load_for_inference(checkpoint, device=None, height=None, width=None):
-    """The depth network of ``checkpoint`` on ``device`` and the input size to run it at.
-
-    ``height``/``width`` default to the training size in the checkpoint's config. Returns
-    ``(net, config, height, width)``; a missing or unreadable checkpoint, or no size anywhere, raises
-    ``ValueError`` with a message naming the file. Shared by ``vdepth evaluate`` and ``vdepth predict``.
-    """
-    from .train import load_depth_net
-
-    ckpt = Path(checkpoint)
-    if not ckpt.is_file():
-        raise ValueError(f"checkpoint {ckpt} not found")
-    try:
-        net, config = load_depth_net(ckpt)
-    except (OSError, ValueError) as exc:
-        raise ValueError(str(exc)) from exc
-    net = net.to(torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu")))
-    cfg_h, cfg_w = config_input_size(config)
-    height, width = height or cfg_h, width or cfg_w
-    if not height or not width:
-        raise ValueError(f"{ckpt}: the checkpoint's config has no height/width; pass --height and --width")
-    return net, config, int(height), int(width)
 
 
 def add_cli_arguments(parser: argparse.ArgumentParser) -> None:

@@ -29,9 +29,9 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from .evaluate import (DEFAULT_POST_PROCESS, POST_PROCESS_MODES, load_for_inference,
-                       predict_disparity, resize_image)
 from .atomic import atomic_write_bytes
+from .image import resize_image
+from .inference import DEFAULT_POST_PROCESS, POST_PROCESS_MODES, load_for_inference, predict_disparity
 
 __all__ = [
     "IMAGE_EXTENSIONS",

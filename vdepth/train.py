@@ -989,9 +989,9 @@ _METRICS = ("abs_rel", "sq_rel", "rmse", "rmse_log", "a1", "a2", "a3")
 
 
 def _depth_metrics_fn():
-    """``vdepth.evaluate.depth_metrics`` when that module exists (validation skips depth metrics otherwise)."""
+    """``vdepth.metrics.depth_metrics`` when that module exists (validation skips depth metrics otherwise)."""
     try:
-        from .evaluate import depth_metrics
+        from .metrics import depth_metrics
     except ImportError:
         return None
     return depth_metrics

@@ -20,7 +20,7 @@ import math
 import numpy as np
 import torch
 
-from ..stereo_reference import sgbm_disparity
+from .sgbm import sgbm_disparity
 
 __all__ = ["hint_num_disparities", "stereo_hint", "add_stereo_hint"]
 

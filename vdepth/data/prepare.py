@@ -31,10 +31,11 @@ from typing import Iterable, Sequence
 import cv2
 import numpy as np
 
+from ..image import resize_image
 from .kitti import (CAM_TO_CAM, VELO_TO_CAM, Drive, atomic_write_bytes, atomic_write_text, check_split,
                     find_drives, frame_id, get_drive, load_gt_depth, parse_calib_file, read_calib,
                     read_image_uint8, read_split)
-from .snippets import read_static_frames, resize_image, snippets_of_drive
+from .snippets import read_static_frames, snippets_of_drive
 
 __all__ = ["prepare_kitti", "rescale_cam_to_cam", "export_gt_depth", "load_gt_depths", "PrepareError",
            "add_cli_arguments", "run_cli", "main"]

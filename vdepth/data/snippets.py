@@ -24,6 +24,7 @@ import torch
 from torch.utils.data import Dataset
 
 from ..geometry import scale_intrinsics
+from ..image import resize_image  # re-exported: vdepth.data.snippets.resize_image
 from .augment import Augment
 from .hints import add_stereo_hint
 from .kitti import (Drive, KittiCalib, camera_path, find_drives, frame_id, get_drive, load_gt_depth, read_calib,
@@ -53,14 +54,6 @@ def read_static_frames(path: str | os.PathLike) -> set[tuple[str, str]]:
                                  f"expected 'DATE DATE_drive_ID_sync FRAME'")
             out.add((parts[1].strip("/").split("/")[-1], frame_id(parts[2])))
     return out
-
-
-def resize_image(img: np.ndarray, height: int, width: int) -> np.ndarray:
-    """``img`` (H x W x C uint8 or float) resized to ``height x width`` with ``cv2.INTER_AREA`` (no-op if equal)."""
-    if img.shape[:2] == (height, width):
-        return img
-    interp = cv2.INTER_AREA if (height <= img.shape[0] and width <= img.shape[1]) else cv2.INTER_LINEAR
-    return cv2.resize(img, (width, height), interpolation=interp)
 
 
 def flow_magnitude(img_a: np.ndarray, img_b: np.ndarray) -> float:
