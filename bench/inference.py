@@ -22,6 +22,7 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from vdepth import train  # noqa: E402
 from vdepth.nets import DepthNet  # noqa: E402
+from vdepth.training.distributed import select_device  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from train_step import peak_memory_mb  # noqa: E402
@@ -45,7 +46,7 @@ def main(argv=None) -> int:
 
     if args.threads:
         torch.set_num_threads(args.threads)
-    device = train._select_device(args.device)
+    device = select_device(args.device)
     if args.checkpoint:
         net, cfg = train.load_depth_net(args.checkpoint)
         base = cfg.model.base_channels

@@ -28,6 +28,9 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from vdepth import train  # noqa: E402
 from vdepth.losses import total  # noqa: E402
+from vdepth.nets import PoseMaskOutput  # noqa: E402
+from vdepth.training.distributed import select_device  # noqa: E402
+from vdepth.training.step import forward_nets  # noqa: E402
 
 LOSSES = {"full": [], "temporal": ["loss.use_stereo=false"], "stereo": ["loss.use_temporal=false"],
           "temporal_nomask": ["loss.use_stereo=false", "loss.use_mask=false"]}
@@ -83,7 +86,7 @@ def main(argv=None) -> int:
     cfg = train.load_config(args.config, overrides)
     if args.threads:
         torch.set_num_threads(args.threads)
-    device = train._select_device(args.device)
+    device = select_device(args.device)
     torch.manual_seed(0)
     depth_net, pose_net = train.build_models(cfg)
     depth_net.to(device).train()
@@ -108,14 +111,14 @@ def main(argv=None) -> int:
                 marks.append(time.perf_counter())
 
         opt.zero_grad(set_to_none=True)
-        depth, _ = train._forward_nets(depth_net, None, batch, bf16, args.channels_last)
+        depth, _ = forward_nets(depth_net, None, batch, bf16, args.channels_last)
         mark()
         pose = None
         if pose_net is not None:
             with torch.autocast(device_type=device.type, dtype=torch.bfloat16, enabled=bf16):
                 pose = pose_net(batch["tgt"], batch["srcs"])
             if bf16:
-                pose = train.PoseMaskOutput(pose.pose.float(), None if pose.masks is None else [m.float() for m in pose.masks])
+                pose = PoseMaskOutput(pose.pose.float(), None if pose.masks is None else [m.float() for m in pose.masks])
         mark()
         loss = total(batch, depth, pose, cfg.loss)["total"]
         mark()

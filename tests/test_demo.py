@@ -131,7 +131,7 @@ def test_rerun_redoes_no_finished_stage(finished, monkeypatch, capsys):
 
 def test_interrupted_training_resumes_from_last_pt_with_the_budget_left(tmp_path, monkeypatch):
     out = tmp_path / "out"
-    real_to_device, real_fit = train._to_device, train.fit
+    real_to_device, real_fit = train.to_device, train.fit
     calls = []
 
     def interrupt_on_first_batch(batch, device):
@@ -140,7 +140,7 @@ def test_interrupted_training_resumes_from_last_pt_with_the_budget_left(tmp_path
             os.kill(os.getpid(), signal.SIGINT)  # fit's handler: finish this step, save last.pt, stop
         return real_to_device(batch, device)
 
-    monkeypatch.setattr(train, "_to_device", interrupt_on_first_batch)
+    monkeypatch.setattr(train, "to_device", interrupt_on_first_batch)
     with pytest.raises(runs.Interrupted, match="step 1.*run the same command again"):
         demo.run_demo(out, data="synthetic", overrides=TINY)
     assert torch.load(out / "train" / "last.pt", weights_only=True)["step"] == 1
@@ -153,7 +153,7 @@ def test_interrupted_training_resumes_from_last_pt_with_the_budget_left(tmp_path
         budgets.append((cfg.optim.time_budget_s, kw.get("resume")))
         return real_fit(cfg, **kw)
 
-    monkeypatch.setattr(train, "_to_device", real_to_device)
+    monkeypatch.setattr(train, "to_device", real_to_device)
     monkeypatch.setattr(train, "fit", spy_fit)
     monkeypatch.setattr(synthetic, "make_world", lambda *a, **k: pytest.fail("prepare was redone"))
     results = demo.run_demo(out, data="synthetic", overrides=TINY)

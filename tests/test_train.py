@@ -5,6 +5,7 @@ Networks are tiny (base_channels 4, 64 x 128 images) so every test runs in secon
 """
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import signal
@@ -18,6 +19,8 @@ from torch.utils.data import Dataset
 from vdepth import train
 from vdepth.losses import LossConfig
 from vdepth.nets import DepthNet
+from vdepth.training.datasets import snippet_info
+from vdepth.training.ema import ema_avg_fn
 
 REPO = Path(__file__).resolve().parents[1]
 H, W = 64, 128
@@ -83,9 +86,9 @@ def test_defaults_are_the_papers():
 
 def test_every_default_has_a_comment():
     """The house style: one comment per default in the config dataclasses."""
-    src = (REPO / "vdepth" / "train.py").read_text().splitlines()
+    src = (REPO / "vdepth" / "config.py").read_text().splitlines()
     for cls in (train.DataConfig, train.ModelConfig, train.OptimConfig, train.RuntimeConfig):
-        for f in train.dataclasses.fields(cls):
+        for f in dataclasses.fields(cls):
             lines = [ln for ln in src if ln.strip().startswith(f"{f.name}:")]
             assert lines and "#" in lines[0], f"{cls.__name__}.{f.name} has no comment"
 
@@ -311,7 +314,7 @@ def test_init_checkpoint_starts_from_the_pretrained_average(tmp_path, tiny_world
 
 
 def test_weight_average_warm_up():
-    avg = train._ema_avg_fn(0.99)
+    avg = ema_avg_fn(0.99)
     ema, cur = torch.tensor([1.0]), torch.tensor([0.0])
     assert float(avg(ema, cur, torch.tensor(0))) == pytest.approx(0.1)        # decay 1/10 after the first update
     assert float(avg(ema, cur, torch.tensor(10_000))) == pytest.approx(0.99)  # then the configured decay
@@ -500,13 +503,13 @@ def test_torchrun_two_processes_through_the_cli(tmp_path):
 def test_kitti_subset_preset_datasets(tmp_path):
     cfg = train.load_config(REPO / "configs" / "kitti_subset_cpu.toml", [f"runtime.out_dir={tmp_path}"])
     tr, val = train.build_datasets(cfg)
-    assert len(tr) == 90 and {train._snippet_info(tr, i)[0].split("/")[-1] for i in range(len(tr))} == {"2011_09_26_drive_0001_sync"}
+    assert len(tr) == 90 and {snippet_info(tr, i)[0].split("/")[-1] for i in range(len(tr))} == {"2011_09_26_drive_0001_sync"}
     held = train.build_holdout_dataset(cfg)  # data.holdout_frames = 16: frames 92-107, targets 93-106
-    assert [train._snippet_info(held, i)[1][1] for i in (0, len(held) - 1)] == ["0000000093", "0000000106"]
-    assert max(int(f) for i in range(len(tr)) for f in train._snippet_info(tr, i)[1]) == 91
+    assert [snippet_info(held, i)[1][1] for i in (0, len(held) - 1)] == ["0000000093", "0000000106"]
+    assert max(int(f) for i in range(len(tr)) for f in snippet_info(tr, i)[1]) == 91
     assert "right" in held[0]
     assert len(val) == 19  # val_gt_only: targets 2, 4, ..., 38 (the frames with a Velodyne scan)
-    assert [train._snippet_info(val, i)[1][1] for i in (0, 18)] == ["0000000002", "0000000038"]
+    assert [snippet_info(val, i)[1][1] for i in (0, 18)] == ["0000000002", "0000000038"]
     item = val[0]  # the LiDAR clip has no right camera: temporal photometric error and depth metrics only
     assert "right" not in item and item["tgt"].shape == (3, cfg.data.height, cfg.data.width) and item["gt_depth"].shape == (1, 375, 1242)
     assert (item["gt_depth"] > 0).sum() > 1000
@@ -528,8 +531,8 @@ def test_split_files_select_the_listed_targets(tmp_path, tiny_world):
         tr, val = train.build_datasets(cfg)
     finally:
         del os.environ["VDEPTH_TEST_SPLITS"]
-    assert sorted(train._snippet_info(tr, i)[1][1] for i in range(len(tr))) == ["0000000002", "0000000004"]
-    assert [train._snippet_info(val, i) for i in range(len(val))] == [
+    assert sorted(snippet_info(tr, i)[1][1] for i in range(len(tr))) == ["0000000002", "0000000004"]
+    assert [snippet_info(val, i) for i in range(len(val))] == [
         (f"2000_01_01/{drives[1]}", ["0000000002", "0000000003", "0000000004"])]
 
 
@@ -540,8 +543,8 @@ def test_holdout_frames_are_disjoint_from_training_and_validated(tmp_path, tiny_
                                                         "runtime.val_every_epochs": 1})
     tr, _ = train.build_datasets(cfg)
     held = train.build_holdout_dataset(cfg)
-    train_frames = {f for i in range(len(tr)) for f in train._snippet_info(tr, i)[1]}
-    held_frames = {f for i in range(len(held)) for f in train._snippet_info(held, i)[1]}
+    train_frames = {f for i in range(len(tr)) for f in snippet_info(tr, i)[1]}
+    held_frames = {f for i in range(len(held)) for f in snippet_info(held, i)[1]}
     assert sorted(train_frames) == ["0000000000", "0000000001", "0000000002"]
     assert sorted(held_frames) == ["0000000003", "0000000004", "0000000005"]
     assert "right" in held[0] and held[0]["tgt"].shape == tr[0]["tgt"].shape

@@ -129,7 +129,7 @@ def _evaluate(cfg, checkpoint: str, post_process: str) -> dict:
     """The model with every post-processing variant, and the untrained network (seeded like fit's)."""
     import torch
 
-    from .train import build_models
+    from .models import build_models
 
     model = evaluate_checkpoint(cfg, checkpoint, post_process)
     variants = {post_process: {"metric": model["mean"]["metric"], "median_scaled": model["mean"]["median_scaled"]}}
@@ -155,7 +155,7 @@ def _holdout_against_sgbm(cfg, checkpoint: str, untrained_net, post_process: str
     from .data.kitti import find_drives
     from .inference import load_for_inference
     from .stereo_reference import drive_against_sgbm
-    from .train import holdout_frames_by_drive
+    from .training.datasets import holdout_frames_by_drive
 
     d = cfg.data
     if d.root == "synthetic" or not d.holdout_frames:
@@ -204,9 +204,9 @@ def make_figures(cfg, evaluation: dict, train_rec: dict, out: Path, n_examples: 
     ``loss_curves.png`` (every non-zero term of eq. 11 per logged step), ``val_curves.png``
     (held-out metrics per validation) and ``training_sample.png`` (fit's last disparity sample)."""
     from . import viz
+    from .checkpoint import load_depth_net
     from .evaluate import evaluate_drives
     from .image import resize_image
-    from .train import load_depth_net
 
     model = evaluation["model"]
     figures: dict[str, str] = {}

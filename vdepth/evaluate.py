@@ -429,7 +429,8 @@ def run_cli(args: argparse.Namespace) -> int:
         r = result["median_ratio"]
         print(f"median-scaling ratio: {r['mean']:.3f} +- {r['std']:.3f} (1.0 = metric scale)")
     if args.pose:
-        from .train import build_models, inference_state, load_checkpoint
+        from .checkpoint import inference_state, load_checkpoint
+        from .models import build_models
 
         state = inference_state(load_checkpoint(args.checkpoint), "pose_net")
         _, pose_net = build_models(config)

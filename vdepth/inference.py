@@ -23,6 +23,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from .checkpoint import load_depth_net
 from .geometry import check_shape, invert_pose, pose_vec2mat
 from .nets import disparity_to_depth_m
 
@@ -187,8 +188,6 @@ def load_for_inference(checkpoint, device=None, height=None, width=None):
     ``(net, config, height, width)``; a missing or unreadable checkpoint, or no size anywhere, raises
     ``ValueError`` with a message naming the file. Shared by ``vdepth evaluate`` and ``vdepth predict``.
     """
-    from .train import load_depth_net
-
     ckpt = Path(checkpoint)
     if not ckpt.is_file():
         raise ValueError(f"checkpoint {ckpt} not found")

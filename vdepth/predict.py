@@ -334,7 +334,7 @@ def run_cli(args: argparse.Namespace) -> int:
         return 2
     camera = None
     if not args.no_depth and (args.focal is None or args.baseline is None):
-        from .train import load_checkpoint
+        from .checkpoint import load_checkpoint
 
         camera = camera_from_config(config, load_checkpoint(ckpt))
         if camera is None:

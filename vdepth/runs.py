@@ -118,7 +118,7 @@ def choose_data(data: str = "auto", config: str | os.PathLike | None = None) -> 
     otherwise. Without ``config`` the kind's CPU preset (:data:`PRESETS`) is used; with one, the
     kind follows its ``data.root`` ("synthetic" or a KITTI tree) and must agree with an explicit ``data``.
     """
-    from .train import ConfigError, load_config
+    from .config import ConfigError, load_config
 
     if data not in ("auto", "kitti", "synthetic"):
         raise JobError(f"--data: expected auto, kitti or synthetic, got {data!r}")
@@ -147,7 +147,7 @@ def load_job_config(config_path: str | os.PathLike, kind: str, overrides: list[s
     """The :class:`vdepth.train.Config` of one run: the preset, then ``overrides``, then the run's
     folder (``runtime.out_dir``), the budget (``--budget-minutes``) and, for the synthetic world,
     where it is written (``synthetic_dir``, unless the config names one). Errors become :class:`JobError`."""
-    from .train import ConfigError, load_config
+    from .config import ConfigError, load_config
 
     sets = list(overrides) + [f"runtime.out_dir={out_dir}"]
     if budget_minutes is not None:
@@ -229,7 +229,9 @@ def train_within_budget(cfg) -> dict:
     ``final_metrics`` (fit's last validation), ``checkpoints``, ``log_path``, ``budget_s``,
     ``resumed_from_step``, ``skipped`` (True when nothing was trained in this call).
     """
-    from .train import NonFiniteLossError, config_from_dict, fit, load_checkpoint
+    from .checkpoint import load_checkpoint
+    from .config import config_from_dict
+    from .train import NonFiniteLossError, fit  # looked up at call time: tests replace train.fit
 
     out = Path(cfg.runtime.out_dir)
     record_path, last = out / FIT_RECORD, out / "last.pt"
@@ -269,7 +271,7 @@ def train_within_budget(cfg) -> dict:
 
 def _write_record(cfg, out: Path, status: str, resumed_from: int, final_metrics: dict | None = None,
                   skipped: bool = False) -> dict:
-    from .train import load_checkpoint
+    from .checkpoint import load_checkpoint
 
     ckpt = load_checkpoint(out / "last.pt")
     best = out / "best.pt"
@@ -389,8 +391,9 @@ def evaluate_checkpoint(cfg, checkpoint: str | os.PathLike, post_process: str, d
     (:func:`evaluation_drives`), metric and median-scaled side by side with the constant-depth
     predictor (:func:`vdepth.evaluate.evaluate_drives`), plus the pose network's ATE on 5-frame
     snippets where the drives have exact poses (the synthetic world). JSON-ready."""
+    from .checkpoint import inference_state, load_checkpoint, load_depth_net
     from .evaluate import evaluate_drives, evaluate_pose
-    from .train import build_models, inference_state, load_checkpoint, load_depth_net
+    from .models import build_models
 
     t0 = time.time()
     root, drives = evaluation_drives(cfg)

@@ -1,0 +1,228 @@
+"""Checkpoints: what a training run saves, how it resumes, and how a trained network is loaded back.
+
+A checkpoint (``last.pt``, ``best.pt``; written atomically by ``torch.save``, read with
+``weights_only=True``) is a dict of plain values and tensors: ``config`` (the :class:`~vdepth.config.Config`
+as nested dicts), ``depth_net``, ``pose_net`` (None without the temporal term), with ``optim.ema_decay``
+also ``depth_net_ema``, ``pose_net_ema`` and ``ema_n_averaged``; ``optimizer``, ``scheduler``,
+``epoch``, ``step``, ``rng`` (the Python, numpy and torch states and the sampler position ``sampler``:
+``seed``, ``epoch``, ``batches_done``, ``world``, ``local_batch``), ``best_metric``, ``best_metric_name``,
+``nonfinite_steps``, ``elapsed_s`` (training seconds over every invocation) and ``vdepth_checkpoint``
+(the format version, 1). :func:`training_checkpoint` builds it, :func:`restore_training` resumes from it,
+:func:`init_from_checkpoint` starts a new run from its weights, and :func:`load_depth_net` /
+:func:`inference_state` hand its (averaged) weights to evaluation. Taught in ``05_training``.
+"""
+from __future__ import annotations
+
+import os
+import random
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from .atomic import atomic_path
+from .config import Config, ModelConfig, OptimConfig, config_from_dict
+from .models import ARCHITECTURE_FIELDS, build_depth_net
+from .nets import DepthNet, PoseMaskNet
+
+__all__ = [
+    "CHECKPOINT_VERSION", "RunCounters", "TrainingState", "atomic_save", "rng_state", "set_rng_state",
+    "load_checkpoint", "inference_state", "load_depth_net", "init_from_checkpoint", "resolve_resume",
+    "training_checkpoint", "restore_training",
+]
+
+CHECKPOINT_VERSION = 1
+
+
+@dataclass
+class RunCounters:
+    """Where a run is: saved in every checkpoint, restored by :func:`restore_training`."""
+
+    step: int = 0                    # optimiser steps taken (non-finite, skipped ones included)
+    epoch: int = 0                   # the current epoch
+    batches_done: int = 0            # batches of the current epoch already trained (the sampler position)
+    best_metric: float | None = None  # the best validation value so far (best.pt's)
+    best_name: str | None = None     # which metric that is ("abs_rel", "loss", "photometric", ...)
+    nonfinite_steps: int = 0         # steps skipped for a non-finite loss or gradient
+    elapsed_before_s: float = 0.0    # training seconds of the invocations before this one
+
+
+@dataclass
+class TrainingState:
+    """The networks, optimiser, schedule and moving averages (``torch.optim.swa_utils.AveragedModel``,
+    None when ``optim.ema_decay`` is 0) that a checkpoint saves and restores."""
+
+    depth_net: DepthNet
+    pose_net: PoseMaskNet | None
+    optimizer: torch.optim.Optimizer
+    scheduler: torch.optim.lr_scheduler.LRScheduler
+    depth_ema: torch.nn.Module | None = None
+    pose_ema: torch.nn.Module | None = None
+
+    @property
+    def eval_depth_net(self) -> torch.nn.Module:
+        """What validation, samples and evaluation run: the moving average when there is one."""
+        return self.depth_ema.module if self.depth_ema is not None else self.depth_net
+
+    @property
+    def eval_pose_net(self) -> torch.nn.Module | None:
+        return self.pose_ema.module if self.pose_ema is not None else self.pose_net
+
+
+def atomic_save(obj, path: Path) -> None:
+    """``torch.save(obj)`` to ``path`` atomically (a reader never sees half a checkpoint)."""
+    with atomic_path(path) as tmp:
+        torch.save(obj, tmp)
+
+
+def rng_state() -> dict:
+    """The Python, numpy, torch (and CUDA) random states, in a form ``torch.load(weights_only=True)`` reads."""
+    kind, keys, pos, has_gauss, cached = np.random.get_state()
+    state = {"python": random.getstate(), "numpy": [kind, keys.tolist(), int(pos), int(has_gauss), float(cached)],
+             "torch": torch.get_rng_state()}
+    if torch.cuda.is_available() and torch.cuda.is_initialized():
+        state["cuda"] = torch.cuda.get_rng_state_all()
+    return state
+
+
+def set_rng_state(state: dict) -> None:
+    """Restore what :func:`rng_state` returned."""
+    py = state["python"]
+    random.setstate((py[0], tuple(py[1]), py[2]))
+    kind, keys, pos, has_gauss, cached = state["numpy"]
+    np.random.set_state((kind, np.asarray(keys, dtype=np.uint32), pos, has_gauss, cached))
+    torch.set_rng_state(state["torch"])
+    if "cuda" in state and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all(state["cuda"])
+
+
+def load_checkpoint(path: str | os.PathLike, map_location="cpu") -> dict:
+    """A checkpoint written by :func:`vdepth.train.fit` (a dict, see the module docstring), with a clear error if unreadable."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: checkpoint not found")
+    try:
+        ckpt = torch.load(path, map_location=map_location, weights_only=True)
+    except Exception as e:  # noqa: BLE001 - any unpickling failure means the same thing here
+        raise ValueError(f"{path}: not a readable vdepth checkpoint ({type(e).__name__}: {e})") from None
+    for key in ("config", "depth_net"):
+        if key not in ckpt:
+            raise ValueError(f"{path}: checkpoint lacks {key!r} (keys: {sorted(ckpt)})")
+    return ckpt
+
+
+def inference_state(ckpt: dict, net: str = "depth_net") -> dict | None:
+    """The weights of ``net`` (``"depth_net"`` or ``"pose_net"``) to evaluate: the moving average
+    (``optim.ema_decay``) when the checkpoint has one, else the trained weights."""
+    ema = ckpt.get(f"{net}_ema")
+    return ema if ema is not None else ckpt.get(net)
+
+
+def load_depth_net(path: str | os.PathLike, map_location="cpu") -> tuple[DepthNet, Config]:
+    """``(DepthNet in eval mode with the checkpoint's weights, its Config)`` from ``last.pt``/``best.pt``:
+    the moving average of the weights when the run kept one (``optim.ema_decay``)."""
+    ckpt = load_checkpoint(path, map_location)
+    cfg = config_from_dict(ckpt["config"], source=f"{path} (config)")
+    depth_net = build_depth_net(cfg)
+    depth_net.load_state_dict(inference_state(ckpt, "depth_net"))
+    if isinstance(map_location, (str, torch.device)):
+        depth_net.to(map_location)
+    return depth_net.eval(), cfg
+
+
+def init_from_checkpoint(depth_net: DepthNet, pose_net: PoseMaskNet | None, path: str | os.PathLike,
+                         model: ModelConfig) -> dict:
+    """Load the weights a run starts from (``model.init_checkpoint``): pretraining, e.g. on the synthetic
+    world, then training on real frames with a fresh optimiser, schedule and step count.
+
+    The checkpoint's moving average is taken when it has one (:func:`inference_state`). The pose net is
+    loaded when both sides have one and left at its random init otherwise. Returns ``{"path",
+    "checkpoint_step", "pose_net": loaded?}``. Raises ``ValueError`` naming the file and the architecture fields of ``model``
+    that differ from the checkpoint's.
+    """
+    ckpt = load_checkpoint(path, map_location="cpu")
+    theirs = ckpt["config"].get("model", {})
+    differ = [f"model.{k}: {theirs[k]!r} there, {getattr(model, k)!r} here" for k in ARCHITECTURE_FIELDS
+              if k in theirs and theirs[k] != getattr(model, k)]
+    if differ:
+        raise ValueError(f"{path}: model.init_checkpoint has another architecture ({'; '.join(differ)})")
+    try:
+        depth_net.load_state_dict(inference_state(ckpt, "depth_net"))
+    except RuntimeError as e:
+        raise ValueError(f"{path}: depth_net weights do not fit this model.* config ({e})") from None
+    pose_loaded = False
+    pose_state = inference_state(ckpt, "pose_net")
+    if pose_net is not None and pose_state is not None:
+        try:
+            pose_net.load_state_dict(pose_state)
+        except RuntimeError as e:
+            raise ValueError(f"{path}: pose_net weights do not fit this config (data.snippet_length, "
+                             f"model.with_mask, loss.use_mask) ({e})") from None
+        pose_loaded = True
+    return {"path": str(path), "checkpoint_step": int(ckpt.get("step", 0)), "pose_net": pose_loaded}
+
+
+def resolve_resume(resume, out_dir: Path) -> Path | None:
+    """The checkpoint ``fit(resume=...)`` starts from: a path, ``"last"``/True for ``<out_dir>/last.pt``,
+    ``"auto"`` for that file if it exists, None/False/"" for none."""
+    if resume in (None, False, ""):
+        return None
+    if resume is True or resume in ("last", "auto"):
+        path = out_dir / "last.pt"
+        if resume == "auto" and not path.is_file():
+            return None
+        return path
+    return Path(resume)
+
+
+def training_checkpoint(cfg: Config, state: TrainingState, counters: RunCounters, *, world: int, local_batch: int,
+                        elapsed_s: float) -> dict:
+    """The checkpoint dict of a run (module docstring); ``elapsed_s``: training seconds over every invocation."""
+    ema_state = {}
+    if state.depth_ema is not None:
+        ema_state = {"depth_net_ema": state.depth_ema.module.state_dict(),
+                     "pose_net_ema": state.pose_ema.module.state_dict() if state.pose_ema is not None else None,
+                     "ema_n_averaged": int(state.depth_ema.n_averaged)}
+    c, seed = counters, cfg.runtime.seed
+    return {"config": asdict(cfg), "depth_net": state.depth_net.state_dict(), **ema_state,
+            "pose_net": state.pose_net.state_dict() if state.pose_net is not None else None,
+            "optimizer": state.optimizer.state_dict(), "scheduler": state.scheduler.state_dict(),
+            "epoch": c.epoch, "step": c.step,
+            "rng": {**rng_state(), "sampler": {"seed": seed, "epoch": c.epoch, "batches_done": c.batches_done,
+                                                "world": world, "local_batch": local_batch}},
+            "best_metric": c.best_metric, "best_metric_name": c.best_name, "nonfinite_steps": c.nonfinite_steps,
+            "elapsed_s": elapsed_s, "vdepth_checkpoint": CHECKPOINT_VERSION}
+
+
+def restore_training(path: str | os.PathLike, state: TrainingState, optim: OptimConfig, world: int) -> RunCounters:
+    """Resume: load ``path``'s networks, optimiser, schedule, moving averages and RNG states into
+    ``state`` and return its counters. Raises ``ValueError`` naming the file when the checkpoint lacks
+    a network or average this config trains, or was saved mid-epoch with another process layout."""
+    ckpt = load_checkpoint(path, map_location="cpu")
+    state.depth_net.load_state_dict(ckpt["depth_net"])
+    if state.pose_net is not None:
+        if ckpt.get("pose_net") is None:
+            raise ValueError(f"{path}: checkpoint has no pose_net but this config trains one")
+        state.pose_net.load_state_dict(ckpt["pose_net"])
+    state.optimizer.load_state_dict(ckpt["optimizer"])
+    state.scheduler.load_state_dict(ckpt["scheduler"])
+    for ema, key in ((state.depth_ema, "depth_net"), (state.pose_ema, "pose_net")):
+        if ema is not None:
+            if ckpt.get(f"{key}_ema") is None:
+                raise ValueError(f"{path}: checkpoint has no {key}_ema but optim.ema_decay is "
+                                 f"{optim.ema_decay}; resume with the run's own config")
+            ema.module.load_state_dict(ckpt[f"{key}_ema"])
+            ema.n_averaged.fill_(int(ckpt["ema_n_averaged"]))
+    sampler_state = ckpt["rng"]["sampler"]
+    counters = RunCounters(step=int(ckpt["step"]), epoch=int(ckpt["epoch"]),
+                           batches_done=int(sampler_state["batches_done"]))
+    if int(sampler_state["world"]) * int(sampler_state["local_batch"]) != optim.batch_size or \
+            (counters.batches_done and int(sampler_state["world"]) != world):
+        raise ValueError(f"{path}: saved mid-epoch with {sampler_state['world']} processes x "
+                         f"{sampler_state['local_batch']} items; resume with the same layout")
+    counters.best_metric, counters.best_name = ckpt.get("best_metric"), ckpt.get("best_metric_name")
+    counters.nonfinite_steps = int(ckpt.get("nonfinite_steps", 0))
+    counters.elapsed_before_s = float(ckpt.get("elapsed_s", 0.0))
+    set_rng_state(ckpt["rng"])
+    return counters
