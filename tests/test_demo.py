@@ -282,7 +282,7 @@ def test_holdout_against_sgbm_on_a_tiny_kitti_tree(tmp_path):
 
 
 def test_report_names_the_choices_beyond_the_paper():
-    from vdepth.demo import _beyond_paper_line
+    from vdepth.demo_report import _beyond_paper_line
 
     plain = {"data": {"zoom_prob": 0.0, "occluder_prob": 0.0}, "optim": {"ema_decay": 0.0}}
     assert _beyond_paper_line(plain) == "- Beyond the paper: none."
