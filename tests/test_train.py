@@ -6,6 +6,7 @@ Networks are tiny (base_channels 4, 64 x 128 images) so every test runs in secon
 from __future__ import annotations
 
 import dataclasses
+import io
 import json
 import os
 import signal
@@ -365,6 +366,33 @@ def test_time_budget_stops_cleanly(tmp_path):
     result = train.fit(cfg, train_dataset=FakeSnippets(8), val_dataset=FakeSnippets(2))
     assert result["status"] == "time_budget" and result["step"] == 1
     assert result["final_metrics"] and Path(result["checkpoints"]["last"]).is_file()
+
+
+def test_progress_bar_counts_the_time_budget_or_the_steps(tmp_path, capsys):
+    """A run with optim.time_budget_s shows seconds out of its budget, the step and steps/s beside them
+    (not steps out of epochs x steps per epoch, which a time-bounded run never reaches); a run bounded
+    by steps keeps the bar of steps out of its total."""
+    common = {"runtime.progress": "true", "optim.epochs": 2}  # 4 items, batch 2: 4 steps
+    train.fit(tiny_config(tmp_path / "t", **common, **{"optim.time_budget_s": 3600.0}), train_dataset=FakeSnippets(4))
+    timed = capsys.readouterr().err
+    assert "/3600 s [" in timed and "step=4/4, " in timed and " steps/s, loss=" in timed
+    assert "4/4 [" not in timed and "it/s" not in timed
+    train.fit(tiny_config(tmp_path / "s", **common), train_dataset=FakeSnippets(4))
+    stepped = capsys.readouterr().err
+    assert "4/4 [" in stepped and "it/s" in stepped and "sps=" in stepped and " s [" not in stepped
+
+    from vdepth.training.logs import ProgressBar
+
+    out = io.StringIO()
+    bar = ProgressBar(total_steps=66000, step=0, time_budget_s=840.0, elapsed_s=2.0, file=out)
+    assert (bar.tqdm.total, bar.tqdm.unit, bar.tqdm.n) == (840.0, "s", 2.0)
+    bar.update(step=10, elapsed_s=420.0)
+    bar.show(step=10, loss=0.5, samples_per_s=8.0, steps_per_s=2.0)
+    bar.update(step=11, elapsed_s=900.0)  # past the budget: the bar is full, not beyond
+    bar.close()
+    text = out.getvalue()
+    assert bar.tqdm.n == 840.0 and "420/840 s" in text and "100%" in text and "840/840 s" in text
+    assert "step=10/66000, 2.00 steps/s, loss=0.5000" in text and "66000 [" not in text
 
 
 def _reference_step(cfg, ds, micro_batches):

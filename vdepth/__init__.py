@@ -1,2 +1,17 @@
-"""vdepth: unsupervised video depth from ego-motion and disparity consensus."""
+"""vdepth: unsupervised video depth from ego-motion and disparity consensus.
+
+The package is built in layers; a module imports only from its own layer and the ones below it
+(``tests/test_layers.py`` reads every import and holds the list)::
+
+    8  runs, demo, demo_report, ablate, cli       jobs a user starts (vdepth demo | ablate | ...)
+    7  inference, evaluate, predict,              using a trained model: prediction, sec. IV-B evaluation,
+       stereo_reference                           images and videos, the SGBM reference
+    6  train, training/                           the loop (fit) and its parts: datasets, DDP, the step,
+                                                  the weight average, validation, the log and progress bar
+    5  config, models, checkpoint                 a run's description and its files
+    4  data/, synthetic                           KITTI, snippets, augmentation, SGBM hints; the synthetic world
+    3  losses                                     eq. 2, 3, 7-11
+    2  warp, nets                                 eq. 7 sampling; DepthNet, PoseMaskNet
+    1  atomic, geometry, image, metrics, viz      files, eq. 1 and 4-6, resizing, Eigen metrics and ATE (numpy), figures
+"""
 __version__ = "0.1.0"

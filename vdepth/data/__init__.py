@@ -1,6 +1,6 @@
 """Data: the KITTI raw reader (:mod:`.kitti`), training snippets (:mod:`.snippets`), the augmentation of
 sec. IV-A (:mod:`.augment`, with the occluders of :mod:`.occluder`), the stereo depth hints of
-:mod:`.hints`, and the one-off preparation steps
+:mod:`.hints` (OpenCV's SGBM matcher, :mod:`.sgbm`), and the one-off preparation steps
 behind ``vdepth prepare`` (:mod:`.prepare`, :mod:`.download`). Taught in ``00_data_tour``."""
 from .augment import Augment, AugmentParams
 from .kitti import (CalibError, Drive, ImageReadError, KittiCalib, check_split, find_drives, frame_id, get_drive,
