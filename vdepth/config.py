@@ -134,7 +134,7 @@ class OptimConfig:
     max_steps: int | None = None     # stop after this many steps in total (None = no cap)
     time_budget_s: float | None = None  # stop cleanly, validate and checkpoint after this many seconds of this invocation (None = no budget)
     batch_size: int = 4              # GLOBAL batch per step (sec. IV-A: 4), split evenly over DDP processes
-    micro_batches: int = 1           # sequential chunks per process with gradient accumulation (see the module docstring)
+    micro_batches: int = 1           # sequential chunks per process with gradient accumulation (see vdepth.training.step)
     grad_clip: float | None = None   # clip the global gradient norm to this (None = no clipping)
     max_nonfinite: int = 5           # this many non-finite steps in a row stop the run (each one is skipped and counted)
     ema_decay: float = 0.0           # > 0: validate, sample and evaluate an exponential moving average of the weights (not in the paper); 0 = off

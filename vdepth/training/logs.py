@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import json
 import signal
-import time
 from pathlib import Path
 
 __all__ = ["Logger", "StopFlag", "ProgressBar"]
