@@ -386,9 +386,9 @@ def test_progress_bar_counts_the_time_budget_or_the_steps(tmp_path, capsys):
     out = io.StringIO()
     bar = ProgressBar(total_steps=66000, step=0, time_budget_s=840.0, elapsed_s=2.0, file=out)
     assert (bar.tqdm.total, bar.tqdm.unit, bar.tqdm.n) == (840.0, "s", 2.0)
-    bar.update(step=10, elapsed_s=420.0)
+    bar.update(elapsed_s=420.0)
     bar.show(step=10, loss=0.5, samples_per_s=8.0, steps_per_s=2.0)
-    bar.update(step=11, elapsed_s=900.0)  # past the budget: the bar is full, not beyond
+    bar.update(elapsed_s=900.0)  # past the budget: the bar is full, not beyond
     bar.close()
     text = out.getvalue()
     assert bar.tqdm.n == 840.0 and "420/840 s" in text and "100%" in text and "840/840 s" in text

@@ -1,4 +1,4 @@
-"""Training (sec. IV-A): one config dataclass, ``fit(config)``, checkpoints, resume, DDP.
+"""Training (sec. IV-A): ``fit(config)``, the loop, and the ``vdepth train`` command (also ``python -m vdepth.train``).
 
 ``fit`` trains :class:`~vdepth.nets.DepthNet` and :class:`~vdepth.nets.PoseMaskNet` on the loss of
 eq. 11 (:func:`vdepth.losses.total`) with Adam and a step decay of the learning rate (the paper:
@@ -350,7 +350,7 @@ def _log_step(run: _Run, terms: dict[str, float]) -> None:
             run.bar.show(c.step, terms.get("total", float("nan")), sps, run.window_steps / dt)
         run.window_t, run.window_steps = now, 0
     if run.bar is not None:
-        run.bar.update(c.step, now - run.t_start)
+        run.bar.update(now - run.t_start)
 
 
 # ============================================================================================

@@ -98,7 +98,7 @@ class ProgressBar:
             self.tqdm = tqdm(total=self.total_steps, initial=min(step, self.total_steps), desc="train",
                              dynamic_ncols=True, file=file)
 
-    def update(self, step: int, elapsed_s: float) -> None:
+    def update(self, elapsed_s: float) -> None:
         """After each step: one more step, or the seconds of the budget spent so far."""
         if self.by_time:
             self.tqdm.update(max(0.0, min(elapsed_s, self.tqdm.total) - self.tqdm.n))
