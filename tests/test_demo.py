@@ -131,7 +131,7 @@ def test_rerun_redoes_no_finished_stage(finished, monkeypatch, capsys):
 
 def test_interrupted_training_resumes_from_last_pt_with_the_budget_left(tmp_path, monkeypatch):
     out = tmp_path / "out"
-    real_to_device, real_fit = train._to_device, train.fit
+    real_to_device, real_fit = train.to_device, train.fit
     calls = []
 
     def interrupt_on_first_batch(batch, device):
@@ -140,7 +140,7 @@ def test_interrupted_training_resumes_from_last_pt_with_the_budget_left(tmp_path
             os.kill(os.getpid(), signal.SIGINT)  # fit's handler: finish this step, save last.pt, stop
         return real_to_device(batch, device)
 
-    monkeypatch.setattr(train, "_to_device", interrupt_on_first_batch)
+    monkeypatch.setattr(train, "to_device", interrupt_on_first_batch)
     with pytest.raises(runs.Interrupted, match="step 1.*run the same command again"):
         demo.run_demo(out, data="synthetic", overrides=TINY)
     assert torch.load(out / "train" / "last.pt", weights_only=True)["step"] == 1
@@ -153,7 +153,7 @@ def test_interrupted_training_resumes_from_last_pt_with_the_budget_left(tmp_path
         budgets.append((cfg.optim.time_budget_s, kw.get("resume")))
         return real_fit(cfg, **kw)
 
-    monkeypatch.setattr(train, "_to_device", real_to_device)
+    monkeypatch.setattr(train, "to_device", real_to_device)
     monkeypatch.setattr(train, "fit", spy_fit)
     monkeypatch.setattr(synthetic, "make_world", lambda *a, **k: pytest.fail("prepare was redone"))
     results = demo.run_demo(out, data="synthetic", overrides=TINY)
@@ -282,7 +282,7 @@ def test_holdout_against_sgbm_on_a_tiny_kitti_tree(tmp_path):
 
 
 def test_report_names_the_choices_beyond_the_paper():
-    from vdepth.demo import _beyond_paper_line
+    from vdepth.demo_report import _beyond_paper_line
 
     plain = {"data": {"zoom_prob": 0.0, "occluder_prob": 0.0}, "optim": {"ema_decay": 0.0}}
     assert _beyond_paper_line(plain) == "- Beyond the paper: none."

@@ -5,6 +5,8 @@ Networks are tiny (base_channels 4, 64 x 128 images) so every test runs in secon
 """
 from __future__ import annotations
 
+import dataclasses
+import io
 import json
 import os
 import signal
@@ -18,6 +20,8 @@ from torch.utils.data import Dataset
 from vdepth import train
 from vdepth.losses import LossConfig
 from vdepth.nets import DepthNet
+from vdepth.training.datasets import snippet_info
+from vdepth.training.ema import ema_avg_fn
 
 REPO = Path(__file__).resolve().parents[1]
 H, W = 64, 128
@@ -83,9 +87,9 @@ def test_defaults_are_the_papers():
 
 def test_every_default_has_a_comment():
     """The house style: one comment per default in the config dataclasses."""
-    src = (REPO / "vdepth" / "train.py").read_text().splitlines()
+    src = (REPO / "vdepth" / "config.py").read_text().splitlines()
     for cls in (train.DataConfig, train.ModelConfig, train.OptimConfig, train.RuntimeConfig):
-        for f in train.dataclasses.fields(cls):
+        for f in dataclasses.fields(cls):
             lines = [ln for ln in src if ln.strip().startswith(f"{f.name}:")]
             assert lines and "#" in lines[0], f"{cls.__name__}.{f.name} has no comment"
 
@@ -311,7 +315,7 @@ def test_init_checkpoint_starts_from_the_pretrained_average(tmp_path, tiny_world
 
 
 def test_weight_average_warm_up():
-    avg = train._ema_avg_fn(0.99)
+    avg = ema_avg_fn(0.99)
     ema, cur = torch.tensor([1.0]), torch.tensor([0.0])
     assert float(avg(ema, cur, torch.tensor(0))) == pytest.approx(0.1)        # decay 1/10 after the first update
     assert float(avg(ema, cur, torch.tensor(10_000))) == pytest.approx(0.99)  # then the configured decay
@@ -362,6 +366,33 @@ def test_time_budget_stops_cleanly(tmp_path):
     result = train.fit(cfg, train_dataset=FakeSnippets(8), val_dataset=FakeSnippets(2))
     assert result["status"] == "time_budget" and result["step"] == 1
     assert result["final_metrics"] and Path(result["checkpoints"]["last"]).is_file()
+
+
+def test_progress_bar_counts_the_time_budget_or_the_steps(tmp_path, capsys):
+    """A run with optim.time_budget_s shows seconds out of its budget, the step and steps/s beside them
+    (not steps out of epochs x steps per epoch, which a time-bounded run never reaches); a run bounded
+    by steps keeps the bar of steps out of its total."""
+    common = {"runtime.progress": "true", "optim.epochs": 2}  # 4 items, batch 2: 4 steps
+    train.fit(tiny_config(tmp_path / "t", **common, **{"optim.time_budget_s": 3600.0}), train_dataset=FakeSnippets(4))
+    timed = capsys.readouterr().err
+    assert "/3600 s [" in timed and "step=4/4, " in timed and " steps/s, loss=" in timed
+    assert "4/4 [" not in timed and "it/s" not in timed
+    train.fit(tiny_config(tmp_path / "s", **common), train_dataset=FakeSnippets(4))
+    stepped = capsys.readouterr().err
+    assert "4/4 [" in stepped and "it/s" in stepped and "sps=" in stepped and " s [" not in stepped
+
+    from vdepth.training.logs import ProgressBar
+
+    out = io.StringIO()
+    bar = ProgressBar(total_steps=66000, step=0, time_budget_s=840.0, elapsed_s=2.0, file=out)
+    assert (bar.tqdm.total, bar.tqdm.unit, bar.tqdm.n) == (840.0, "s", 2.0)
+    bar.update(elapsed_s=420.0)
+    bar.show(step=10, loss=0.5, samples_per_s=8.0, steps_per_s=2.0)
+    bar.update(elapsed_s=900.0)  # past the budget: the bar is full, not beyond
+    bar.close()
+    text = out.getvalue()
+    assert bar.tqdm.n == 840.0 and "420/840 s" in text and "100%" in text and "840/840 s" in text
+    assert "step=10/66000, 2.00 steps/s, loss=0.5000" in text and "66000 [" not in text
 
 
 def _reference_step(cfg, ds, micro_batches):
@@ -500,13 +531,13 @@ def test_torchrun_two_processes_through_the_cli(tmp_path):
 def test_kitti_subset_preset_datasets(tmp_path):
     cfg = train.load_config(REPO / "configs" / "kitti_subset_cpu.toml", [f"runtime.out_dir={tmp_path}"])
     tr, val = train.build_datasets(cfg)
-    assert len(tr) == 90 and {train._snippet_info(tr, i)[0].split("/")[-1] for i in range(len(tr))} == {"2011_09_26_drive_0001_sync"}
+    assert len(tr) == 90 and {snippet_info(tr, i)[0].split("/")[-1] for i in range(len(tr))} == {"2011_09_26_drive_0001_sync"}
     held = train.build_holdout_dataset(cfg)  # data.holdout_frames = 16: frames 92-107, targets 93-106
-    assert [train._snippet_info(held, i)[1][1] for i in (0, len(held) - 1)] == ["0000000093", "0000000106"]
-    assert max(int(f) for i in range(len(tr)) for f in train._snippet_info(tr, i)[1]) == 91
+    assert [snippet_info(held, i)[1][1] for i in (0, len(held) - 1)] == ["0000000093", "0000000106"]
+    assert max(int(f) for i in range(len(tr)) for f in snippet_info(tr, i)[1]) == 91
     assert "right" in held[0]
     assert len(val) == 19  # val_gt_only: targets 2, 4, ..., 38 (the frames with a Velodyne scan)
-    assert [train._snippet_info(val, i)[1][1] for i in (0, 18)] == ["0000000002", "0000000038"]
+    assert [snippet_info(val, i)[1][1] for i in (0, 18)] == ["0000000002", "0000000038"]
     item = val[0]  # the LiDAR clip has no right camera: temporal photometric error and depth metrics only
     assert "right" not in item and item["tgt"].shape == (3, cfg.data.height, cfg.data.width) and item["gt_depth"].shape == (1, 375, 1242)
     assert (item["gt_depth"] > 0).sum() > 1000
@@ -528,8 +559,8 @@ def test_split_files_select_the_listed_targets(tmp_path, tiny_world):
         tr, val = train.build_datasets(cfg)
     finally:
         del os.environ["VDEPTH_TEST_SPLITS"]
-    assert sorted(train._snippet_info(tr, i)[1][1] for i in range(len(tr))) == ["0000000002", "0000000004"]
-    assert [train._snippet_info(val, i) for i in range(len(val))] == [
+    assert sorted(snippet_info(tr, i)[1][1] for i in range(len(tr))) == ["0000000002", "0000000004"]
+    assert [snippet_info(val, i) for i in range(len(val))] == [
         (f"2000_01_01/{drives[1]}", ["0000000002", "0000000003", "0000000004"])]
 
 
@@ -540,8 +571,8 @@ def test_holdout_frames_are_disjoint_from_training_and_validated(tmp_path, tiny_
                                                         "runtime.val_every_epochs": 1})
     tr, _ = train.build_datasets(cfg)
     held = train.build_holdout_dataset(cfg)
-    train_frames = {f for i in range(len(tr)) for f in train._snippet_info(tr, i)[1]}
-    held_frames = {f for i in range(len(held)) for f in train._snippet_info(held, i)[1]}
+    train_frames = {f for i in range(len(tr)) for f in snippet_info(tr, i)[1]}
+    held_frames = {f for i in range(len(held)) for f in snippet_info(held, i)[1]}
     assert sorted(train_frames) == ["0000000000", "0000000001", "0000000002"]
     assert sorted(held_frames) == ["0000000003", "0000000004", "0000000005"]
     assert "right" in held[0] and held[0]["tgt"].shape == tr[0]["tgt"].shape

@@ -29,9 +29,9 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from .evaluate import (DEFAULT_POST_PROCESS, POST_PROCESS_MODES, load_for_inference,
-                       predict_disparity, resize_image)
 from .atomic import atomic_write_bytes
+from .image import resize_image
+from .inference import DEFAULT_POST_PROCESS, POST_PROCESS_MODES, load_for_inference, predict_disparity
 
 __all__ = [
     "IMAGE_EXTENSIONS",
@@ -334,7 +334,7 @@ def run_cli(args: argparse.Namespace) -> int:
         return 2
     camera = None
     if not args.no_depth and (args.focal is None or args.baseline is None):
-        from .train import load_checkpoint
+        from .checkpoint import load_checkpoint
 
         camera = camera_from_config(config, load_checkpoint(ckpt))
         if camera is None:
