@@ -60,7 +60,8 @@ def test_prepare_kitti_resizes_and_rescales_calibration(tmp_path):
     # LiDAR projected with the prepared calibration = projected with the raw one onto the smaller grid
     pts = np.concatenate([np.random.default_rng(0).uniform([-3, -1, 4], [3, 1, 30], (400, 3)) @ R_VELO,
                           np.ones((400, 1))], 1).astype(np.float32)
-    np.testing.assert_allclose(velodyne_to_depth(pts, prep), velodyne_to_depth(pts, raw, (12, 20)), rtol=1e-5)
+    np.testing.assert_allclose(velodyne_to_depth(pts, prep, convention="pixel_centre"),
+                               velodyne_to_depth(pts, raw, (12, 20), convention="pixel_centre"), rtol=1e-5)
     lines = (out / "snippets.txt").read_text().splitlines()
     assert lines[0].split()[:2] == [f"{DATE}/{DRIVE}", "0000000001"]
     assert float(lines[0].split()[2]) == pytest.approx(prep.K_02[0, 0], rel=1e-6)
@@ -166,6 +167,33 @@ def test_export_gt_depth_roundtrip_and_missing(tmp_path):
         export_gt_depth(root, split, tmp_path / "bad.npz")
     assert str(err.value).startswith("4 split entries") and "0000000001.bin" in str(err.value)
     assert not (tmp_path / "bad.npz").exists()
+
+
+def test_export_gt_depth_records_its_convention_and_refuses_another(tmp_path):
+    root = make_tiny_kitti(tmp_path / "raw", n_frames=2)
+    velo = root / DATE / DRIVE / "velodyne_points" / "data"
+    velo.mkdir(parents=True)
+    _scan(np.random.default_rng(5).uniform([-4, -1, 3], [4, 1, 40], (300, 3))).tofile(velo / "0000000000.bin")
+    entries = [(f"{DATE}/{DRIVE}", "0", "l")]
+    drive, calib = find_drives(root)[0], read_calib(root / DATE)
+    for convention in ("monodepth2", "pixel_centre"):
+        out = tmp_path / f"{convention}.npz"
+        assert export_gt_depth(root, entries, out, convention=convention)["convention"] == convention
+        with np.load(out) as z:
+            assert str(z["convention"]) == convention
+        np.testing.assert_array_equal(load_gt_depths(out, convention=convention)[0][1],
+                                      load_gt_depth(drive, 0, calib, convention=convention))
+    np.testing.assert_array_equal(load_gt_depths(tmp_path / "monodepth2.npz")[0][1], load_gt_depth(drive, 0, calib))
+    with pytest.raises(ValueError, match="written with the 'pixel_centre' LiDAR pixel convention, asked for 'monodepth2'"):
+        load_gt_depths(tmp_path / "pixel_centre.npz")
+    # a file of the earlier format (no convention recorded) was written with the pixel-centre rule
+    with np.load(tmp_path / "pixel_centre.npz") as z:
+        np.savez_compressed(tmp_path / "legacy.npz", **{k: z[k] for k in z.files if k != "convention"})
+    with pytest.raises(ValueError, match="'pixel_centre'"):
+        load_gt_depths(tmp_path / "legacy.npz")
+    assert load_gt_depths(tmp_path / "legacy.npz", convention="pixel_centre")[0][0] == entries[0][:1] + ("0000000000", "l")
+    with pytest.raises(ValueError, match="convention"):
+        export_gt_depth(root, entries, tmp_path / "x.npz", convention="round")
 
 
 @needs_kitti

@@ -10,9 +10,10 @@ import pytest
 import torch
 
 from tiny_kitti import DATE, R_VELO, make_drive, make_tiny_kitti, tiny_P, write_calib
-from vdepth.data.kitti import (CalibError, ImageReadError, check_split, find_drives, frame_id, get_drive, left_path,
-                               load_gt_depth, load_image, read_calib, read_split, read_velodyne, right_path,
-                               velodyne_to_depth, write_split)
+from vdepth.data.kitti import (GT_CONVENTIONS, CalibError, ImageReadError, KittiCalib, check_split, drive_camera,
+                               find_drives, frame_id, get_drive, left_path, load_gt_depth, load_image, read_calib,
+                               read_image_uint8, read_split, read_velodyne, right_path, velodyne_to_depth, write_split)
+from vdepth.data.snippets import SnippetDataset
 from vdepth.geometry import scale_intrinsics
 
 KITTI_ROOT = os.environ.get("VDEPTH_KITTI_ROOT")
@@ -185,7 +186,7 @@ def test_velodyne_to_depth_exact_pixels_nearest_wins_and_drops(tmp_path):
                   [0.0, 0.0, -5.0],                      # behind the camera
                   cam_point(41, 10, 8.0), cam_point(-1, 10, 8.0), cam_point(10, 24, 8.0)])  # outside
     for order in (np.arange(len(X)), np.arange(len(X))[::-1]):
-        depth = velodyne_to_depth(_velo_from_cam(X[order]), c, (24, 40))
+        depth = velodyne_to_depth(_velo_from_cam(X[order]), c, (24, 40), convention="pixel_centre")
         assert depth.dtype == np.float32 and depth.shape == (24, 40)
         assert depth[3, 5] == pytest.approx(4.0, rel=1e-5)
         assert depth[20, 30] == pytest.approx(25.0, rel=1e-5)
@@ -197,7 +198,7 @@ def test_velodyne_to_depth_matches_brute_force(tmp_path):
     rng = np.random.default_rng(1)
     X = np.stack([rng.uniform(-20, 20, 3000), rng.uniform(-5, 5, 3000), rng.uniform(-10, 60, 3000)], 1)
     velo = _velo_from_cam(X)
-    depth = velodyne_to_depth(velo, c, (24, 40))
+    depth = velodyne_to_depth(velo, c, (24, 40), convention="pixel_centre")
     ref = np.zeros((24, 40), np.float32)
     P = c.P_velo_to_image(2)
     for p in velo.astype(np.float64):
@@ -214,7 +215,7 @@ def test_velodyne_to_depth_matches_brute_force(tmp_path):
 def test_velodyne_to_depth_resized_grid_follows_scale_intrinsics(tmp_path):
     c = _tiny_calib(tmp_path, 24, 40)
     X = np.array([[1.0, 0.5, 6.0], [-2.0, -0.3, 9.0], [0.2, 1.0, 12.0]])
-    depth = velodyne_to_depth(_velo_from_cam(X), c, (48, 80))  # twice the size
+    depth = velodyne_to_depth(_velo_from_cam(X), c, (48, 80), convention="pixel_centre")  # twice the size
     K2 = scale_intrinsics(torch.from_numpy(c.K_02), 2.0, 2.0).numpy()
     t = c.P_rect_02[:, 3:] / c.P_rect_02[0, 0]
     for x in X:
@@ -228,6 +229,166 @@ def test_velodyne_to_depth_bad_shape(tmp_path):
         velodyne_to_depth(np.zeros((5, 2)), _tiny_calib(tmp_path), (24, 40))
     with pytest.raises(ValueError, match="cam"):
         velodyne_to_depth(np.zeros((5, 4)), _tiny_calib(tmp_path), (24, 40), cam=1)
+
+
+# A hand-made rig for the two pixel conventions: f = 10 px, principal point (3, 2), an 8 x 6 image,
+# camera 2 at camera 0 (no offset), no rectification, and a Velodyne 0.5 m behind the camera
+# (camera z = Velodyne x - 0.5), so that a point can be in front of the scanner yet behind the camera.
+_F, _CX, _CY, _W, _H = 10.0, 3.0, 2.0, 8, 6
+_T_CAM_VELO = np.array([0.0, 0.0, -0.5])
+
+
+def _hand_calib() -> KittiCalib:
+    P2 = np.array([[_F, 0, _CX, 0], [0, _F, _CY, 0], [0, 0, 1, 0]], dtype=np.float64)
+    P3 = P2.copy()
+    P3[0, 3] = -0.5 * _F
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = R_VELO, _T_CAM_VELO
+    return KittiCalib(K_02=P2[:, :3].copy(), K_03=P3[:, :3].copy(), P_rect_02=P2, P_rect_03=P3, R_rect_00=np.eye(3),
+                      T_cam0_velo=T, baseline_m=0.5, image_size_hw=(_H, _W))
+
+
+def _velo_at(u: float, v: float, z: float) -> list[float]:
+    """The Velodyne point whose projection is pixel (u, v) at camera depth z (float32-exact for these values)."""
+    X_cam = np.array([(u - _CX) * z / _F, (v - _CY) * z / _F, z])
+    return [*(R_VELO.T @ (X_cam - _T_CAM_VELO)), 1.0]
+
+
+def test_velodyne_to_depth_both_conventions_on_hand_placed_points():
+    c = _hand_calib()
+    pts = {
+        "A": _velo_at(5.5, 3.0, 10.0),   # exact .5: np.round(5.5) = 6 (half to even) -> col 5; floor(6.0) = 6
+        "B": _velo_at(4.5, 1.5, 20.0),   # exact .5s rounding down: np.round(4.5) = 4 -> col 3, np.round(1.5) = 2 -> row 1;
+                                         # floor(5.0) = 5, floor(2.0) = 2
+        "C_far": _velo_at(2.2, 4.1, 8.0), "C_near": _velo_at(1.9, 3.9, 4.0),  # one pixel under both rules: 4 m wins
+        "D": [-0.5, 0.1, 0.1, 1.0],      # behind the scanner (Velodyne x < 0, camera z = -1): dropped by both
+        "E": _velo_at(6.8, 1.2, 5.0),    # monodepth2 (0, 6), pixel centre (1, 7)
+        "F": _velo_at(7.1, 0.8, -0.2),   # Velodyne x = 0.3 >= 0 but camera z < 0: monodepth2 keeps it, its
+                                         # negative depth wins pixel (0, 6) over E and is zeroed; pixel centre drops it
+        "G": _velo_at(0.4, 2.2, 6.0),    # left border: round(0.4) - 1 = -1 dropped; floor(0.9) = 0 kept
+        "H": _velo_at(7.6, 5.6, 7.0),    # bottom-right: round - 1 = (5, 7) kept; floor -> (6, 8) outside an 8 x 6 image
+    }
+    assert pts["D"][0] < 0 and pts["F"][0] == pytest.approx(0.3)
+    velo = np.array(list(pts.values()), dtype=np.float32)
+    expected = {
+        "monodepth2": {(2, 5): 10.0, (1, 3): 20.0, (3, 1): 4.0, (5, 7): 7.0},
+        "pixel_centre": {(3, 6): 10.0, (2, 5): 20.0, (4, 2): 4.0, (1, 7): 5.0, (2, 0): 6.0},
+    }
+    for convention, cells in expected.items():
+        want = np.zeros((_H, _W), np.float32)
+        for (r, col), z in cells.items():
+            want[r, col] = z
+        for order in (np.arange(len(velo)), np.arange(len(velo))[::-1]):
+            got = velodyne_to_depth(velo[order], c, convention=convention)
+            np.testing.assert_allclose(got, want, rtol=1e-6, atol=0, err_msg=convention)
+    np.testing.assert_array_equal(velodyne_to_depth(velo, c), velodyne_to_depth(velo, c, convention="monodepth2"))
+
+
+def _monodepth2_reference(velo: np.ndarray, P: np.ndarray, H: int, W: int) -> np.ndarray:
+    """The rule of the docstring, one point at a time (x >= 0; round - 1; smallest depth per pixel; negatives zeroed)."""
+    ref = np.full((H, W), np.inf)
+    for p in velo.astype(np.float64):
+        if p[0] < 0:
+            continue
+        q = P @ np.array([*p[:3], 1.0])
+        x, y = np.round(q[0] / q[2]) - 1, np.round(q[1] / q[2]) - 1
+        if 0 <= x < W and 0 <= y < H:
+            ref[int(y), int(x)] = min(ref[int(y), int(x)], q[2])
+    ref[~np.isfinite(ref) | (ref < 0)] = 0
+    return ref.astype(np.float32)
+
+
+def test_velodyne_to_depth_monodepth2_matches_point_by_point_rule():
+    c = _hand_calib()
+    rng = np.random.default_rng(4)
+    X = np.stack([rng.uniform(-3, 3, 2000), rng.uniform(-2, 2, 2000), rng.uniform(-1.5, 12, 2000)], 1)
+    velo = np.concatenate([(X - _T_CAM_VELO) @ R_VELO, np.ones((2000, 1))], 1).astype(np.float32)
+    ref = _monodepth2_reference(velo, c.P_velo_to_image(2), _H, _W)
+    np.testing.assert_allclose(velodyne_to_depth(velo, c), ref, rtol=1e-6)
+    assert (ref > 0).sum() > 20 and ((velo[:, 0] >= 0) & (velo[:, 0] < 0.5)).sum() > 50  # points between scanner and camera
+
+
+def test_velodyne_to_depth_convention_errors(tmp_path):
+    c = _tiny_calib(tmp_path)
+    with pytest.raises(ValueError, match="convention: expected one of"):
+        velodyne_to_depth(np.zeros((3, 4)), c, convention="matlab")
+    with pytest.raises(ValueError, match="'monodepth2' is defined at the calibration's image size 24 x 40"):
+        velodyne_to_depth(np.zeros((3, 4)), c, (12, 20))
+    assert GT_CONVENTIONS == ("monodepth2", "pixel_centre")
+
+
+def test_load_gt_depth_convention_passes_through(tmp_path):
+    c = _tiny_calib(tmp_path)
+    drive_dir = make_drive(tmp_path, "0001", n_frames=2)
+    (drive_dir / "velodyne_points" / "data").mkdir(parents=True)
+    scan = _velo_from_cam(np.random.default_rng(3).uniform([-3, -1, 3], [3, 1, 30], (300, 3)))
+    scan.tofile(drive_dir / "velodyne_points" / "data" / "0000000000.bin")
+    drive = find_drives(tmp_path)[0]
+    for convention in GT_CONVENTIONS:
+        np.testing.assert_array_equal(load_gt_depth(drive, 0, c, convention=convention),
+                                      velodyne_to_depth(scan, c, convention=convention))
+    assert not np.array_equal(load_gt_depth(drive, 0, c), load_gt_depth(drive, 0, c, convention="pixel_centre"))
+    with pytest.raises(ValueError, match="convention"):
+        load_gt_depth(drive, 0, c, convention="centre")
+
+
+def test_drive_camera_native_and_resized(tmp_path):
+    root = make_tiny_kitti(tmp_path, n_frames=3, height=24, width=40)
+    drive = find_drives(root)[0]
+    calib = read_calib(root / DATE)
+    K, focal, baseline, hw = drive_camera(drive)
+    np.testing.assert_array_equal(K, calib.K_02)
+    assert (focal, baseline, hw) == (calib.K_02[0, 0], calib.baseline_m, (24, 40))
+    cam = drive_camera(drive, 12, 20, calib=calib)
+    np.testing.assert_allclose(cam.K, scale_intrinsics(torch.from_numpy(calib.K_02), 0.5, 0.5).numpy(), rtol=1e-12)
+    assert cam.focal_px == pytest.approx(calib.K_02[0, 0] / 2) and cam.image_hw == (12, 20)
+    assert drive_camera(drive, cam=3).K[0, 0] == calib.K_03[0, 0]
+    with pytest.raises(ValueError, match="both height and width"):
+        drive_camera(drive, height=12)
+    other = read_calib(root / DATE)
+    other.date_dir = str(tmp_path / "2011_09_30")
+    with pytest.raises(ValueError, match="calibration of .*2011_09_30 given for drive"):
+        drive_camera(drive, calib=other)
+
+
+@needs_kitti
+def test_read_calib_real_2011_09_30_rectified_fields_only():
+    date_dir = Path(KITTI_ROOT) / "2011_09_30"
+    assert "K_02" not in (date_dir / "calib_cam_to_cam.txt").read_text()  # only the rectified fields
+    c = read_calib(date_dir)
+    assert c.K_02[0, 0] == pytest.approx(707.09, abs=0.01)
+    assert c.baseline_m == pytest.approx(0.537, abs=0.001)
+    assert c.image_size_hw == (370, 1226) and c.size_hw(3) == (370, 1226)
+    c26 = read_calib(Path(KITTI_ROOT) / "2011_09_26")
+    assert c26.K_02[0, 0] == pytest.approx(721.5377) and c26.baseline_m == pytest.approx(0.5327, abs=0.001)
+    assert c26.image_size_hw == (375, 1242)
+
+
+@needs_kitti
+@pytest.mark.parametrize("name, focal, baseline, hw", [
+    ("2011_09_30_drive_0016_sync", 707.0912, 0.5379, (370, 1226)),
+    ("2011_09_26_drive_0009_sync", 721.5377, 0.5327, (375, 1242)),
+])
+def test_real_drives_of_two_dates_load_through_the_same_code(name, focal, baseline, hw):
+    drive = get_drive(find_drives(KITTI_ROOT), name)
+    assert len(drive.frames) == 51 and len(drive.right_frames) == 51 and len(drive.velodyne_frames) == 51
+    assert read_image_uint8(left_path(drive, 0)).shape[:2] == hw
+    assert read_image_uint8(right_path(drive, 50)).shape[:2] == hw
+    cam = drive_camera(drive)
+    assert cam.focal_px == pytest.approx(focal, abs=1e-3) and cam.baseline_m == pytest.approx(baseline, abs=1e-3)
+    assert cam.image_hw == hw
+    calib = read_calib(Path(drive.path).parent)
+    for convention in GT_CONVENTIONS:
+        gt = load_gt_depth(drive, 25, calib, convention=convention)
+        valid = gt[gt > 0]
+        assert gt.shape == hw and valid.size > 10_000
+        assert valid.min() > 1.0 and valid.max() < 90.0 and 4.0 < np.median(valid) < 40.0
+    ds = SnippetDataset(KITTI_ROOT, 64, 208, drives=[name], cache=False)
+    item = ds[0]
+    np.testing.assert_allclose(item["K"].numpy(), drive_camera(drive, 64, 208).K, rtol=1e-6)
+    assert item["focal"].item() == pytest.approx(focal * 208 / hw[1], rel=1e-6)
+    assert item["baseline"].item() == pytest.approx(cam.baseline_m, rel=1e-6)
+    assert tuple(item["gt_depth"].shape) == (1, *hw) and item["tgt"].shape == (3, 64, 208)
 
 
 @needs_kitti

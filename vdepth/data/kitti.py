@@ -10,10 +10,14 @@ the same, plus exact depth)::
                                  depth_02/data/<id>.npy, depth_03/...    exact depth (synthetic only)
                                  image_02/timestamps.txt                 (optional)
 
-Any drive ID string is accepted (the shared subset has ``0001`` and ``sfnd``). Pixel coordinates
-follow ``vdepth.geometry``: the centre of the top-left pixel is ``(0, 0)``.
+Any drive ID string is accepted (e.g. ``0001``, ``sfnd``). Dates differ in calibration and image
+size (2011_09_26: 1242x375, 2011_09_30: 1226x370); every size and focal length comes from the date
+folder's ``S_rect_0x`` / ``P_rect_0x``, and :func:`drive_camera` gives a drive's camera at any image
+size. Only the rectified fields are read (``K_0x``, ``D_0x``, ``S_0x`` may be absent). Pixel
+coordinates follow ``vdepth.geometry``: the centre of the top-left pixel is ``(0, 0)``.
 
-The LiDAR ground truth of the evaluation (sec. IV-B) comes from :func:`velodyne_to_depth`.
+The LiDAR ground truth of the evaluation (sec. IV-B) comes from :func:`velodyne_to_depth`, by
+default with monodepth2's rule (``GT_CONVENTIONS``). Camera trajectories are in :mod:`.poses`.
 Taught in ``00_data_tour``.
 """
 from __future__ import annotations
@@ -22,13 +26,13 @@ import os
 import re
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Iterable, Sequence
+from typing import Iterable, NamedTuple, Sequence
 
 import cv2
 import numpy as np
 import torch
 
-from ..geometry import stereo_baseline
+from ..geometry import scale_intrinsics, stereo_baseline
 
 __all__ = [
     "CalibError",
@@ -36,6 +40,8 @@ __all__ = [
     "read_calib",
     "parse_calib_file",
     "Drive",
+    "DriveCamera",
+    "drive_camera",
     "find_drives",
     "get_drive",
     "frame_id",
@@ -47,6 +53,8 @@ __all__ = [
     "read_velodyne",
     "velodyne_to_depth",
     "load_gt_depth",
+    "GT_CONVENTIONS",
+    "DEFAULT_GT_CONVENTION",
     "SplitEntry",
     "read_split",
     "write_split",
@@ -61,6 +69,12 @@ CAM_TO_CAM = "calib_cam_to_cam.txt"
 VELO_TO_CAM = "calib_velo_to_cam.txt"
 _DATE_RE = re.compile(r"^\d{4}_\d{2}_\d{2}$")
 _DRIVE_RE = re.compile(r"^(?P<date>\d{4}_\d{2}_\d{2})_drive_(?P<id>.+)_sync$")
+
+# How a projected LiDAR point picks its pixel (see velodyne_to_depth). "monodepth2": the field's
+# protocol (monodepth2's generate_depth_map, which the Eigen-split numbers of the literature use);
+# "pixel_centre": the nearest pixel centre of vdepth.geometry's convention.
+GT_CONVENTIONS = ("monodepth2", "pixel_centre")
+DEFAULT_GT_CONVENTION = "monodepth2"
 
 # A split entry: ("DATE/DATE_drive_ID_sync", 10-digit frame id, "l" or "r").
 SplitEntry = tuple[str, str, str]
@@ -101,6 +115,12 @@ class KittiCalib:
     image_size_hw: tuple[int, int]
     image_size_hw_03: tuple[int, int] | None = None
     date_dir: str = ""
+
+    def size_hw(self, cam: int = 2) -> tuple[int, int]:
+        """Rectified image size ``(H, W)`` of camera ``cam`` in {2, 3} (``S_rect_02`` / ``S_rect_03``)."""
+        if _check_cam(cam) == 3 and self.image_size_hw_03:
+            return self.image_size_hw_03
+        return self.image_size_hw
 
     def P_rect(self, cam: int) -> np.ndarray:
         """``P_rect_02`` or ``P_rect_03`` (3x4) for ``cam`` in {2, 3}."""
@@ -168,7 +188,8 @@ def read_calib(date_dir: str | os.PathLike) -> KittiCalib:
     """Parse ``calib_cam_to_cam.txt`` and ``calib_velo_to_cam.txt`` of a KITTI date folder.
 
     Needs ``P_rect_02``, ``P_rect_03``, ``R_rect_00``, ``S_rect_02`` (and ``S_rect_03`` if present)
-    from the first file and ``R``, ``T`` from the second. A missing file or key, or a malformed line,
+    from the first file and ``R``, ``T`` from the second; nothing else (the unrectified ``K_0x``,
+    ``D_0x``, ``S_0x`` may be absent). A missing file or key, or a malformed line,
     raises :class:`CalibError` naming the file, the line and the expected key. Taught in ``00_data_tour``.
     """
     date_dir = Path(date_dir)
@@ -233,6 +254,41 @@ class Drive:
     def __repr__(self) -> str:
         return (f"Drive({self.rel!r}, {len(self.frames)} frames {self.ext_left}, right={self.has_right}, "
                 f"velodyne={len(self.velodyne_frames)}, gt_depth={len(self.gt_depth_frames)})")
+
+
+class DriveCamera(NamedTuple):
+    """A drive's rectified camera at one image size (unpacks as ``K, focal_px, baseline_m, image_hw``)."""
+
+    K: np.ndarray             #: 3 x 3 float64 intrinsics in pixels of ``image_hw``
+    focal_px: float           #: ``K[0, 0]``, the focal length in pixels of ``image_hw``
+    baseline_m: float         #: stereo baseline between cameras 02 and 03, metres (size-independent)
+    image_hw: tuple[int, int]  #: ``(H, W)`` the intrinsics belong to
+
+
+def drive_camera(drive: "Drive", height: int | None = None, width: int | None = None,
+                 calib: KittiCalib | None = None, cam: int = 2) -> DriveCamera:
+    """Camera ``cam`` of ``drive`` at ``height x width`` (default: the calibration's own size).
+
+    The one place callers get a drive's ``K``, focal length and baseline: it reads the drive's own
+    date folder (``calib`` may be passed to save the read; a calibration of another date raises
+    ``ValueError``) and scales ``K_0cam`` with :func:`vdepth.geometry.scale_intrinsics` (exact for
+    images resized with ``cv2.INTER_AREA`` / ``interpolate(align_corners=False)``). Eq. 1 then
+    reads ``z = focal_px * baseline_m / d`` with ``d`` in pixels of ``image_hw``.
+    """
+    if (height is None) != (width is None):
+        raise ValueError(f"drive_camera: give both height and width or neither, got {height} x {width}")
+    date_dir = Path(drive.path).parent
+    if calib is None:
+        calib = read_calib(date_dir)
+    elif calib.date_dir and Path(calib.date_dir).name != drive.date:
+        raise ValueError(f"drive_camera: calibration of {calib.date_dir} given for drive {drive.rel} "
+                         f"(each date has its own calibration)")
+    H0, W0 = calib.size_hw(cam)
+    H, W = (H0, W0) if height is None else (int(height), int(width))
+    if H <= 0 or W <= 0:
+        raise ValueError(f"drive_camera: expected a positive image size, got {H} x {W}")
+    K = scale_intrinsics(torch.from_numpy(calib.K(cam).copy()), W / W0, H / H0).numpy()
+    return DriveCamera(K=K, focal_px=float(K[0, 0]), baseline_m=float(calib.baseline_m), image_hw=(H, W))
 
 
 def frame_id(frame: str | int) -> str:
@@ -358,38 +414,14 @@ def read_velodyne(path: str | os.PathLike) -> np.ndarray:
     return raw.reshape(-1, 4).astype(np.float32, copy=False)
 
 
-def velodyne_to_depth(points: np.ndarray, calib: KittiCalib, image_size_hw: tuple[int, int] | None = None,
-                      cam: int = 2) -> np.ndarray:
-    """Sparse LiDAR depth ``H x W`` float32 in metres for camera ``cam`` (0 = no ground truth).
+def _check_convention(convention: str) -> str:
+    if convention not in GT_CONVENTIONS:
+        raise ValueError(f"convention: expected one of {GT_CONVENTIONS}, got {convention!r}")
+    return convention
 
-    Points are projected with ``P_rect_cam @ R_rect_00 @ T_cam0_velo``; depth is the point's z in
-    the rectified camera frame. Points behind the camera (z <= 0) or outside the image are dropped;
-    where several points fall on one pixel the nearest wins. Pixels are the nearest integer of the
-    projection (pixel centres at integers, as in ``vdepth.geometry``; monodepth2 subtracts a further
-    1 px, a MATLAB-indexing heritage). ``image_size_hw`` defaults to the calibration's size; a
-    different size rescales the projection like ``geometry.scale_intrinsics``. Taught in ``00_data_tour``.
-    """
-    pts = np.asarray(points)
-    if pts.ndim != 2 or pts.shape[1] not in (3, 4):
-        raise ValueError(f"points: expected shape N x 4 (or N x 3), got {' x '.join(map(str, pts.shape))}")
-    H0, W0 = calib.image_size_hw if _check_cam(cam) == 2 or not calib.image_size_hw_03 else calib.image_size_hw_03
-    H, W = (H0, W0) if image_size_hw is None else (int(image_size_hw[0]), int(image_size_hw[1]))
-    P = calib.P_velo_to_image(cam)
-    xyz1 = np.concatenate([pts[:, :3].astype(np.float64), np.ones((len(pts), 1))], axis=1)
-    proj = xyz1 @ P.T
-    z = proj[:, 2]
-    front = z > 0
-    proj, z = proj[front], z[front]
-    u = proj[:, 0] / z
-    v = proj[:, 1] / z
-    if (H, W) != (H0, W0):
-        sx, sy = W / W0, H / H0
-        u = (u + 0.5) * sx - 0.5
-        v = (v + 0.5) * sy - 0.5
-    col = np.floor(u + 0.5).astype(np.int64)
-    row = np.floor(v + 0.5).astype(np.int64)
-    inside = (col >= 0) & (col < W) & (row >= 0) & (row < H)
-    col, row, z = col[inside], row[inside], z[inside]
+
+def _nearest_per_pixel(row: np.ndarray, col: np.ndarray, z: np.ndarray, H: int, W: int) -> np.ndarray:
+    """``H x W`` float32 map holding, at each pixel hit, the smallest ``z`` of the points on it (0 elsewhere)."""
     depth = np.zeros((H, W), dtype=np.float32)
     if len(z):
         lin = row * W + col
@@ -401,12 +433,75 @@ def velodyne_to_depth(points: np.ndarray, calib: KittiCalib, image_size_hw: tupl
     return depth
 
 
-def load_gt_depth(drive: Drive, frame: str | int, calib: KittiCalib, cam: int = 2) -> np.ndarray | None:
+def velodyne_to_depth(points: np.ndarray, calib: KittiCalib, image_size_hw: tuple[int, int] | None = None,
+                      cam: int = 2, convention: str = DEFAULT_GT_CONVENTION) -> np.ndarray:
+    """Sparse LiDAR depth ``H x W`` float32 in metres for camera ``cam`` (0 = no ground truth).
+
+    Points are projected with ``P_rect_cam @ R_rect_00 @ T_cam0_velo``; depth is the projection's
+    third coordinate (the point's z in the rectified camera frame). Where several points fall on
+    one pixel the nearest wins. ``convention`` picks the pixel and the points kept:
+
+    * ``"monodepth2"`` (default; monodepth2's ``generate_depth_map``, the ground truth behind the
+      Eigen-split numbers of the literature): keep the points with Velodyne ``x >= 0`` (in front of
+      the *scanner*), project them all, pixel ``(round(u) - 1, round(v) - 1)`` with numpy's
+      round-half-to-even, keep ``0 <= col < W``, ``0 <= row < H``, take the smallest depth on each
+      pixel, then zero the pixels whose depth is negative. A point with ``x >= 0`` but behind the
+      *camera* (``z < 0``, possible within the 0.27 m between scanner and camera) is therefore dropped,
+      and also blanks a pixel it shares with a valid point -- exactly what monodepth2 does. The -1
+      (a MATLAB-indexing heritage) moves every point one pixel up and left of its projection. Defined
+      at the calibration's image size only.
+    * ``"pixel_centre"``: points with ``z > 0``, pixel ``(floor(u + 0.5), floor(v + 0.5))``: the
+      nearest pixel centre of ``vdepth.geometry``. ``image_size_hw`` may differ from the
+      calibration's size: the projection is rescaled like ``geometry.scale_intrinsics``.
+
+    ``image_size_hw`` defaults to the calibration's size. Taught in ``00_data_tour``.
+    """
+    pts = np.asarray(points)
+    if pts.ndim != 2 or pts.shape[1] not in (3, 4):
+        raise ValueError(f"points: expected shape N x 4 (or N x 3), got {' x '.join(map(str, pts.shape))}")
+    _check_convention(convention)
+    H0, W0 = calib.size_hw(cam)
+    H, W = (H0, W0) if image_size_hw is None else (int(image_size_hw[0]), int(image_size_hw[1]))
+    P = calib.P_velo_to_image(cam)
+    if convention == "monodepth2":
+        if (H, W) != (H0, W0):
+            raise ValueError(f"velodyne_to_depth: convention 'monodepth2' is defined at the calibration's image "
+                             f"size {H0} x {W0}, got image_size_hw {H} x {W}; use convention='pixel_centre'")
+        pts = pts[pts[:, 0] >= 0]
+    xyz1 = np.concatenate([pts[:, :3].astype(np.float64), np.ones((len(pts), 1))], axis=1)
+    proj = (P @ xyz1.T).T
+    z = proj[:, 2]
+    if convention == "monodepth2":
+        with np.errstate(divide="ignore", invalid="ignore"):  # z == 0 gives inf/nan: outside the image
+            col = np.round(proj[:, 0] / z) - 1
+            row = np.round(proj[:, 1] / z) - 1
+        inside = (col >= 0) & (col < W) & (row >= 0) & (row < H)
+        depth = _nearest_per_pixel(row[inside].astype(np.int64), col[inside].astype(np.int64), z[inside], H, W)
+        depth[depth < 0] = 0.0
+        return depth
+    front = z > 0
+    proj, z = proj[front], z[front]
+    u = proj[:, 0] / z
+    v = proj[:, 1] / z
+    if (H, W) != (H0, W0):
+        sx, sy = W / W0, H / H0
+        u = (u + 0.5) * sx - 0.5
+        v = (v + 0.5) * sy - 0.5
+    col = np.floor(u + 0.5).astype(np.int64)
+    row = np.floor(v + 0.5).astype(np.int64)
+    inside = (col >= 0) & (col < W) & (row >= 0) & (row < H)
+    return _nearest_per_pixel(row[inside], col[inside], z[inside], H, W)
+
+
+def load_gt_depth(drive: Drive, frame: str | int, calib: KittiCalib, cam: int = 2,
+                  convention: str = DEFAULT_GT_CONVENTION) -> np.ndarray | None:
     """Ground-truth depth ``H x W`` float32 metres (0 = none) of ``frame``, or None if the drive has none.
 
-    The exact depth ``depth_0{cam}/data/<id>.npy`` wins when present (synthetic world); otherwise the
-    Velodyne scan is projected with :func:`velodyne_to_depth` at the calibration's image size.
+    The exact depth ``depth_0{cam}/data/<id>.npy`` wins when present (synthetic world; ``convention``
+    does not apply to it); otherwise the Velodyne scan is projected with :func:`velodyne_to_depth`
+    at the calibration's image size with ``convention`` (default monodepth2's, the field's protocol).
     """
+    _check_convention(convention)
     fid = frame_id(frame)
     exact = os.path.join(drive.path, f"depth_0{_check_cam(cam)}", "data", fid + ".npy")
     if os.path.isfile(exact):
@@ -418,7 +513,7 @@ def load_gt_depth(drive: Drive, frame: str | int, calib: KittiCalib, cam: int = 
         return depth.astype(np.float32, copy=False)
     scan = os.path.join(drive.path, "velodyne_points", "data", fid + ".bin")
     if os.path.isfile(scan):
-        return velodyne_to_depth(read_velodyne(scan), calib, None, cam=cam)
+        return velodyne_to_depth(read_velodyne(scan), calib, None, cam=cam, convention=convention)
     return None
 
 

@@ -9,7 +9,9 @@
   temporary name and renamed, existing outputs are kept, so a killed run leaves no half-written
   file and the next run continues where it stopped.
 * :func:`export_gt_depth` (``vdepth prepare gt``): LiDAR (or exact, synthetic) ground-truth depth of
-  every entry of an evaluation split into one compressed ``.npz``.
+  every entry of an evaluation split into one compressed ``.npz``, which records the pixel convention
+  of its LiDAR projection (``vdepth.data.kitti.GT_CONVENTIONS``); :func:`load_gt_depths` refuses a
+  file of another convention than the one asked for.
 * ``vdepth prepare download``: :func:`vdepth.data.download.download_kitti`.
 * ``vdepth prepare synthetic``: :func:`vdepth.synthetic.make_world` (its own arguments, those of
   ``data_prep/make_synthetic.py``).
@@ -31,9 +33,9 @@ from typing import Iterable, Sequence
 import cv2
 import numpy as np
 
-from .kitti import (CAM_TO_CAM, VELO_TO_CAM, Drive, atomic_write_bytes, atomic_write_text, check_split,
-                    find_drives, frame_id, get_drive, load_gt_depth, parse_calib_file, read_calib,
-                    read_image_uint8, read_split)
+from .kitti import (CAM_TO_CAM, DEFAULT_GT_CONVENTION, GT_CONVENTIONS, VELO_TO_CAM, Drive, atomic_write_bytes,
+                    atomic_write_text, check_split, find_drives, frame_id, get_drive, load_gt_depth, parse_calib_file,
+                    read_calib, read_image_uint8, read_split)
 from .snippets import read_static_frames, resize_image, snippets_of_drive
 
 __all__ = ["prepare_kitti", "rescale_cam_to_cam", "export_gt_depth", "load_gt_depths", "PrepareError",
@@ -41,6 +43,8 @@ __all__ = ["prepare_kitti", "rescale_cam_to_cam", "export_gt_depth", "load_gt_de
 
 INFO_FILE = "prepare_info.json"
 SNIPPETS_FILE = "snippets.txt"
+# Files of export_gt_depth written before the convention was recorded used the pixel-centre rule.
+LEGACY_GT_CONVENTION = "pixel_centre"
 
 
 class PrepareError(RuntimeError):
@@ -248,14 +252,18 @@ def _write_snippets(out_root: Path, drives: list[Drive], calibs, height, width, 
 # export_gt_depth
 # --------------------------------------------------------------------------------------------
 
-def export_gt_depth(root: str | os.PathLike, entries, out_path: str | os.PathLike) -> dict:
+def export_gt_depth(root: str | os.PathLike, entries, out_path: str | os.PathLike,
+                    convention: str = DEFAULT_GT_CONVENTION) -> dict:
     """Ground-truth depth of every split entry (a split file path or entries) into one ``.npz``.
 
-    The file holds ``entries`` (``N`` strings ``'DATE/DRIVE FRAME SIDE'``) and ``depth_00000``,
-    ``depth_00001``, ... (``H x W`` float32 metres, 0 = none, each at its image's original size;
-    sizes differ between dates). Entries lacking an image or ground truth are reported all at once.
-    Read it back with :func:`load_gt_depths`.
+    The file holds ``entries`` (``N`` strings ``'DATE/DRIVE FRAME SIDE'``), ``convention`` (the LiDAR
+    pixel rule of :func:`vdepth.data.kitti.velodyne_to_depth`) and ``depth_00000``, ``depth_00001``,
+    ... (``H x W`` float32 metres, 0 = none, each at its image's original size; sizes differ between
+    dates). Entries lacking an image or ground truth are reported all at once. Read it back with
+    :func:`load_gt_depths`.
     """
+    if convention not in GT_CONVENTIONS:
+        raise ValueError(f"convention: expected one of {GT_CONVENTIONS}, got {convention!r}")
     root = Path(root)
     if isinstance(entries, (str, os.PathLike)):
         entries = read_split(entries)
@@ -265,26 +273,39 @@ def export_gt_depth(root: str | os.PathLike, entries, out_path: str | os.PathLik
     check_split(root, entries, require_gt=True)
     drives = {d.rel: d for d in find_drives(root)}
     calibs = {}
-    arrays = {"entries": np.array([f"{r} {frame_id(f)} {s}" for r, f, s in entries])}
+    arrays = {"entries": np.array([f"{r} {frame_id(f)} {s}" for r, f, s in entries]), "convention": np.array(convention)}
     n_points = 0
     for i, (rel, f, side) in enumerate(entries):
         d = drives[rel.strip("/")]
         if d.date not in calibs:
             calibs[d.date] = read_calib(root / d.date)
-        depth = load_gt_depth(d, f, calibs[d.date], cam=2 if side == "l" else 3)
+        depth = load_gt_depth(d, f, calibs[d.date], cam=2 if side == "l" else 3, convention=convention)
         arrays[f"depth_{i:05d}"] = depth
         n_points += int((depth > 0).sum())
     buf = io.BytesIO()
     np.savez_compressed(buf, **arrays)
     atomic_write_bytes(out_path, buf.getvalue())
-    return {"entries": len(entries), "valid_pixels": n_points, "bytes": len(buf.getvalue())}
+    return {"entries": len(entries), "valid_pixels": n_points, "bytes": len(buf.getvalue()), "convention": convention}
 
 
-def load_gt_depths(path: str | os.PathLike) -> list[tuple[tuple[str, str, str], np.ndarray]]:
-    """``[((drive_rel, frame_id, side), depth H x W float32), ...]`` from an :func:`export_gt_depth` file."""
+def load_gt_depths(path: str | os.PathLike, convention: str = DEFAULT_GT_CONVENTION,
+                   ) -> list[tuple[tuple[str, str, str], np.ndarray]]:
+    """``[((drive_rel, frame_id, side), depth H x W float32), ...]`` from an :func:`export_gt_depth` file.
+
+    Raises ``ValueError`` unless the file was written with ``convention`` (a file without the
+    record predates it and used ``"pixel_centre"``), so that ground truths of two conventions are
+    never mixed unnoticed.
+    """
+    if convention not in GT_CONVENTIONS:
+        raise ValueError(f"convention: expected one of {GT_CONVENTIONS}, got {convention!r}")
     with np.load(path, allow_pickle=False) as z:
         if "entries" not in z:
             raise ValueError(f"{path}: not a ground-truth file of export_gt_depth (no 'entries' array)")
+        written = str(z["convention"]) if "convention" in z else LEGACY_GT_CONVENTION
+        if written != convention:
+            raise ValueError(f"{path}: ground truth written with the {written!r} LiDAR pixel convention, asked for "
+                             f"{convention!r}; re-export it (vdepth prepare gt --convention {convention}) or pass "
+                             f"convention={written!r}")
         entries = [tuple(str(e).split()) for e in z["entries"]]
         return [(e, z[f"depth_{i:05d}"]) for i, e in enumerate(entries)]
 
@@ -310,6 +331,8 @@ def add_gt_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--root", required=True, help="KITTI raw root with velodyne_points (or depth_02) folders")
     p.add_argument("--split", required=True, help="split file, 'DATE/DRIVE FRAME l|r' per line")
     p.add_argument("--out", required=True, help="output .npz")
+    p.add_argument("--convention", choices=GT_CONVENTIONS, default=DEFAULT_GT_CONVENTION,
+                   help="LiDAR pixel rule: monodepth2's generate_depth_map (default) or the nearest pixel centre")
 
 
 def add_download_arguments(p: argparse.ArgumentParser) -> None:
@@ -338,7 +361,7 @@ def run_kitti(args) -> int:
 
 
 def run_gt(args) -> int:
-    print(json.dumps(export_gt_depth(args.root, args.split, args.out)))
+    print(json.dumps(export_gt_depth(args.root, args.split, args.out, convention=args.convention)))
     return 0
 
 

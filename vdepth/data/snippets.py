@@ -23,11 +23,10 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
-from ..geometry import scale_intrinsics
 from .augment import Augment
 from .hints import add_stereo_hint
-from .kitti import (Drive, KittiCalib, camera_path, find_drives, frame_id, get_drive, load_gt_depth, read_calib,
-                    read_image_uint8)
+from .kitti import (Drive, KittiCalib, camera_path, drive_camera, find_drives, frame_id, get_drive, load_gt_depth,
+                    read_calib, read_image_uint8)
 
 __all__ = ["SnippetDataset", "SnippetError", "read_static_frames", "snippet_motion", "flow_magnitude",
            "resize_image", "snippets_of_drive"]
@@ -317,10 +316,7 @@ class SnippetDataset(Dataset):
 
     def intrinsics(self, drive: Drive) -> torch.Tensor:
         """``K`` (3x3 float32) of camera 02 of ``drive`` scaled to the dataset's ``height x width``."""
-        calib = self.calibs[drive.date]
-        H0, W0 = calib.image_size_hw
-        K = torch.from_numpy(calib.K_02)
-        return scale_intrinsics(K, self.width / W0, self.height / H0).float()
+        return torch.from_numpy(drive_camera(drive, self.height, self.width, self.calibs[drive.date]).K).float()
 
     def _gt(self, drive: Drive, fid: str, cam: int) -> torch.Tensor:
         calib = self.calibs[drive.date]
