@@ -112,6 +112,37 @@ def test_constant_depth_baseline_is_the_median_predictor():
     assert E.constant_depth_baseline(gts)["abs_rel"] == pytest.approx(np.mean(ref))
 
 
+def test_row_oracle_is_exact_on_a_ground_truth_that_depends_on_the_row_only():
+    H, W = 40, 60
+    rows = np.linspace(80.0, 3.0, H)[:, None] * np.ones((1, W))  # far at the top, near at the bottom
+    rng = np.random.default_rng(0)
+    gts = [np.where(rng.random((H, W)) < 0.3, rows, 0.0) for _ in range(3)]  # sparse, different pixels per frame
+    np.testing.assert_allclose(E.row_oracle_depth(gts)[1:], rows[1:])  # row 0 (80 m) is outside (1e-3, 80): filled
+    m = E.row_oracle_baseline(gts, crop=None)
+    assert m["abs_rel"] == pytest.approx(0.0, abs=1e-12) and m["a1"] == 1.0 and m["n_images"] == 3
+    assert E.constant_depth_baseline(gts, crop=None)["abs_rel"] > 0.3  # one depth per image cannot do that
+
+
+def test_row_oracle_median_over_frames_and_nearest_row_fill():
+    a = np.zeros((6, 2))
+    b = np.zeros((6, 2))
+    a[1] = [2.0, 4.0]
+    b[1] = [9.0, 0.0]      # row 1: median of 2, 4, 9 = 4 (zeros are "no measurement")
+    a[4, 0] = 10.0         # row 4: 10; b[4, 1] beyond max_depth is ignored
+    b[4, 1] = 95.0
+    # rows 0, 2, 3, 5 have no valid depth: 0 -> row 1, 2 -> row 1 (distance 1), 3 -> row 4 (distance 1),
+    # 5 -> row 4; a tie would go to the upper row
+    want = np.array([4.0, 4.0, 4.0, 10.0, 10.0, 10.0])[:, None] * np.ones((1, 2))
+    np.testing.assert_array_equal(E.row_oracle_depth([a, b]), want)
+    c = np.zeros((3, 2))
+    c[0, 0], c[2, 1] = 1.0, 5.0
+    assert E.row_oracle_depth([c])[1].tolist() == [1.0, 1.0]  # row 1 is as far from row 0 as from row 2: the upper one
+    with pytest.raises(ValueError, match="one size"):
+        E.row_oracle_depth([a, np.zeros((5, 2))])
+    with pytest.raises(ValueError, match="no valid ground-truth pixel"):
+        E.row_oracle_depth([np.zeros((4, 4))])
+
+
 def test_metric_errors():
     gt = sparse_gt()
     with pytest.raises(ValueError, match="shape"):
@@ -387,6 +418,23 @@ def test_pose_ate_known_error():
         E.pose_ate(pred[:4], gt)
     with pytest.raises(ValueError, match="N x 4 x 4"):
         E.pose_ate(np.eye(4), np.eye(4))
+
+
+def test_pose_ate_unscaled_and_scale_ratio():
+    gt = trajectory(5)
+    half = np.linalg.inv(gt[0]) @ gt  # the prediction: the right path, in its own first frame, at half the scale
+    half[:, :3, 3] /= 2
+    assert E.pose_ate(half, gt) == pytest.approx(0.0, abs=1e-12)
+    assert E.pose_scale_ratio(half, gt) == pytest.approx(2.0, rel=1e-12)
+    xyz = (np.linalg.inv(gt[0]) @ gt)[:, :3, 3]
+    expected = np.sqrt(np.sum((xyz / 2 - xyz) ** 2)) / 5  # SfMLearner's normalisation, no scaling
+    assert E.pose_ate(half, gt, align_scale=False) == pytest.approx(expected, rel=1e-12) and expected > 0.1
+    assert E.pose_scale_ratio(gt, half) == pytest.approx(0.5, rel=1e-12)
+    assert E.pose_ate(gt, gt, align_scale=False) == pytest.approx(0.0, abs=1e-12)
+    m = E.mean_pose_ate([half, gt], [gt, gt])
+    assert m["mean"] == pytest.approx(0.0, abs=1e-12) and m["mean_unscaled"] == pytest.approx(expected / 2)
+    assert m["scale_ratio"]["max"] == pytest.approx(2.0) and m["scale_ratio"]["min"] == pytest.approx(1.0)
+    assert m["per_snippet_unscaled"][1] == pytest.approx(0.0, abs=1e-12)
 
 
 class OraclePoseNet(nn.Module):

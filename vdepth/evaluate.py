@@ -50,6 +50,8 @@ __all__ = [
     "image_depth_metrics",
     "depth_metrics",
     "constant_depth_baseline",
+    "row_oracle_depth",
+    "row_oracle_baseline",
     "flip_blend_masks",
     "predict_disparity",
     "disparity_to_gt_depth",
@@ -58,6 +60,7 @@ __all__ = [
     "evaluate_drives",
     "read_poses",
     "pose_ate",
+    "pose_scale_ratio",
     "mean_pose_ate",
     "predict_snippet_trajectory",
     "evaluate_pose",
@@ -224,6 +227,41 @@ def constant_depth_baseline(gt, min_depth: float = 1e-3, max_depth: float = 80.0
     """
     gts = _as_image_list(gt, "gt")
     return depth_metrics(gts, [np.ones_like(g) for g in gts], min_depth, max_depth, crop, median_scaling=True)
+
+
+def row_oracle_depth(gts, min_depth: float = 1e-3, max_depth: float = 80.0) -> np.ndarray:
+    """``H x W`` depth that depends on the image row only: each row's median ground truth over all ``gts``.
+
+    ``gts``: the ground-truth maps of one drive (one size). A row's value is the median of its valid
+    depths (inside ``(min_depth, max_depth)``, every column) over all maps; a row with none takes
+    the value of the nearest row that has one (the upper one on a tie). A floor for a network: it
+    knows a drive's typical depth per row (road near at the bottom, far at the horizon) and nothing
+    about the scene in front of it.
+    """
+    maps = _as_image_list(gts, "gts")
+    if not maps or any(m.shape != maps[0].shape for m in maps):
+        raise ValueError(f"row_oracle_depth: expected ground-truth maps of one size, got {[m.shape for m in maps]}")
+    stack = np.stack(maps)
+    valid = np.isfinite(stack) & (stack > min_depth) & (stack < max_depth)
+    H = stack.shape[1]
+    medians = np.full(H, np.nan)
+    for r in range(H):
+        v = stack[:, r][valid[:, r]]
+        if v.size:
+            medians[r] = np.median(v)
+    have = np.flatnonzero(np.isfinite(medians))
+    if have.size == 0:
+        raise ValueError(f"row_oracle_depth: no valid ground-truth pixel in ({min_depth}, {max_depth}) m in {len(maps)} maps")
+    nearest = have[np.argmin(np.abs(np.arange(H)[:, None] - have[None, :]), axis=1)]  # argmin: first (upper) on ties
+    return np.repeat(medians[nearest][:, None], stack.shape[2], axis=1)
+
+
+def row_oracle_baseline(gts, min_depth: float = 1e-3, max_depth: float = 80.0,
+                        crop: str | Sequence[float] | None = "garg") -> dict:
+    """:func:`depth_metrics` (no scaling) of :func:`row_oracle_depth` against each of ``gts`` (one drive, one size)."""
+    maps = _as_image_list(gts, "gts")
+    oracle = row_oracle_depth(maps, min_depth, max_depth)
+    return depth_metrics(maps, [oracle] * len(maps), min_depth, max_depth, crop, median_scaling=False)
 
 
 # --------------------------------------------------------------------------------------------
@@ -528,7 +566,19 @@ def _positions_in_first_frame(T: np.ndarray) -> np.ndarray:
     return (np.linalg.inv(T[0]) @ T)[:, :3, 3]
 
 
-def pose_ate(pred_T, gt_T) -> float:
+def pose_scale_ratio(pred_T, gt_T) -> float:
+    """The least-squares factor ``s = sum(gt . pred) / sum(pred . pred)`` that scales the predicted
+    positions (in the first camera's frame) onto the ground truth's: 1 for a metric trajectory,
+    2 for a prediction at half the true scale (see :func:`pose_ate`)."""
+    pred_T, gt_T = _as_poses(pred_T, "pred_T"), _as_poses(gt_T, "gt_T")
+    if pred_T.shape != gt_T.shape:
+        raise ValueError(f"pose_ate: pred_T and gt_T must have the same number of poses, got {pred_T.shape[0]} and {gt_T.shape[0]}")
+    gt_xyz, pred_xyz = _positions_in_first_frame(gt_T), _positions_in_first_frame(pred_T)
+    denom = float(np.sum(pred_xyz ** 2))
+    return float(np.sum(gt_xyz * pred_xyz)) / denom if denom > 0 else 0.0
+
+
+def pose_ate(pred_T, gt_T, align_scale: bool = True) -> float:
     """Absolute trajectory error of one snippet with scale alignment (Zhou et al. 2017, Table 3).
 
     ``pred_T``, ``gt_T``: ``N x 4 x 4`` camera poses ``T_ref_cam_i`` (camera i -> any common frame,
@@ -537,25 +587,30 @@ def pose_ate(pred_T, gt_T) -> float:
     positions are scaled by the least-squares factor ``s = sum(gt . pred) / sum(pred . pred)``, and
     the error is SfMLearner's ``sqrt(sum_i |s pred_i - gt_i|^2) / N`` in the ground truth's units
     (note: divided by N outside the root, exactly as SfMLearner's ``compute_ate``, so that numbers
-    compare with the literature). Taught in ``06_evaluation``.
+    compare with the literature). ``align_scale=False`` skips the scaling (``s = 1``): the error of a
+    method that claims metric scale, as the paper's does. Taught in ``06_evaluation``.
     """
     pred_T, gt_T = _as_poses(pred_T, "pred_T"), _as_poses(gt_T, "gt_T")
     if pred_T.shape != gt_T.shape:
         raise ValueError(f"pose_ate: pred_T and gt_T must have the same number of poses, got {pred_T.shape[0]} and {gt_T.shape[0]}")
-    gt_xyz = _positions_in_first_frame(gt_T)
-    pred_xyz = _positions_in_first_frame(pred_T)
-    denom = float(np.sum(pred_xyz ** 2))
-    scale = float(np.sum(gt_xyz * pred_xyz)) / denom if denom > 0 else 0.0
+    scale = pose_scale_ratio(pred_T, gt_T) if align_scale else 1.0
+    gt_xyz, pred_xyz = _positions_in_first_frame(gt_T), _positions_in_first_frame(pred_T)
     err = scale * pred_xyz - gt_xyz
     return float(np.sqrt(np.sum(err ** 2)) / gt_xyz.shape[0])
 
 
 def mean_pose_ate(pred_snippets, gt_snippets) -> dict:
-    """:func:`pose_ate` over ``S`` snippets (``S x N x 4 x 4`` or lists): ``mean``, ``std``, ``n``, ``per_snippet``."""
+    """:func:`pose_ate` over ``S`` snippets (``S x N x 4 x 4`` or lists): scale-aligned ``mean``, ``std``,
+    ``n``, ``per_snippet``; unscaled ``mean_unscaled``, ``std_unscaled``, ``per_snippet_unscaled``; and
+    ``scale_ratio`` (:func:`pose_scale_ratio` per snippet: ``mean``, ``std``, ``median``, ``min``, ``max``)."""
     if len(pred_snippets) != len(gt_snippets) or len(pred_snippets) == 0:
         raise ValueError(f"mean_pose_ate: expected the same non-zero number of snippets, got {len(pred_snippets)} and {len(gt_snippets)}")
     errs = [pose_ate(p, g) for p, g in zip(pred_snippets, gt_snippets)]
-    return {"mean": float(np.mean(errs)), "std": float(np.std(errs)), "n": len(errs), "per_snippet": errs}
+    unscaled = [pose_ate(p, g, align_scale=False) for p, g in zip(pred_snippets, gt_snippets)]
+    ratios = [pose_scale_ratio(p, g) for p, g in zip(pred_snippets, gt_snippets)]
+    return {"mean": float(np.mean(errs)), "std": float(np.std(errs)), "n": len(errs), "per_snippet": errs,
+            "mean_unscaled": float(np.mean(unscaled)), "std_unscaled": float(np.std(unscaled)),
+            "per_snippet_unscaled": unscaled, "scale_ratio": _summary(ratios)}
 
 
 @torch.no_grad()
@@ -606,26 +661,27 @@ def predict_snippet_trajectory(pose_net: torch.nn.Module, frames: torch.Tensor) 
 
 
 def evaluate_pose(pose_net: torch.nn.Module, root, drives: Sequence[str] | None = None, *, height: int, width: int,
-                  snippet_length: int = 5, stride: int | None = None, max_snippets: int | None = None,
-                  pose_file: str = "poses_02.txt") -> dict:
-    """ATE (:func:`pose_ate`) of a pose network on ``snippet_length``-frame snippets of drives that
-    have a pose file (``<drive>/poses_02.txt``: the synthetic world's exact ``T_world_cam``, or
-    KITTI odometry poses converted to camera 2). Snippets start every ``stride`` frames
-    (default: ``snippet_length``, non-overlapping). Returns :func:`mean_pose_ate`'s dict and ``drives``.
+                  snippet_length: int = 5, stride: int | None = None, max_snippets: int | None = None) -> dict:
+    """ATE (:func:`mean_pose_ate`: scale-aligned, unscaled and the scale ratio) of a pose network on
+    ``snippet_length``-frame snippets of drives with ground-truth poses
+    (:func:`vdepth.data.poses.drive_poses`: the synthetic world's ``poses_02.txt``, KITTI odometry
+    poses or oxts GPS/IMU records, as camera-2 poses). Snippets start every ``stride`` frames
+    (default: ``snippet_length``, non-overlapping). Returns :func:`mean_pose_ate`'s dict, ``drives``
+    and ``pose_sources``.
     """
     from .data import kitti
+    from .data.poses import drive_poses, pose_source
 
     found = kitti.find_drives(root)
-    chosen = [d for d in found if (Path(d.path) / pose_file).is_file() and (drives is None or d.name in drives)]
+    chosen = [d for d in found if pose_source(d) is not None and (drives is None or d.name in drives)]
     if not chosen:
-        raise FileNotFoundError(f"evaluate_pose: no drive under {root} has {pose_file}" + (f" among {list(drives)}" if drives else ""))
+        raise FileNotFoundError(f"evaluate_pose: no drive under {root} has ground-truth poses (poses_02.txt, "
+                                f"odometry_poses.txt or oxts/)" + (f" among {list(drives)}" if drives else ""))
     device, dtype = _net_device_dtype(pose_net)
     stride = stride or snippet_length
     preds, gts = [], []
     for d in chosen:
-        T_world_cam = read_poses(Path(d.path) / pose_file)
-        if T_world_cam.shape[0] != len(d.frames):
-            raise ValueError(f"{Path(d.path) / pose_file}: {T_world_cam.shape[0]} poses for {len(d.frames)} frames")
+        T_world_cam = drive_poses(d)
         for start in range(0, len(d.frames) - snippet_length + 1, stride):
             ids = d.frames[start:start + snippet_length]
             imgs = _image_tensor([resize_image(kitti.load_image(kitti.left_path(d, f)), height, width) for f in ids], device, dtype)
@@ -637,6 +693,7 @@ def evaluate_pose(pose_net: torch.nn.Module, root, drives: Sequence[str] | None 
             break
     out = mean_pose_ate(preds, gts)
     out["drives"] = [d.name for d in chosen]
+    out["pose_sources"] = {d.name: pose_source(d) for d in chosen}
     out["snippet_length"] = snippet_length
     return out
 
@@ -727,7 +784,7 @@ def add_cli_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--max-depth", type=float, default=80.0)
     parser.add_argument("--max-frames", type=int, default=None, help="evaluate at most this many frames (evenly spaced)")
     parser.add_argument("--pose", action="store_true",
-                        help="also report the pose network's ATE on 5-frame snippets of drives with poses_02.txt (synthetic world)")
+                        help="also report the pose network's ATE on 5-frame snippets of drives with ground-truth poses (synthetic poses_02.txt, KITTI odometry poses, oxts)")
     parser.add_argument("--reference", choices=["gt", "sgbm"], default="gt",
                         help="gt (default): LiDAR or exact depth; sgbm: OpenCV's semi-global matching on the full-size "
                              "stereo pair of drives with a right camera (a classical reference, not ground truth), "
@@ -837,7 +894,8 @@ def run_cli(args: argparse.Namespace) -> int:
         result["pose"] = evaluate_pose(pose_net.to(next(net.parameters()).device), args.data, drives=args.drives, height=int(height),
                                        width=int(width), snippet_length=5, max_snippets=args.max_frames)
         p = result["pose"]
-        print(f"pose ATE (5-frame snippets, scale-aligned): {p['mean']:.4f} +- {p['std']:.4f} over {p['n']} snippets")
+        print(f"pose ATE (5-frame snippets, scale-aligned): {p['mean']:.4f} +- {p['std']:.4f} over {p['n']} snippets; "
+              f"unscaled {p['mean_unscaled']:.4f}; scale ratio {p['scale_ratio']['median']:.3f}")
     if args.out:
         write_json_atomic(result, args.out)
         print(f"wrote {args.out}")

@@ -416,7 +416,7 @@ def evaluate_checkpoint(cfg, checkpoint: str | os.PathLike, post_process: str, d
         try:
             p = evaluate_pose(pose_net.to(device), root, drives=drives, height=cfg.data.height,
                               width=cfg.data.width, snippet_length=5)
-            out["pose"] = {k: p[k] for k in ("mean", "std", "n", "snippet_length")}
+            out["pose"] = {k: p[k] for k in ("mean", "std", "n", "snippet_length", "mean_unscaled", "scale_ratio")}
         except FileNotFoundError:  # no exact poses (real KITTI raw without odometry poses)
             pass
         except ValueError as e:  # e.g. drives shorter than one 5-frame snippet
