@@ -12,9 +12,9 @@ from torch.utils.data import DataLoader
 
 from tiny_kitti import DATE, make_drive, make_tiny_kitti, texture, write_calib, write_image
 from vdepth.data.augment import Augment
-from vdepth.data.kitti import read_calib
-from vdepth.data.snippets import (SnippetDataset, SnippetError, flow_magnitude, read_static_frames, resize_image,
-                                  snippet_motion)
+from vdepth.data.kitti import drive_camera, read_calib
+from vdepth.data.snippets import (SnippetDataset, SnippetError, collate_snippets, flow_magnitude, read_static_frames,
+                                  resize_image, snippet_motion)
 from vdepth.geometry import scale_intrinsics
 
 KITTI_ROOT = os.environ.get("VDEPTH_KITTI_ROOT")
@@ -195,6 +195,45 @@ def test_ground_truth_at_original_resolution(tiny):
     assert batch["gt_depth"].shape == (6, 1, 24, 40)
     assert torch.equal(batch["gt_depth"][2, 0], torch.from_numpy(exact))
     assert batch["gt_depth"][0].abs().sum() == 0  # frames without ground truth: zeros
+
+
+def test_collate_snippets_batches_ground_truth_of_two_image_sizes(tmp_path):
+    root = make_tiny_kitti(tmp_path, drives=("0001",), n_frames=3, height=24, width=40)
+    other = "2011_09_30"
+    write_calib(root / other, 20, 36)
+    make_drive(root, "0016", n_frames=3, height=20, width=36, date=other)
+    exact = {}
+    for date, drive, hw in ((DATE, DRIVE, (24, 40)), (other, f"{other}_drive_0016_sync", (20, 36))):
+        (root / date / drive / "depth_02" / "data").mkdir(parents=True)
+        exact[date] = np.random.default_rng(len(date)).uniform(2, 50, hw).astype(np.float32)
+        np.save(root / date / drive / "depth_02" / "data" / "0000000001.npy", exact[date])
+    ds = SnippetDataset(root, 12, 20)
+    assert [ds.snippet_info(i)[0].split("/")[0] for i in range(len(ds))] == [DATE, other]
+    with pytest.raises(RuntimeError, match="stack expects each tensor to be equal size"):
+        next(iter(DataLoader(ds, batch_size=2)))  # torch's default collate cannot batch two native sizes
+    batch = next(iter(DataLoader(ds, batch_size=2, collate_fn=collate_snippets)))
+    assert batch["gt_depth"].shape == (2, 1, 24, 40) and batch["gt_hw"].tolist() == [[24, 40], [20, 36]]
+    assert torch.equal(batch["gt_depth"][0, 0], torch.from_numpy(exact[DATE]))
+    assert torch.equal(batch["gt_depth"][1, 0, :20, :36], torch.from_numpy(exact[other]))
+    assert batch["gt_depth"][1, 0, 20:].abs().sum() == 0 and batch["gt_depth"][1, 0, :, 36:].abs().sum() == 0
+    assert batch["tgt"].shape == (2, 3, 12, 20) and batch["focal"].shape == (2,)
+    for i, d in enumerate(ds.drives):  # each drive's own camera
+        assert torch.allclose(batch["K"][i], torch.from_numpy(drive_camera(d, 12, 20).K).float())
+    same = next(iter(DataLoader(SnippetDataset(root, 12, 20, drives=[DRIVE]), batch_size=1, collate_fn=collate_snippets)))
+    plain = next(iter(DataLoader(SnippetDataset(root, 12, 20, drives=[DRIVE]), batch_size=1)))
+    assert set(same) == set(plain) | {"gt_hw"} and all(torch.equal(same[k], plain[k]) for k in plain)
+
+
+@needs_kitti
+def test_real_drives_of_two_dates_batch_together():
+    ds = SnippetDataset(KITTI_ROOT, 64, 208, drives=["2011_09_30_drive_0016_sync", "2011_09_26_drive_0009_sync"],
+                        cache=False)
+    batch = next(iter(DataLoader(ds, batch_size=2, sampler=[0, len(ds) - 1], collate_fn=collate_snippets)))
+    assert [ds.snippet_info(i)[0] for i in (0, len(ds) - 1)] == ["2011_09_30/2011_09_30_drive_0016_sync",
+                                                                 "2011_09_26/2011_09_26_drive_0009_sync"]
+    assert batch["gt_hw"].tolist() == [[370, 1226], [375, 1242]] and batch["gt_depth"].shape == (2, 1, 375, 1242)
+    assert batch["baseline"][0] == pytest.approx(0.5379, abs=1e-3) and batch["baseline"][1] == pytest.approx(0.5327, abs=1e-3)
+    assert (batch["gt_depth"][0, 0, :370, :1226] > 0).sum() > 10_000 and batch["gt_depth"][0, 0, 370:].sum() == 0
 
 
 def test_augmented_items_reproducible_per_epoch(tiny):

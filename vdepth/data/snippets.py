@@ -29,7 +29,9 @@ from .kitti import (Drive, KittiCalib, camera_path, drive_camera, find_drives, f
                     read_calib, read_image_uint8)
 
 __all__ = ["SnippetDataset", "SnippetError", "read_static_frames", "snippet_motion", "flow_magnitude",
-           "resize_image", "snippets_of_drive"]
+           "resize_image", "snippets_of_drive", "collate_snippets", "GT_KEYS"]
+
+GT_KEYS = ("gt_depth", "gt_depth_right")  #: items' ground truth, each at its drive's own image size
 
 
 class SnippetError(ValueError):
@@ -354,3 +356,32 @@ class SnippetDataset(Dataset):
         if self.stereo_hints:
             item = add_stereo_hint(item)
         return item
+
+
+def collate_snippets(items: Sequence[dict]) -> dict:
+    """A ``DataLoader`` ``collate_fn`` for snippets of drives whose images differ in size (dates).
+
+    Every key is batched by torch's default collate, except the ground truth (:data:`GT_KEYS`), kept
+    at each drive's own resolution: maps of different sizes are zero-padded (0 = no ground truth)
+    at the bottom and right to the largest ``H0 x W0`` of the batch, and ``gt_hw`` (``B x 2`` long)
+    holds each item's own size, so ``gt[i, :, :h, :w]`` is item i's map (the crop of sec. IV-B
+    and the focal length at ``w`` must use that size, not the padded one).
+    """
+    from torch.utils.data import default_collate
+
+    if not items:
+        raise ValueError("collate_snippets: no items")
+    rest = default_collate([{k: v for k, v in it.items() if k not in GT_KEYS} for it in items])
+    for key in GT_KEYS:
+        if key not in items[0]:
+            continue
+        maps = [it[key] for it in items]
+        H = max(int(m.shape[-2]) for m in maps)
+        W = max(int(m.shape[-1]) for m in maps)
+        out = maps[0].new_zeros((len(maps), *maps[0].shape[:-2], H, W))
+        for i, m in enumerate(maps):
+            out[i, ..., : m.shape[-2], : m.shape[-1]] = m
+        rest[key] = out
+        if key == "gt_depth":
+            rest["gt_hw"] = torch.tensor([tuple(m.shape[-2:]) for m in maps], dtype=torch.long)
+    return rest
