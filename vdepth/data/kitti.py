@@ -446,7 +446,7 @@ def velodyne_to_depth(points: np.ndarray, calib: KittiCalib, image_size_hw: tupl
       the *scanner*), project them all, pixel ``(round(u) - 1, round(v) - 1)`` with numpy's
       round-half-to-even, keep ``0 <= col < W``, ``0 <= row < H``, take the smallest depth on each
       pixel, then zero the pixels whose depth is negative. A point with ``x >= 0`` but behind the
-      *camera* (``z < 0``, possible within the 0.27 m between scanner and camera) is therefore dropped,
+      *camera* (``z < 0``: the scanner sits some 0.3 m behind the camera) is therefore dropped,
       and also blanks a pixel it shares with a valid point -- exactly what monodepth2 does. The -1
       (a MATLAB-indexing heritage) moves every point one pixel up and left of its projection. Defined
       at the calibration's image size only.
