@@ -25,7 +25,8 @@ LAYERS: list[tuple[str, list[str]]] = [
     ("sampling and networks", ["vdepth.warp", "vdepth.nets"]),
     ("losses", ["vdepth.losses"]),
     ("data", ["vdepth.data", "vdepth.data.augment", "vdepth.data.download", "vdepth.data.hints", "vdepth.data.kitti",
-              "vdepth.data.occluder", "vdepth.data.prepare", "vdepth.data.sgbm", "vdepth.data.snippets",
+              "vdepth.data.occluder", "vdepth.data.poses", "vdepth.data.prepare", "vdepth.data.sgbm", "vdepth.data.snippets",
+              "vdepth.data.splits",
               # the synthetic world, as one module or as the package it is being split into
               "vdepth.synthetic", "vdepth.synthetic.*"]),
     ("a run's description and its files", ["vdepth.config", "vdepth.models", "vdepth.checkpoint"]),

@@ -28,12 +28,13 @@ from .inference import (DEFAULT_POST_PROCESS, POST_PROCESS_MODES, config_input_s
                         flip_blend_masks, image_tensor, load_for_inference, net_device_dtype, predict_disparity,
                         predict_snippet_trajectory)
 from .metrics import (CROPS, METRIC_NAMES, constant_depth_baseline, crop_mask, depth_metrics, image_depth_metrics,
-                      mean_metrics, mean_pose_ate, pose_ate)
+                      mean_metrics, mean_pose_ate, pose_ate, pose_scale_ratio, row_oracle_baseline, row_oracle_depth,
+                      summary)
 
 __all__ = [
     # re-exported from vdepth.metrics
     "METRIC_NAMES", "CROPS", "crop_mask", "image_depth_metrics", "depth_metrics", "constant_depth_baseline",
-    "pose_ate", "mean_pose_ate",
+    "row_oracle_depth", "row_oracle_baseline", "pose_ate", "pose_scale_ratio", "mean_pose_ate",
     # re-exported from vdepth.inference and vdepth.image
     "POST_PROCESS_MODES", "DEFAULT_POST_PROCESS", "flip_blend_masks", "predict_disparity", "disparity_to_gt_depth",
     "predict_snippet_trajectory", "config_input_size", "load_for_inference", "resize_image",
@@ -122,12 +123,6 @@ def _evaluation_entries(root, drives, split, max_frames):
         idx = np.unique(np.linspace(0, len(entries) - 1, int(max_frames)).round().astype(int))
         entries = [entries[i] for i in idx]
     return entries
-
-
-def _summary(values: Iterable[float]) -> dict:
-    v = np.asarray(list(values), dtype=np.float64)
-    return {"mean": float(v.mean()), "std": float(v.std()), "median": float(np.median(v)),
-            "min": float(v.min()), "max": float(v.max())}
 
 
 def evaluate_drives(depth_net: torch.nn.Module, root, drives: Sequence[str] | None = None, split=None, *,
@@ -224,7 +219,7 @@ def evaluate_drives(depth_net: torch.nn.Module, root, drives: Sequence[str] | No
         "frames": frames_out,
     }
     if "median_scaled" in modes:
-        result["median_ratio"] = _summary(f["median_scaled"]["ratio"] for f in frames_out)
+        result["median_ratio"] = summary(f["median_scaled"]["ratio"] for f in frames_out)
     if keep_examples:
         result["examples"] = examples
     return result
@@ -249,26 +244,27 @@ def read_poses(path) -> np.ndarray:
 
 
 def evaluate_pose(pose_net: torch.nn.Module, root, drives: Sequence[str] | None = None, *, height: int, width: int,
-                  snippet_length: int = 5, stride: int | None = None, max_snippets: int | None = None,
-                  pose_file: str = "poses_02.txt") -> dict:
-    """ATE (:func:`pose_ate`) of a pose network on ``snippet_length``-frame snippets of drives that
-    have a pose file (``<drive>/poses_02.txt``: the synthetic world's exact ``T_world_cam``, or
-    KITTI odometry poses converted to camera 2). Snippets start every ``stride`` frames
-    (default: ``snippet_length``, non-overlapping). Returns :func:`mean_pose_ate`'s dict and ``drives``.
+                  snippet_length: int = 5, stride: int | None = None, max_snippets: int | None = None) -> dict:
+    """ATE (:func:`mean_pose_ate`: scale-aligned, unscaled and the scale ratio) of a pose network on
+    ``snippet_length``-frame snippets of drives with ground-truth poses
+    (:func:`vdepth.data.poses.drive_poses`: the synthetic world's ``poses_02.txt``, KITTI odometry
+    poses or oxts GPS/IMU records, as camera-2 poses). Snippets start every ``stride`` frames
+    (default: ``snippet_length``, non-overlapping). Returns :func:`mean_pose_ate`'s dict, ``drives``
+    and ``pose_sources``.
     """
     from .data import kitti
+    from .data.poses import drive_poses, pose_source
 
     found = kitti.find_drives(root)
-    chosen = [d for d in found if (Path(d.path) / pose_file).is_file() and (drives is None or d.name in drives)]
+    chosen = [d for d in found if pose_source(d) is not None and (drives is None or d.name in drives)]
     if not chosen:
-        raise FileNotFoundError(f"evaluate_pose: no drive under {root} has {pose_file}" + (f" among {list(drives)}" if drives else ""))
+        raise FileNotFoundError(f"evaluate_pose: no drive under {root} has ground-truth poses (poses_02.txt, "
+                                f"odometry_poses.txt or oxts/)" + (f" among {list(drives)}" if drives else ""))
     device, dtype = net_device_dtype(pose_net)
     stride = stride or snippet_length
     preds, gts = [], []
     for d in chosen:
-        T_world_cam = read_poses(Path(d.path) / pose_file)
-        if T_world_cam.shape[0] != len(d.frames):
-            raise ValueError(f"{Path(d.path) / pose_file}: {T_world_cam.shape[0]} poses for {len(d.frames)} frames")
+        T_world_cam = drive_poses(d)
         for start in range(0, len(d.frames) - snippet_length + 1, stride):
             ids = d.frames[start:start + snippet_length]
             imgs = image_tensor([resize_image(kitti.load_image(kitti.left_path(d, f)), height, width) for f in ids], device, dtype)
@@ -280,6 +276,7 @@ def evaluate_pose(pose_net: torch.nn.Module, root, drives: Sequence[str] | None 
             break
     out = mean_pose_ate(preds, gts)
     out["drives"] = [d.name for d in chosen]
+    out["pose_sources"] = {d.name: pose_source(d) for d in chosen}
     out["snippet_length"] = snippet_length
     return out
 
@@ -330,7 +327,7 @@ def add_cli_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--max-depth", type=float, default=80.0)
     parser.add_argument("--max-frames", type=int, default=None, help="evaluate at most this many frames (evenly spaced)")
     parser.add_argument("--pose", action="store_true",
-                        help="also report the pose network's ATE on 5-frame snippets of drives with poses_02.txt (synthetic world)")
+                        help="also report the pose network's ATE on 5-frame snippets of drives with ground-truth poses (synthetic poses_02.txt, KITTI odometry poses, oxts)")
     parser.add_argument("--reference", choices=["gt", "sgbm"], default="gt",
                         help="gt (default): LiDAR or exact depth; sgbm: OpenCV's semi-global matching on the full-size "
                              "stereo pair of drives with a right camera (a classical reference, not ground truth), "
@@ -441,7 +438,8 @@ def run_cli(args: argparse.Namespace) -> int:
         result["pose"] = evaluate_pose(pose_net.to(next(net.parameters()).device), args.data, drives=args.drives, height=int(height),
                                        width=int(width), snippet_length=5, max_snippets=args.max_frames)
         p = result["pose"]
-        print(f"pose ATE (5-frame snippets, scale-aligned): {p['mean']:.4f} +- {p['std']:.4f} over {p['n']} snippets")
+        print(f"pose ATE (5-frame snippets, scale-aligned): {p['mean']:.4f} +- {p['std']:.4f} over {p['n']} snippets; "
+              f"unscaled {p['mean_unscaled']:.4f}; scale ratio {p['scale_ratio']['median']:.3f}")
     if args.out:
         write_json_atomic(result, args.out)
         print(f"wrote {args.out}")

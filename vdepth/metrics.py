@@ -18,7 +18,7 @@ Inputs may be numpy arrays, lists of them, or torch tensors (converted with ``.d
 """
 from __future__ import annotations
 
-from typing import Sequence
+from typing import Iterable, Sequence
 
 import numpy as np
 
@@ -30,8 +30,12 @@ __all__ = [
     "depth_metrics",
     "mean_metrics",
     "constant_depth_baseline",
+    "row_oracle_depth",
+    "row_oracle_baseline",
     "pose_ate",
+    "pose_scale_ratio",
     "mean_pose_ate",
+    "summary",
 ]
 
 METRIC_NAMES = ("abs_rel", "sq_rel", "rmse", "rmse_log", "a1", "a2", "a3")
@@ -145,6 +149,13 @@ def image_depth_metrics(gt, pred, min_depth: float = 1e-3, max_depth: float = 80
     return out
 
 
+def summary(values: Iterable[float]) -> dict:
+    """``mean``, ``std``, ``median``, ``min`` and ``max`` of ``values``."""
+    v = np.asarray(list(values), dtype=np.float64)
+    return {"mean": float(v.mean()), "std": float(v.std()), "median": float(np.median(v)),
+            "min": float(v.min()), "max": float(v.max())}
+
+
 def mean_metrics(per_image: list[dict]) -> dict:
     """The mean over images of each of the 7 metrics of :func:`image_depth_metrics` dicts."""
     return {k: float(np.mean([m[k] for m in per_image])) for k in METRIC_NAMES}
@@ -189,6 +200,41 @@ def constant_depth_baseline(gt, min_depth: float = 1e-3, max_depth: float = 80.0
 
 # --------------------------------------------------------------------------------------------
 # Pose: absolute trajectory error on snippets (Zhou et al. 2017, SfMLearner's protocol)
+def row_oracle_depth(gts, min_depth: float = 1e-3, max_depth: float = 80.0) -> np.ndarray:
+    """``H x W`` depth that depends on the image row only: each row's median ground truth over all ``gts``.
+
+    ``gts``: the ground-truth maps of one drive (one size). A row's value is the median of its valid
+    depths (inside ``(min_depth, max_depth)``, every column) over all maps; a row with none takes
+    the value of the nearest row that has one (the upper one on a tie). A floor for a network: it
+    knows a drive's typical depth per row (road near at the bottom, far at the horizon) and nothing
+    about the scene in front of it.
+    """
+    maps = _as_image_list(gts, "gts")
+    if not maps or any(m.shape != maps[0].shape for m in maps):
+        raise ValueError(f"row_oracle_depth: expected ground-truth maps of one size, got {[m.shape for m in maps]}")
+    stack = np.stack(maps)
+    valid = np.isfinite(stack) & (stack > min_depth) & (stack < max_depth)
+    H = stack.shape[1]
+    medians = np.full(H, np.nan)
+    for r in range(H):
+        v = stack[:, r][valid[:, r]]
+        if v.size:
+            medians[r] = np.median(v)
+    have = np.flatnonzero(np.isfinite(medians))
+    if have.size == 0:
+        raise ValueError(f"row_oracle_depth: no valid ground-truth pixel in ({min_depth}, {max_depth}) m in {len(maps)} maps")
+    nearest = have[np.argmin(np.abs(np.arange(H)[:, None] - have[None, :]), axis=1)]  # argmin: first (upper) on ties
+    return np.repeat(medians[nearest][:, None], stack.shape[2], axis=1)
+
+
+def row_oracle_baseline(gts, min_depth: float = 1e-3, max_depth: float = 80.0,
+                        crop: str | Sequence[float] | None = "garg") -> dict:
+    """:func:`depth_metrics` (no scaling) of :func:`row_oracle_depth` against each of ``gts`` (one drive, one size)."""
+    maps = _as_image_list(gts, "gts")
+    oracle = row_oracle_depth(maps, min_depth, max_depth)
+    return depth_metrics(maps, [oracle] * len(maps), min_depth, max_depth, crop, median_scaling=False)
+
+
 # --------------------------------------------------------------------------------------------
 
 def _as_poses(T, name: str) -> np.ndarray:
@@ -207,7 +253,19 @@ def _positions_in_first_frame(T: np.ndarray) -> np.ndarray:
     return (np.linalg.inv(T[0]) @ T)[:, :3, 3]
 
 
-def pose_ate(pred_T, gt_T) -> float:
+def pose_scale_ratio(pred_T, gt_T) -> float:
+    """The least-squares factor ``s = sum(gt . pred) / sum(pred . pred)`` that scales the predicted
+    positions (in the first camera's frame) onto the ground truth's: 1 for a metric trajectory,
+    2 for a prediction at half the true scale (see :func:`pose_ate`)."""
+    pred_T, gt_T = _as_poses(pred_T, "pred_T"), _as_poses(gt_T, "gt_T")
+    if pred_T.shape != gt_T.shape:
+        raise ValueError(f"pose_ate: pred_T and gt_T must have the same number of poses, got {pred_T.shape[0]} and {gt_T.shape[0]}")
+    gt_xyz, pred_xyz = _positions_in_first_frame(gt_T), _positions_in_first_frame(pred_T)
+    denom = float(np.sum(pred_xyz ** 2))
+    return float(np.sum(gt_xyz * pred_xyz)) / denom if denom > 0 else 0.0
+
+
+def pose_ate(pred_T, gt_T, align_scale: bool = True) -> float:
     """Absolute trajectory error of one snippet with scale alignment (Zhou et al. 2017, Table 3).
 
     ``pred_T``, ``gt_T``: ``N x 4 x 4`` camera poses ``T_ref_cam_i`` (camera i -> any common frame,
@@ -216,22 +274,27 @@ def pose_ate(pred_T, gt_T) -> float:
     positions are scaled by the least-squares factor ``s = sum(gt . pred) / sum(pred . pred)``, and
     the error is SfMLearner's ``sqrt(sum_i |s pred_i - gt_i|^2) / N`` in the ground truth's units
     (note: divided by N outside the root, exactly as SfMLearner's ``compute_ate``, so that numbers
-    compare with the literature). Taught in ``06_evaluation``.
+    compare with the literature). ``align_scale=False`` skips the scaling (``s = 1``): the error of a
+    method that claims metric scale, as the paper's does. Taught in ``06_evaluation``.
     """
     pred_T, gt_T = _as_poses(pred_T, "pred_T"), _as_poses(gt_T, "gt_T")
     if pred_T.shape != gt_T.shape:
         raise ValueError(f"pose_ate: pred_T and gt_T must have the same number of poses, got {pred_T.shape[0]} and {gt_T.shape[0]}")
-    gt_xyz = _positions_in_first_frame(gt_T)
-    pred_xyz = _positions_in_first_frame(pred_T)
-    denom = float(np.sum(pred_xyz ** 2))
-    scale = float(np.sum(gt_xyz * pred_xyz)) / denom if denom > 0 else 0.0
+    scale = pose_scale_ratio(pred_T, gt_T) if align_scale else 1.0
+    gt_xyz, pred_xyz = _positions_in_first_frame(gt_T), _positions_in_first_frame(pred_T)
     err = scale * pred_xyz - gt_xyz
     return float(np.sqrt(np.sum(err ** 2)) / gt_xyz.shape[0])
 
 
 def mean_pose_ate(pred_snippets, gt_snippets) -> dict:
-    """:func:`pose_ate` over ``S`` snippets (``S x N x 4 x 4`` or lists): ``mean``, ``std``, ``n``, ``per_snippet``."""
+    """:func:`pose_ate` over ``S`` snippets (``S x N x 4 x 4`` or lists): scale-aligned ``mean``, ``std``,
+    ``n``, ``per_snippet``; unscaled ``mean_unscaled``, ``std_unscaled``, ``per_snippet_unscaled``; and
+    ``scale_ratio`` (:func:`pose_scale_ratio` per snippet: ``mean``, ``std``, ``median``, ``min``, ``max``)."""
     if len(pred_snippets) != len(gt_snippets) or len(pred_snippets) == 0:
         raise ValueError(f"mean_pose_ate: expected the same non-zero number of snippets, got {len(pred_snippets)} and {len(gt_snippets)}")
     errs = [pose_ate(p, g) for p, g in zip(pred_snippets, gt_snippets)]
-    return {"mean": float(np.mean(errs)), "std": float(np.std(errs)), "n": len(errs), "per_snippet": errs}
+    unscaled = [pose_ate(p, g, align_scale=False) for p, g in zip(pred_snippets, gt_snippets)]
+    ratios = [pose_scale_ratio(p, g) for p, g in zip(pred_snippets, gt_snippets)]
+    return {"mean": float(np.mean(errs)), "std": float(np.std(errs)), "n": len(errs), "per_snippet": errs,
+            "mean_unscaled": float(np.mean(unscaled)), "std_unscaled": float(np.std(unscaled)),
+            "per_snippet_unscaled": unscaled, "scale_ratio": summary(ratios)}
