@@ -16,6 +16,10 @@ latter, bilinear sampling gives no useful gradient for far regions. Taught in ``
 
 Input sizes: any height and width that are multiples of ``2 ** n_levels`` (64 by default). Other
 sizes are padded by replication to the next multiple and the outputs cropped back, so any size works.
+
+Encoders (``DepthNet(encoder=...)``): the DispNetS one above (default, the paper's main network) or a
+ResNet-18 / ResNet-50 (:mod:`vdepth.resnet`, the paper's "Resnet 18 and Resnet 50" comparison) under
+the same decoder and disparity heads; the pose + mask network is the same for all.
 """
 from __future__ import annotations
 
@@ -27,6 +31,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 from .geometry import check_shape
+from .resnet import IMAGENET_MEAN, IMAGENET_STD, RESNET_ENCODERS, ResNetEncoder
 
 __all__ = ["DepthOutput", "PoseMaskOutput", "DepthNet", "PoseMaskNet", "disparity_to_depth_m"]
 
@@ -113,13 +118,29 @@ class DepthNet(nn.Module):
             ``"detach"`` does the same but lets no fine-scale gradient into the coarse prediction.
         coord_channel: append the normalised image row (-1 at the top, +1 at the bottom) as a fourth
             input channel, so the ground-plane prior "lower is nearer" is one weight away (not in
-            the paper; a horizontal flip leaves it unchanged).
+            the paper; a horizontal flip leaves it unchanged). DispNetS encoder only.
+        encoder: ``"dispnet"`` (the stride-2 convolution pairs above) or ``"resnet18"`` / ``"resnet50"``
+            (:class:`vdepth.resnet.ResNetEncoder`, the paper's "Resnet 18 and Resnet 50"; its five
+            feature maps, 1/2 .. 1/32, are the skips, so ``n_levels`` is 5 and inputs are padded to
+            multiples of 32). The decoder, its widths at each resolution (from ``base_channels``) and
+            the disparity heads are the same for every encoder.
+        imagenet_input: ResNet encoders only: normalise the input with ImageNet's mean and std (for
+            weights trained on ImageNet, ``vdepth.resnet.load_resnet_weights``) instead of subtracting
+            0.45. The mean and std are buffers (``input_mean``, ``input_std``), so a checkpoint carries
+            the normalisation its weights were trained with.
     """
 
     def __init__(self, max_disp: float = 0.3, init_disp: float = 0.01, base_channels: int = 32,
                  n_levels: int = 6, init_std: float = 0.0, residual: bool | str = False,
-                 coord_channel: bool = False):
+                 coord_channel: bool = False, encoder: str = "dispnet", imagenet_input: bool = False):
         super().__init__()
+        if encoder != "dispnet" and encoder not in RESNET_ENCODERS:
+            raise ValueError(f"DepthNet: encoder must be one of {['dispnet', *sorted(RESNET_ENCODERS)]}, got {encoder!r}")
+        if encoder != "dispnet" and coord_channel:
+            raise ValueError(f"DepthNet: coord_channel needs encoder='dispnet' (a ResNet's conv1 takes 3 channels), "
+                             f"got encoder={encoder!r}")
+        if encoder == "dispnet" and imagenet_input:
+            raise ValueError("DepthNet: imagenet_input applies to the ResNet encoders, got encoder='dispnet'")
         if not 0 < init_disp < max_disp:
             raise ValueError(f"DepthNet: expected 0 < init_disp < max_disp, got init_disp={init_disp}, max_disp={max_disp}")
         if n_levels < 4:
@@ -128,16 +149,27 @@ class DepthNet(nn.Module):
             raise ValueError(f"DepthNet: residual must be False, True or 'detach', got {residual!r}")
         self.max_disp, self.n_levels, self.residual = float(max_disp), int(n_levels), residual
         self.coord_channel = bool(coord_channel)
-        chans = [min(base_channels * 2 ** i, 512) for i in range(n_levels)]
-        kernels = [7, 5] + [3] * (n_levels - 2)
-        self.enc = nn.ModuleList()
-        c_prev = 4 if self.coord_channel else 3
-        for c, k in zip(chans, kernels):
-            self.enc.append(nn.Sequential(_conv_bn(c_prev, c, k, stride=2), _conv_bn(c, c, k)))
-            c_prev = c
-        # Decoder level j (from deepest) up-samples to the resolution of encoder stage n-2-j (or the input).
+        self.encoder_name = encoder
+        if encoder == "dispnet":
+            chans = [min(base_channels * 2 ** i, 512) for i in range(n_levels)]
+            kernels = [7, 5] + [3] * (n_levels - 2)
+            self.enc = nn.ModuleList()
+            c_prev = 4 if self.coord_channel else 3
+            for c, k in zip(chans, kernels):
+                self.enc.append(nn.Sequential(_conv_bn(c_prev, c, k, stride=2), _conv_bn(c, c, k)))
+                c_prev = c
+        else:
+            self.encoder = ResNetEncoder(encoder)
+            chans, self.n_levels = list(self.encoder.channels), len(self.encoder.channels)
+            mean, std = (IMAGENET_MEAN, IMAGENET_STD) if imagenet_input else ((0.45,) * 3, (1.0,) * 3)
+            self.register_buffer("input_mean", torch.tensor(mean).view(1, 3, 1, 1))
+            self.register_buffer("input_std", torch.tensor(std).view(1, 3, 1, 1))
+        n_levels = self.n_levels
+        # Decoder level j (from deepest) up-samples to the resolution of encoder stage n-2-j (or the input);
+        # its width at resolution 1/2^r is DispNetS's: min(base 2^(r-1), 512), and max(base / 2, 8) at r = 0.
         self.up, self.iconv, self.pred = nn.ModuleList(), nn.ModuleList(), nn.ModuleList()
-        dec_chans = [chans[i - 1] if i > 0 else max(base_channels // 2, 8) for i in range(n_levels)][::-1]
+        dec_chans = [min(base_channels * 2 ** (i - 1), 512) if i > 0 else max(base_channels // 2, 8)
+                     for i in range(n_levels)][::-1]
         c_in = chans[-1]
         for j, c in enumerate(dec_chans):
             skip = chans[n_levels - 2 - j] if j < n_levels - 1 else 0
@@ -157,15 +189,19 @@ class DepthNet(nn.Module):
     def forward(self, img: torch.Tensor) -> DepthOutput:
         check_shape("img", img, ("B", 3, "H", "W"))
         x, H, W = _pad_to_multiple(img, 2 ** self.n_levels)
-        x = x - 0.45  # centre the [0, 1] input
-        if self.coord_channel:
-            rows = torch.linspace(-1.0, 1.0, H, device=x.device, dtype=x.dtype).view(1, 1, H, 1)
-            rows = F.pad(rows, (0, 0, 0, x.shape[-2] - H), mode="replicate")
-            x = torch.cat([x, rows.expand(x.shape[0], 1, x.shape[-2], x.shape[-1])], dim=1)
-        feats = []
-        for stage in self.enc:
-            x = stage(x)
-            feats.append(x)
+        if self.encoder_name == "dispnet":
+            x = x - 0.45  # centre the [0, 1] input
+            if self.coord_channel:
+                rows = torch.linspace(-1.0, 1.0, H, device=x.device, dtype=x.dtype).view(1, 1, H, 1)
+                rows = F.pad(rows, (0, 0, 0, x.shape[-2] - H), mode="replicate")
+                x = torch.cat([x, rows.expand(x.shape[0], 1, x.shape[-2], x.shape[-1])], dim=1)
+            feats = []
+            for stage in self.enc:
+                x = stage(x)
+                feats.append(x)
+        else:
+            feats = self.encoder((x - self.input_mean.to(x.dtype)) / self.input_std.to(x.dtype))
+            x = feats[-1]
         outs: list[torch.Tensor] = []
         disp, logit = None, None
         for j, (up, iconv) in enumerate(zip(self.up, self.iconv)):

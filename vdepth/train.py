@@ -60,6 +60,7 @@ from torch.utils.data.distributed import DistributedSampler
 
 from .losses import LossConfig, photometric_error, stereo_appearance, total
 from .nets import DepthNet, DepthOutput, PoseMaskNet, PoseMaskOutput, disparity_to_depth_m
+from .resnet import load_resnet_weights
 from .geometry import pose_vec2mat
 from .warp import inverse_warp
 from .atomic import atomic_path, atomic_write_text
@@ -160,9 +161,16 @@ class ModelConfig:
     residual: str = "none"           # "none": DispNetS heads (the paper); "detach"/"full": finer scales refine the up-sampled coarser logits (see nets.DepthNet)
     coord_channel: bool = False      # feed the normalised image row as a 4th input channel (not in the paper; see nets.DepthNet)
     init_checkpoint: str = ""        # start from this checkpoint's weights (its moving average when it has one), e.g. a synthetic-world run; "" = random init; a resume ignores it
+    encoder: str = "dispnet"         # DepthNet encoder: "dispnet" (the paper's DispNetS), "resnet18" or "resnet50" (vdepth.resnet; same decoder and heads; n_levels is then 5)
+    encoder_weights: str = ""        # ResNet only: a torchvision ImageNet state dict (.pth) loaded into the encoder at the start of a run, input ImageNet-normalised; "" = from scratch
 
     def __post_init__(self):
         _check("model", base_channels=(self.base_channels, 1), n_levels=(self.n_levels, 4))
+        _check_choice("model.encoder", self.encoder, ("dispnet", "resnet18", "resnet50"))
+        if self.encoder == "dispnet" and self.encoder_weights:
+            raise ValueError("model.encoder_weights: ImageNet weights need a ResNet model.encoder, got 'dispnet'")
+        if self.encoder != "dispnet" and self.coord_channel:
+            raise ValueError(f"model.coord_channel: needs model.encoder = 'dispnet', got {self.encoder!r}")
         if not 0.0 < self.init_disp < self.max_disp:
             raise ValueError(f"model: expected 0 < init_disp < max_disp, got init_disp={self.init_disp}, "
                              f"max_disp={self.max_disp}")
@@ -718,7 +726,8 @@ def _build_depth_net(cfg: Config) -> DepthNet:
     if residual is None:
         raise ConfigError(f"model.residual: expected 'none', 'full' or 'detach', got {m.residual!r}")
     return DepthNet(max_disp=m.max_disp, init_disp=m.init_disp, base_channels=m.base_channels, n_levels=m.n_levels,
-                    residual=residual, coord_channel=m.coord_channel)
+                    residual=residual, coord_channel=m.coord_channel, encoder=m.encoder,
+                    imagenet_input=bool(m.encoder_weights))
 
 
 def build_models(cfg: Config) -> tuple[DepthNet, PoseMaskNet | None]:
@@ -733,7 +742,7 @@ def build_models(cfg: Config) -> tuple[DepthNet, PoseMaskNet | None]:
 
 
 # what the weights mean: the layers (base_channels, n_levels, residual, coord_channel) and the output's scale (max_disp)
-_ARCHITECTURE_FIELDS = ("base_channels", "n_levels", "residual", "coord_channel", "max_disp")
+_ARCHITECTURE_FIELDS = ("base_channels", "n_levels", "residual", "coord_channel", "max_disp", "encoder")
 
 
 def init_from_checkpoint(depth_net: DepthNet, pose_net: PoseMaskNet | None, path: str | os.PathLike,
@@ -1262,6 +1271,8 @@ def fit(config: Config, *, resume: str | bool | None = None, train_dataset: Data
             holdout_loader = DataLoader(holdout_dataset, batch_size=max(1, local_batch), shuffle=False)
 
         depth_net, pose_net = build_models(cfg)
+        if cfg.model.encoder_weights and _resolve_resume(resume, out_dir) is None:  # ImageNet start (vdepth.resnet)
+            load_resnet_weights(depth_net.encoder, _expand_path(cfg.model.encoder_weights, "model.encoder_weights"))
         init_record = None
         if cfg.model.init_checkpoint and _resolve_resume(resume, out_dir) is None:
             init_record = init_from_checkpoint(
