@@ -5,6 +5,7 @@
     python bench/train_step.py --height 256 --width 512 --config configs/paper_kitti.toml --device cuda --bf16
     python bench/train_step.py ... --breakdown      # + ms of depth fwd / pose fwd / loss / backward / Adam
     python bench/train_step.py ... --profile        # + the 15 most expensive ops (torch.profiler), one line each
+    python bench/train_step.py --height 64 --width 192 --threads 1 --encoder resnet18   # DepthNet on a ResNet encoder
 
 The networks and loss are the ones ``vdepth.train.fit`` runs (``build_models``, ``losses.total``),
 configured from ``--config`` and ``--set section.key=value``. Peak memory: ``torch.cuda.max_memory_allocated``
@@ -68,6 +69,8 @@ def main(argv=None) -> int:
     p.add_argument("--config", default=None, help="TOML preset for model/loss settings (default: Config())")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
     p.add_argument("--base-channels", type=int, default=None, help="model.base_channels (default: the config's)")
+    p.add_argument("--encoder", choices=["dispnet", "resnet18", "resnet50"], default=None,
+                   help="model.encoder (default: the config's)")
     p.add_argument("--threads", type=int, default=0, help="torch.set_num_threads (0: PyTorch's default)")
     p.add_argument("--bf16", action="store_true", help="networks under bf16 autocast (CUDA)")
     p.add_argument("--channels-last", action="store_true")
@@ -80,6 +83,8 @@ def main(argv=None) -> int:
     overrides = [*LOSSES[args.loss], *args.overrides]
     if args.base_channels is not None:
         overrides.append(f"model.base_channels={args.base_channels}")
+    if args.encoder is not None:
+        overrides.append(f"model.encoder={args.encoder}")
     cfg = train.load_config(args.config, overrides)
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -140,7 +145,9 @@ def main(argv=None) -> int:
     mem_key, mem = peak_memory_mb(device)
     record = {"bench": "train_step", "device": str(device), "height": args.height, "width": args.width,
               "batch": args.batch, "loss": args.loss, "scale_mode": cfg.loss.scale_mode,
-              "base_channels": cfg.model.base_channels, "bf16": bf16, "channels_last": args.channels_last,
+              "base_channels": cfg.model.base_channels, "encoder": cfg.model.encoder,
+              "depth_params": sum(p.numel() for p in depth_net.parameters()),
+              "pose_params": sum(p.numel() for p in pose_net.parameters()) if pose_net is not None else 0, "bf16": bf16, "channels_last": args.channels_last,
               "threads": torch.get_num_threads(), "steps": args.steps,
               "ms_per_step": round(statistics.median(times), 1), "ms_min": round(min(times), 1),
               "ms_mean": round(statistics.mean(times), 1),
