@@ -710,7 +710,10 @@ def load_for_inference(checkpoint, device=None, height=None, width=None):
 def add_cli_arguments(parser: argparse.ArgumentParser) -> None:
     """Arguments of ``vdepth evaluate``."""
     parser.add_argument("--checkpoint", required=True, help="checkpoint (.pt) written by vdepth train")
-    parser.add_argument("--data", required=True, help="KITTI-layout root (real KITTI raw or the synthetic world)")
+    parser.add_argument("--data", default=None, help="KITTI-layout root (real KITTI raw or the synthetic world); required unless --make3d")
+    parser.add_argument("--make3d", default=None, metavar="DIR",
+                        help="instead of KITTI: the cross-dataset test on the Make3D pairs in DIR (vdepth.make3d_eval)")
+    parser.add_argument("--figure", default=None, metavar="PNG", help="with --make3d: photograph / predicted / laser depth figure")
     parser.add_argument("--drives", nargs="+", default=None, help="drive names to evaluate (default: all with ground truth)")
     parser.add_argument("--split", default=None,
                         help="split file of 'date/drive frame side' lines, or a name in $VDEPTH_SPLITS_DIR "
@@ -790,11 +793,18 @@ def run_cli(args: argparse.Namespace) -> int:
     if args.median_scaling and args.metric_only:
         print("vdepth evaluate: --median-scaling and --metric-only exclude each other", file=sys.stderr)
         return 2
+    if args.make3d is None and (args.data is None or args.figure):
+        print("vdepth evaluate: needs --data ROOT (or --make3d DIR); --figure applies to --make3d", file=sys.stderr)
+        return 2
     try:
         net, config, height, width = load_for_inference(args.checkpoint, args.device, args.height, args.width)
     except ValueError as exc:
         print(f"vdepth evaluate: {exc}", file=sys.stderr)
         return 2
+    if args.make3d is not None:
+        from .make3d_eval import run_make3d_cli
+
+        return run_make3d_cli(args, net, int(height), int(width))
     if args.reference == "sgbm":
         try:
             result = _run_against_sgbm(args, net, int(height), int(width))

@@ -30,6 +30,7 @@ __all__ = [
     "read_train_log",
     "plot_loss_curves",
     "plot_metric_bars",
+    "plot_make3d",
     "save_figure",
 ]
 
@@ -304,6 +305,36 @@ def plot_metric_bars(labels: Sequence[str], values: dict[str, Sequence[float | N
     ax.grid(True, axis="y", alpha=0.3)
     ax.legend(fontsize=6)
     fig.tight_layout()
+    return fig
+
+
+def plot_make3d(examples: Sequence[dict], vmax: float | None = None, panel_width: float = 2.6, dpi: int = 80,
+                cmap: str = "magma_r") -> Figure:
+    """The paper's Fig. 7 layout: one row per Make3D image -- photograph, predicted depth, laser depth --
+    the two depths on one colour scale with a colour bar in metres (near bright, far dark).
+
+    ``examples``: dicts of ``image`` (H x W x 3), ``pred_depth`` and ``gt_depth`` (metres, any
+    resolution: both are drawn over the photograph's extent), optionally ``name``, e.g. the
+    ``examples`` of :func:`vdepth.make3d_eval.evaluate_make3d`. ``vmax`` defaults, per row, to the 95th
+    percentile of the laser depth (Make3D caps it at 80 m).
+    """
+    if not examples:
+        raise ValueError("plot_make3d: no examples given")
+    h, w = np.asarray(examples[0]["image"]).shape[:2]
+    fig = Figure(figsize=(3 * panel_width + 0.8, len(examples) * (panel_width * h / w + 0.35)), dpi=dpi)
+    axes = fig.subplots(len(examples), 3, squeeze=False)
+    for row, ex in zip(axes, examples):
+        image = _as_rgb_image(ex["image"])
+        pred, gt = _as_map(ex["pred_depth"], "pred_depth"), _as_map(ex["gt_depth"], "gt_depth")
+        hi = vmax if vmax is not None else float(np.percentile(gt[np.isfinite(gt) & (gt > 0)], 95))
+        extent = (0, image.shape[1], image.shape[0], 0)
+        row[0].imshow(image, extent=extent)
+        for ax, depth in ((row[1], pred), (row[2], gt)):
+            shown = ax.imshow(depth, cmap=cmap, vmin=0.0, vmax=hi, extent=extent, interpolation="nearest")
+        fig.colorbar(shown, ax=list(row[1:]), fraction=0.04, pad=0.02).set_label("depth (m)", fontsize=7)
+        for ax, title in zip(row, (ex.get("name", "photograph"), "predicted (median-scaled)", "laser")):
+            ax.set_axis_off()
+            ax.set_title(title, fontsize=7)
     return fig
 
 
