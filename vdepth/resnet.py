@@ -14,7 +14,6 @@ with :attr:`ResNetEncoder.channels` channels (ResNet-18: 64, 64, 128, 256, 512; 
 512, 1024, 2048). Inputs whose sides are multiples of 32 give exact halvings; ``DepthNet`` pads
 other sizes. ImageNet weights expect ImageNet-normalised input (``IMAGENET_MEAN``, ``IMAGENET_STD``
 on RGB in [0, 1]); ``DepthNet`` applies that normalisation when it is built with ``imagenet_input``.
-Taught in ``05_training``.
 """
 from __future__ import annotations
 

@@ -94,6 +94,7 @@ class DataConfig:
     """Where the snippets come from (``vdepth.data.snippets.SnippetDataset``) and at which size."""
 
     root: str = "synthetic"          # KITTI-layout root ("$VDEPTH_KITTI_ROOT" is expanded) or "synthetic" (a world made by vdepth.synthetic.make_world)
+    dataset: str = "kitti"           # layout of root: "kitti" (KITTI raw, or the synthetic world) or "cityscapes" (vdepth.data.cityscapes: its train / val sequences; train_drives / val_drives name cities)
     train_split: str = ""            # split file ("$VDEPTH_SPLITS_DIR/eigen_zhou_train_files.txt"): train on the snippets whose target it lists; "" = none
     val_split: str = ""              # split file of the validation targets; "" = use val_drives / val_fraction
     train_drives: list[str] = field(default_factory=list)  # drive names to train on; [] = the split's drives, else every drive with a right camera not in val_drives
@@ -130,6 +131,9 @@ class DataConfig:
                synthetic_drives=(self.synthetic_drives, 1),
                synthetic_frames=(self.synthetic_frames, 3))
         _check_choice("data.on_error", self.on_error, ("raise", "skip"))
+        _check_choice("data.dataset", self.dataset, ("kitti", "cityscapes"))
+        if self.dataset == "cityscapes" and self.root == "synthetic":
+            raise ValueError("data.dataset: 'cityscapes' needs data.root to be a Cityscapes root, got 'synthetic'")
         if not 0.0 <= self.val_fraction < 1.0:
             raise ValueError(f"data.val_fraction: expected a fraction in [0, 1), got {self.val_fraction}")
         if not 0.0 <= self.zoom_prob <= 1.0 or self.zoom_max < 1.0:
@@ -574,6 +578,18 @@ def build_datasets(cfg: Config) -> tuple[Dataset, Dataset | None]:
     from .data.snippets import SnippetDataset
 
     d = cfg.data
+    augment = None
+    if d.augment:  # occluders only where eq. 2-3 can supervise them
+        augment = Augment(zoom_prob=d.zoom_prob, zoom=(1.0, d.zoom_max), camera_height_m=d.camera_height_m,
+                          occluder_prob=d.occluder_prob if cfg.loss.use_stereo else 0.0,
+                          occluder_plain_prob=d.occluder_plain_prob, occluders_max=d.occluders_max)
+    stereo_hints = cfg.loss.use_stereo and cfg.loss.hint_weight > 0  # vdepth.data.hints, on the training pairs only
+    if d.dataset == "cityscapes":  # pretraining on Cityscapes' sequences (vdepth.data.cityscapes)
+        from .data.cityscapes import cityscapes_datasets
+
+        train, val = cityscapes_datasets(_expand_path(d.root, "data.root"), d, augment=augment,
+                                         stereo_hints=stereo_hints, seed=cfg.runtime.seed)
+        return train, None if val is None else _even_subset(val, d.val_max_snippets)
     root = _synthetic_root(cfg) if d.root == "synthetic" else _expand_path(d.root, "data.root")
     drives = find_drives(root)
     by_name = {dr.name: dr for dr in drives}
@@ -595,12 +611,6 @@ def build_datasets(cfg: Config) -> tuple[Dataset, Dataset | None]:
         val_keys = {v.strip("/").split("/")[-1] for v in val_drives}
         train_drives = [dr.name for dr in drives if dr.has_right and dr.name not in val_keys]
     static = _expand_path(d.static_frames, "data.static_frames") if d.static_frames else None
-    augment = None
-    if d.augment:  # occluders only where eq. 2-3 can supervise them
-        augment = Augment(zoom_prob=d.zoom_prob, zoom=(1.0, d.zoom_max), camera_height_m=d.camera_height_m,
-                          occluder_prob=d.occluder_prob if cfg.loss.use_stereo else 0.0,
-                          occluder_plain_prob=d.occluder_plain_prob, occluders_max=d.occluders_max)
-    stereo_hints = cfg.loss.use_stereo and cfg.loss.hint_weight > 0  # vdepth.data.hints, on the training pairs only
     train = SnippetDataset(root, drives=train_drives, static_frames=static, min_motion=d.min_motion,
                            train_fraction=d.train_fraction, seed=cfg.runtime.seed, augment=augment,
                            stereo_hints=stereo_hints, **common)

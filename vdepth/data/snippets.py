@@ -149,10 +149,7 @@ class SnippetDataset(Dataset):
         self._need_right_srcs = bool(augment is not None and augment.needs_right_sources)
 
         self.drives = self._select_drives(drives)
-        self.calibs: dict[str, KittiCalib] = {}
-        for d in self.drives:
-            if d.date not in self.calibs:
-                self.calibs[d.date] = read_calib(Path(self.root) / d.date)
+        self.calibs: dict[str, KittiCalib] = self._read_calibs()
         self.has_gt = any(d.has_gt for d in self.drives)
 
         snippets = [(di, ids) for di, d in enumerate(self.drives) for ids in snippets_of_drive(d, snippet_length)]
@@ -187,6 +184,18 @@ class SnippetDataset(Dataset):
             raise ValueError(f"{self.root}: no snippets left ({self.report()})")
 
     # ---------------------------------------------------------------------------------- setup
+    # A reader of another layout (vdepth.data.cityscapes) overrides _select_drives, _read_calibs, _calib,
+    # _image_path and _read_raw; items, filters, caching and augmentation are shared.
+    def _read_calibs(self) -> dict:
+        """The calibration of every drive's date folder, by date."""
+        return {d.date: read_calib(Path(self.root) / d.date) for d in self.drives}
+
+    def _calib(self, drive: Drive) -> KittiCalib:
+        return self.calibs[drive.date]
+
+    def _image_path(self, drive: Drive, fid: str, cam: int) -> str:
+        return camera_path(drive, fid, cam)
+
     def _select_drives(self, names) -> list[Drive]:
         all_drives = find_drives(self.root)
         if names is None:
@@ -223,7 +232,7 @@ class SnippetDataset(Dataset):
         for di, ids in snippets:
             d = self.drives[di]
             have = set(d.right_frames)
-            lacking = [camera_path(d, i, 3) for i in self._needed_right(ids) if i not in have]
+            lacking = [self._image_path(d, i, 3) for i in self._needed_right(ids) if i not in have]
             if lacking:
                 missing.extend(p for p in lacking if p not in missing)
                 self.skipped.append((self._describe(di, ids), f"missing right frame {lacking[0]}"))
@@ -257,16 +266,23 @@ class SnippetDataset(Dataset):
 
     # ---------------------------------------------------------------------------------- frames
     def _expected_size(self, drive: Drive, cam: int) -> tuple[int, int]:
-        calib = self.calibs[drive.date]
+        calib = self._calib(drive)
         if cam == 3 and calib.image_size_hw_03:
             return calib.image_size_hw_03
         return calib.image_size_hw
 
     def _frame(self, drive: Drive, fid: str, cam: int) -> np.ndarray:
-        path = camera_path(drive, fid, cam)
+        path = self._image_path(drive, fid, cam)
         img = self._frames.get(path)
         if img is not None:
             return img
+        img = resize_image(self._read_raw(path, drive, cam), self.height, self.width)
+        if self.cache:
+            self._frames[path] = img
+        return img
+
+    def _read_raw(self, path: str, drive: Drive, cam: int) -> np.ndarray:
+        """The frame at ``path`` as stored (H0 x W0 x 3 uint8), checked against the calibration's size."""
         try:
             raw = read_image_uint8(path)
         except FileNotFoundError as e:
@@ -275,14 +291,11 @@ class SnippetDataset(Dataset):
             raise SnippetError(str(e)) from None
         want = self._expected_size(drive, cam)
         if raw.shape[:2] != want:
-            key = "S_rect_03" if cam == 3 and self.calibs[drive.date].image_size_hw_03 else "S_rect_02"
+            key = "S_rect_03" if cam == 3 and self._calib(drive).image_size_hw_03 else "S_rect_02"
             raise SnippetError(f"{path}: image is {raw.shape[1]}x{raw.shape[0]} but {key} of "
                                f"{Path(self.root) / drive.date / 'calib_cam_to_cam.txt'} says "
                                f"{want[1]}x{want[0]} (cameras of different sizes?)")
-        img = resize_image(raw, self.height, self.width)
-        if self.cache:
-            self._frames[path] = img
-        return img
+        return raw
 
     def _load_snippet_frames(self, di: int, ids: Sequence[str]):
         d = self.drives[di]
@@ -290,7 +303,7 @@ class SnippetDataset(Dataset):
         mid = len(ids) // 2
         right_ids = self._needed_right(ids)
         right = {i: self._frame(d, i, 3) for i in right_ids}
-        tgt_path, right_path = camera_path(d, ids[mid], 2), camera_path(d, ids[mid], 3)
+        tgt_path, right_path = self._image_path(d, ids[mid], 2), self._image_path(d, ids[mid], 3)
         if self._expected_size(d, 2) != self._expected_size(d, 3):
             raise SnippetError(f"{right_path} and {tgt_path}: left and right cameras disagree in size "
                                f"({self._expected_size(d, 3)} vs {self._expected_size(d, 2)})")
@@ -317,13 +330,13 @@ class SnippetDataset(Dataset):
 
     def intrinsics(self, drive: Drive) -> torch.Tensor:
         """``K`` (3x3 float32) of camera 02 of ``drive`` scaled to the dataset's ``height x width``."""
-        calib = self.calibs[drive.date]
+        calib = self._calib(drive)
         H0, W0 = calib.image_size_hw
         K = torch.from_numpy(calib.K_02)
         return scale_intrinsics(K, self.width / W0, self.height / H0).float()
 
     def _gt(self, drive: Drive, fid: str, cam: int) -> torch.Tensor:
-        calib = self.calibs[drive.date]
+        calib = self._calib(drive)
         depth = load_gt_depth(drive, fid, calib, cam=cam)
         if depth is None:
             depth = np.zeros(self._expected_size(drive, cam), dtype=np.float32)
@@ -342,7 +355,7 @@ class SnippetDataset(Dataset):
             "srcs": _stack_tensor([f for j, f in enumerate(left) if j != mid]),
             "right": _to_tensor(right[ids[mid]]),
             "K": K,
-            "baseline": torch.tensor(self.calibs[d.date].baseline_m, dtype=torch.float32),
+            "baseline": torch.tensor(self._calib(d).baseline_m, dtype=torch.float32),
             "focal": K[0, 0].clone(),
         }
         if self.has_gt:
