@@ -751,7 +751,7 @@ def build_models(cfg: Config) -> tuple[DepthNet, PoseMaskNet | None]:
     return depth_net, pose_net
 
 
-# what the weights mean: the layers (base_channels, n_levels, residual, coord_channel) and the output's scale (max_disp)
+# what the weights mean: the layers (base_channels, n_levels, residual, coord_channel, encoder) and the output's scale (max_disp)
 _ARCHITECTURE_FIELDS = ("base_channels", "n_levels", "residual", "coord_channel", "max_disp", "encoder")
 
 
