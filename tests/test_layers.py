@@ -22,18 +22,19 @@ PACKAGE = "vdepth"
 LAYERS: list[tuple[str, list[str]]] = [
     ("foundations: numpy and torch helpers, no networks",
      ["vdepth", "vdepth.atomic", "vdepth.geometry", "vdepth.image", "vdepth.metrics", "vdepth.viz"]),
-    ("sampling and networks", ["vdepth.warp", "vdepth.nets"]),
+    ("sampling and networks", ["vdepth.warp", "vdepth.resnet", "vdepth.nets"]),
     ("losses", ["vdepth.losses"]),
     ("data", ["vdepth.data", "vdepth.data.augment", "vdepth.data.download", "vdepth.data.hints", "vdepth.data.kitti",
               "vdepth.data.occluder", "vdepth.data.poses", "vdepth.data.prepare", "vdepth.data.sgbm", "vdepth.data.snippets",
-              "vdepth.data.splits",
+              "vdepth.data.splits", "vdepth.data.mat5", "vdepth.data.make3d", "vdepth.data.cityscapes",
               # the synthetic world, as one module or as the package it is being split into
               "vdepth.synthetic", "vdepth.synthetic.*"]),
     ("a run's description and its files", ["vdepth.config", "vdepth.models", "vdepth.checkpoint"]),
     ("training", ["vdepth.training", "vdepth.training.datasets", "vdepth.training.distributed",
                   "vdepth.training.ema", "vdepth.training.logs", "vdepth.training.step",
                   "vdepth.training.validation", "vdepth.train"]),
-    ("using a trained model", ["vdepth.inference", "vdepth.evaluate", "vdepth.predict", "vdepth.stereo_reference"]),
+    ("using a trained model", ["vdepth.inference", "vdepth.evaluate", "vdepth.predict", "vdepth.stereo_reference",
+                               "vdepth.make3d_eval"]),
     ("jobs a user starts", ["vdepth.runs", "vdepth.demo_report", "vdepth.demo", "vdepth.ablate", "vdepth.cli"]),
 ]
 

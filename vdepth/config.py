@@ -45,6 +45,7 @@ class DataConfig:
     """Where the snippets come from (``vdepth.data.snippets.SnippetDataset``) and at which size."""
 
     root: str = "synthetic"          # KITTI-layout root ("$VDEPTH_KITTI_ROOT" is expanded) or "synthetic" (a world made by vdepth.synthetic.make_world)
+    dataset: str = "kitti"           # layout of root: "kitti" (KITTI raw, or the synthetic world) or "cityscapes" (vdepth.data.cityscapes: its train / val sequences; train_drives / val_drives name cities)
     train_split: str = ""            # split file ("$VDEPTH_SPLITS_DIR/eigen_zhou_train_files.txt"): train on the snippets whose target it lists; "" = none
     val_split: str = ""              # split file of the validation targets; "" = use val_drives / val_fraction
     train_drives: list[str] = field(default_factory=list)  # drive names to train on; [] = the split's drives, else every drive with a right camera not in val_drives
@@ -81,6 +82,9 @@ class DataConfig:
                synthetic_drives=(self.synthetic_drives, 1),
                synthetic_frames=(self.synthetic_frames, 3))
         _check_choice("data.on_error", self.on_error, ("raise", "skip"))
+        _check_choice("data.dataset", self.dataset, ("kitti", "cityscapes"))
+        if self.dataset == "cityscapes" and self.root == "synthetic":
+            raise ValueError("data.dataset: 'cityscapes' needs data.root to be a Cityscapes root, got 'synthetic'")
         if not 0.0 <= self.val_fraction < 1.0:
             raise ValueError(f"data.val_fraction: expected a fraction in [0, 1), got {self.val_fraction}")
         if not 0.0 <= self.zoom_prob <= 1.0 or self.zoom_max < 1.0:
@@ -112,9 +116,16 @@ class ModelConfig:
     residual: str = "none"           # "none": DispNetS heads (the paper); "detach"/"full": finer scales refine the up-sampled coarser logits (see nets.DepthNet)
     coord_channel: bool = False      # feed the normalised image row as a 4th input channel (not in the paper; see nets.DepthNet)
     init_checkpoint: str = ""        # start from this checkpoint's weights (its moving average when it has one), e.g. a synthetic-world run; "" = random init; a resume ignores it
+    encoder: str = "dispnet"         # DepthNet encoder: "dispnet" (the paper's DispNetS), "resnet18" or "resnet50" (vdepth.resnet; same decoder and heads; n_levels is then 5)
+    encoder_weights: str = ""        # ResNet only: a torchvision ImageNet state dict (.pth) loaded into the encoder at the start of a run, input ImageNet-normalised; "" = from scratch
 
     def __post_init__(self):
         _check("model", base_channels=(self.base_channels, 1), n_levels=(self.n_levels, 4))
+        _check_choice("model.encoder", self.encoder, ("dispnet", "resnet18", "resnet50"))
+        if self.encoder == "dispnet" and self.encoder_weights:
+            raise ValueError("model.encoder_weights: ImageNet weights need a ResNet model.encoder, got 'dispnet'")
+        if self.encoder != "dispnet" and self.coord_channel:
+            raise ValueError(f"model.coord_channel: needs model.encoder = 'dispnet', got {self.encoder!r}")
         if not 0.0 < self.init_disp < self.max_disp:
             raise ValueError(f"model: expected 0 < init_disp < max_disp, got init_disp={self.init_disp}, "
                              f"max_disp={self.max_disp}")

@@ -13,7 +13,6 @@ used to define are re-exported here, so ``from vdepth.evaluate import depth_metr
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import sys
 from pathlib import Path
@@ -22,7 +21,7 @@ from typing import Iterable, Sequence
 import numpy as np
 import torch
 
-from .atomic import atomic_write_text
+from .atomic import write_json_atomic
 from .image import resize_image
 from .inference import (DEFAULT_POST_PROCESS, POST_PROCESS_MODES, config_input_size, disparity_to_gt_depth,
                         flip_blend_masks, image_tensor, load_for_inference, net_device_dtype, predict_disparity,
@@ -302,15 +301,13 @@ def format_table(mean: dict, markdown: bool = False) -> str:
     return "\n".join([fmt.format(*heads)] + [fmt.format(*r) for r in rows])
 
 
-def write_json_atomic(obj, path) -> None:
-    """Write ``obj`` as indented JSON to ``path`` atomically."""
-    atomic_write_text(path, json.dumps(obj, indent=1) + "\n")
-
-
 def add_cli_arguments(parser: argparse.ArgumentParser) -> None:
     """Arguments of ``vdepth evaluate``."""
     parser.add_argument("--checkpoint", required=True, help="checkpoint (.pt) written by vdepth train")
-    parser.add_argument("--data", required=True, help="KITTI-layout root (real KITTI raw or the synthetic world)")
+    parser.add_argument("--data", default=None, help="KITTI-layout root (real KITTI raw or the synthetic world); required unless --make3d")
+    parser.add_argument("--make3d", default=None, metavar="DIR",
+                        help="instead of KITTI: the cross-dataset test on the Make3D pairs in DIR (vdepth.make3d_eval)")
+    parser.add_argument("--figure", default=None, metavar="PNG", help="with --make3d: photograph / predicted / laser depth figure")
     parser.add_argument("--drives", nargs="+", default=None, help="drive names to evaluate (default: all with ground truth)")
     parser.add_argument("--split", default=None,
                         help="split file of 'date/drive frame side' lines, or a name in $VDEPTH_SPLITS_DIR "
@@ -390,11 +387,18 @@ def run_cli(args: argparse.Namespace) -> int:
     if args.median_scaling and args.metric_only:
         print("vdepth evaluate: --median-scaling and --metric-only exclude each other", file=sys.stderr)
         return 2
+    if args.make3d is None and (args.data is None or args.figure):
+        print("vdepth evaluate: needs --data ROOT (or --make3d DIR); --figure applies to --make3d", file=sys.stderr)
+        return 2
     try:
         net, config, height, width = load_for_inference(args.checkpoint, args.device, args.height, args.width)
     except ValueError as exc:
         print(f"vdepth evaluate: {exc}", file=sys.stderr)
         return 2
+    if args.make3d is not None:
+        from .make3d_eval import run_make3d_cli
+
+        return run_make3d_cli(args, net, int(height), int(width))
     if args.reference == "sgbm":
         try:
             result = _run_against_sgbm(args, net, int(height), int(width))

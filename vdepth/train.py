@@ -59,6 +59,7 @@ from .checkpoint import (RunCounters, TrainingState, atomic_save, inference_stat
 from .config import (Config, ConfigError, DataConfig, ModelConfig, OptimConfig, RuntimeConfig, apply_overrides,
                      config_from_dict, config_to_toml, expand_path, load_config)
 from .models import build_models
+from .resnet import load_resnet_weights
 from .training.datasets import Loaders, build_datasets, build_holdout_dataset, holdout_frames_by_drive, make_loaders
 from .training.distributed import barrier, init_distributed, rank, select_device, world_size
 from .training.ema import build_ema
@@ -261,6 +262,8 @@ def _build_training(cfg: Config, device: torch.device, world: int, init: bool):
     if cfg.model.init_checkpoint and init:
         init_record = init_from_checkpoint(
             depth_net, pose_net, expand_path(cfg.model.init_checkpoint, "model.init_checkpoint"), cfg.model)
+    if cfg.model.encoder_weights and init:  # an ImageNet start of a ResNet encoder (vdepth.resnet)
+        load_resnet_weights(depth_net.encoder, expand_path(cfg.model.encoder_weights, "model.encoder_weights"))
     params = list(depth_net.parameters()) + (list(pose_net.parameters()) if pose_net is not None else [])
     module = TrainModule(depth_net, pose_net, cfg.loss, rt.bf16_autocast and device.type == "cuda", rt.channels_last)
     if rt.sync_batchnorm and world > 1:

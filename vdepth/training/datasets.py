@@ -176,6 +176,18 @@ def build_datasets(cfg: Config) -> tuple[Dataset, Dataset | None]:
     from ..data.snippets import SnippetDataset
 
     d = cfg.data
+    augment = None
+    if d.augment:  # occluders only where eq. 2-3 can supervise them
+        augment = Augment(zoom_prob=d.zoom_prob, zoom=(1.0, d.zoom_max), camera_height_m=d.camera_height_m,
+                          occluder_prob=d.occluder_prob if cfg.loss.use_stereo else 0.0,
+                          occluder_plain_prob=d.occluder_plain_prob, occluders_max=d.occluders_max)
+    stereo_hints = cfg.loss.use_stereo and cfg.loss.hint_weight > 0  # vdepth.data.hints, on the training pairs only
+    if d.dataset == "cityscapes":  # pretraining on Cityscapes' sequences (vdepth.data.cityscapes)
+        from ..data.cityscapes import cityscapes_datasets
+
+        train, val = cityscapes_datasets(expand_path(d.root, "data.root"), d, augment=augment,
+                                         stereo_hints=stereo_hints, seed=cfg.runtime.seed)
+        return train, None if val is None else _even_subset(val, d.val_max_snippets)
     root = _synthetic_root(cfg) if d.root == "synthetic" else expand_path(d.root, "data.root")
     drives = find_drives(root)
     by_name = {dr.name: dr for dr in drives}
@@ -197,12 +209,6 @@ def build_datasets(cfg: Config) -> tuple[Dataset, Dataset | None]:
         val_keys = {v.strip("/").split("/")[-1] for v in val_drives}
         train_drives = [dr.name for dr in drives if dr.has_right and dr.name not in val_keys]
     static = expand_path(d.static_frames, "data.static_frames") if d.static_frames else None
-    augment = None
-    if d.augment:  # occluders only where eq. 2-3 can supervise them
-        augment = Augment(zoom_prob=d.zoom_prob, zoom=(1.0, d.zoom_max), camera_height_m=d.camera_height_m,
-                          occluder_prob=d.occluder_prob if cfg.loss.use_stereo else 0.0,
-                          occluder_plain_prob=d.occluder_plain_prob, occluders_max=d.occluders_max)
-    stereo_hints = cfg.loss.use_stereo and cfg.loss.hint_weight > 0  # vdepth.data.hints, on the training pairs only
     train = SnippetDataset(root, drives=train_drives, static_frames=static, min_motion=d.min_motion,
                            train_fraction=d.train_fraction, seed=cfg.runtime.seed, augment=augment,
                            stereo_hints=stereo_hints, **common)
