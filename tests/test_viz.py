@@ -79,7 +79,13 @@ def test_depth_panels_and_figure(tmp_path):
     with pytest.raises(ValueError, match="one shape"):
         viz.depth_panels(image, pred, gt[:20])
     fig = viz.plot_depth_panels([dict(image=image, pred_depth=pred, gt_depth=gt)] * 2, titles=["a", "b"])
-    assert isinstance(fig, Figure) and len(fig.axes) == 8
+    # 8 panels, and per row a colour bar in metres beside prediction and ground truth, one beside the error
+    assert isinstance(fig, Figure) and len(fig.axes) == 8 + 2 * 3
+    labels = [ax.get_ylabel() for ax in fig.axes[8:]]
+    assert labels.count("depth (m)") == 4 and labels.count("Abs Rel") == 2
+    assert fig.get_figwidth() * fig.dpi >= 900  # a four-panel row people can read
+    ticks = [t.get_text() for t in fig.axes[8].get_yticklabels()]
+    assert "10" in ticks and "20" in ticks  # depths in metres on an inverse-depth scale (5th-95th pct ~6-29 m)
     path = viz.save_figure(fig, tmp_path / "figs" / "panels.png")
     assert cv2.imread(str(path)) is not None and os.listdir(tmp_path / "figs") == ["panels.png"]
     with pytest.raises(ValueError, match="no rows"):

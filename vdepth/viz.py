@@ -27,6 +27,8 @@ __all__ = [
     "splat_sparse_depth",
     "depth_panels",
     "plot_depth_panels",
+    "add_depth_colorbar",
+    "add_error_colorbar",
     "read_train_log",
     "plot_loss_curves",
     "plot_metric_bars",
@@ -154,6 +156,17 @@ def _resize_rgb(rgb: np.ndarray, hw: tuple[int, int]) -> np.ndarray:
     return cv2.resize(rgb, (hw[1], hw[0]), interpolation=cv2.INTER_AREA)
 
 
+def _depth_range(gt_depth, pred_depth, vmin: float | None, vmax: float | None) -> tuple[float, float]:
+    """The colour range (metres) of a prediction and its ground truth: given values win, else the 5th-95th
+    percentiles of the ground truth's valid depths (of the prediction's without ground truth)."""
+    if vmin is not None and vmax is not None:
+        return float(vmin), float(vmax)
+    ref = _as_map(gt_depth if gt_depth is not None else pred_depth, "depth")
+    vals = ref[np.isfinite(ref) & (ref > 0)]
+    lo, hi = np.percentile(vals, [5, 95]) if vals.size else (1.0, 80.0)
+    return (float(lo) if vmin is None else float(vmin)), (float(hi) if vmax is None else float(vmax))
+
+
 def depth_panels(image, pred_depth, gt_depth=None, vmin: float | None = None, vmax: float | None = None,
                  error_vmax: float = 0.5, splat_radius: int = 1) -> dict[str, np.ndarray]:
     """The report's panels as uint8 RGB arrays at the prediction's resolution.
@@ -169,11 +182,7 @@ def depth_panels(image, pred_depth, gt_depth=None, vmin: float | None = None, vm
         gt = _as_map(gt_depth, "gt_depth")
         if gt.shape != pred.shape:
             raise ValueError(f"depth_panels: gt_depth {gt.shape} and pred_depth {pred.shape} must have one shape")
-        vals = gt[np.isfinite(gt) & (gt > 0)]
-        if vals.size and (vmin is None or vmax is None):
-            lo, hi = np.percentile(vals, [5, 95])
-            vmin = float(lo) if vmin is None else vmin
-            vmax = float(hi) if vmax is None else vmax
+        vmin, vmax = _depth_range(gt, pred, vmin, vmax)
     panels["prediction"] = colorize_depth(pred, vmin, vmax)
     if gt_depth is not None:
         gt_shown = splat_sparse_depth(gt, splat_radius)
@@ -183,22 +192,56 @@ def depth_panels(image, pred_depth, gt_depth=None, vmin: float | None = None, vm
     return panels
 
 
+DEPTH_TICKS_M = (1, 2, 3, 5, 7, 10, 15, 20, 30, 40, 60, 80)  # colour-bar ticks of depth maps, metres
+
+
+def add_depth_colorbar(fig: Figure, ax, vmin_m: float, vmax_m: float, cmap: str = "magma", label: str = "depth (m)"):
+    """A colour bar beside ``ax`` for :func:`colorize_depth`'s colours on ``[vmin_m, vmax_m]``: the scale is
+    linear in inverse depth, the ticks are labelled in metres. Returns the colour bar."""
+    from matplotlib.cm import ScalarMappable
+    from matplotlib.colors import Normalize
+
+    vmin_m = max(float(vmin_m), 1e-6)
+    vmax_m = max(float(vmax_m), vmin_m * (1 + 1e-6))
+    mappable = ScalarMappable(Normalize(1.0 / vmax_m, 1.0 / vmin_m), cmap)
+    ticks = [t for t in DEPTH_TICKS_M if vmin_m <= t <= vmax_m] or [round(vmin_m, 1), round(vmax_m, 1)]
+    bar = fig.colorbar(mappable, ax=ax, fraction=0.046, pad=0.02, ticks=[1.0 / t for t in ticks])
+    bar.ax.set_yticklabels([f"{t:g}" for t in ticks])
+    bar.set_label(label)
+    return bar
+
+
+def add_error_colorbar(fig: Figure, ax, vmax: float = 0.5, cmap: str = "RdYlGn_r",
+                       label: str = "Abs Rel |pred - gt| / gt"):
+    """A colour bar beside ``ax`` for :func:`colorize_error`'s colours (a fraction of the true depth, 0 to ``vmax``)."""
+    from matplotlib.cm import ScalarMappable
+    from matplotlib.colors import Normalize
+
+    bar = fig.colorbar(ScalarMappable(Normalize(0.0, float(vmax)), cmap), ax=ax, fraction=0.046, pad=0.02)
+    bar.set_label(label)
+    return bar
+
+
 def plot_depth_panels(rows: Sequence[dict], titles: Sequence[str] | None = None, panel_width: float = 3.2,
                       dpi: int = 80) -> Figure:
-    """A figure of one row per example, one column per panel (input / prediction / GT / error).
+    """A figure of one row per example, one column per panel (input / prediction / GT / error), with a
+    colour bar in metres beside each depth panel and one in fractions beside the error panel.
 
     ``rows``: dicts of ``image``, ``pred_depth`` and optionally ``gt_depth`` (the keyword arguments
     of :func:`depth_panels`), e.g. the ``examples`` of ``evaluate_drives`` mapped as
-    ``dict(image=e["image"], pred_depth=e["depth"], gt_depth=e["gt"])``.
+    ``dict(image=e["image"], pred_depth=e["depth"], gt_depth=e["gt"])``. Four panels of the default
+    ``panel_width`` make a figure about 1000 px wide at the default ``dpi``.
     """
     if not rows:
         raise ValueError("plot_depth_panels: no rows given")
     all_panels = [depth_panels(**r) for r in rows]
     n_cols = max(len(p) for p in all_panels)
     h, w = next(iter(all_panels[0].values())).shape[:2]
-    fig = Figure(figsize=(panel_width * n_cols, panel_width * h / w * len(rows) + 0.4 * len(rows)), dpi=dpi)
+    fig = Figure(figsize=(panel_width * n_cols, panel_width * h / w * len(rows) + 0.5 * len(rows)), dpi=dpi,
+                 layout="constrained")
     axes = fig.subplots(len(rows), n_cols, squeeze=False)
-    for i, panels in enumerate(all_panels):
+    for i, (row, panels) in enumerate(zip(rows, all_panels)):
+        vmin, vmax = _depth_range(row.get("gt_depth"), row["pred_depth"], row.get("vmin"), row.get("vmax"))
         for j in range(n_cols):
             ax = axes[i, j]
             ax.set_axis_off()
@@ -206,8 +249,11 @@ def plot_depth_panels(rows: Sequence[dict], titles: Sequence[str] | None = None,
                 name, img = list(panels.items())[j]
                 ax.imshow(img)
                 label = name if titles is None or j else f"{titles[i]}: {name}"
-                ax.set_title(label, fontsize=8)
-    fig.tight_layout()
+                ax.set_title(label, fontsize=9)
+                if name in ("prediction", "ground truth"):
+                    add_depth_colorbar(fig, ax, vmin, vmax)
+                elif name == "abs rel error":
+                    add_error_colorbar(fig, ax, row.get("error_vmax", 0.5), label="Abs Rel")
     return fig
 
 
