@@ -50,6 +50,7 @@ class DataConfig:
     val_split: str = ""              # split file of the validation targets; "" = use val_drives / val_fraction
     train_drives: list[str] = field(default_factory=list)  # drive names to train on; [] = the split's drives, else every drive with a right camera not in val_drives
     val_drives: list[str] = field(default_factory=list)    # held-out drives validated every val_every_epochs (may lack a right camera); [] = val_fraction
+    eval_drives: list[str] = field(default_factory=list)   # drives scored after training (vdepth demo / crossval), never seen by fit: no training, no validation, no checkpoint choice; [] = val_drives
     val_fraction: float = 0.1        # with no val_drives/val_split: the last fraction of the training snippets is held out (0 = no validation)
     val_max_snippets: int = 0        # validate on at most this many snippets, evenly spaced (0 = all)
     val_gt_only: bool = False        # validate only on snippets whose target has depth ground truth (LiDAR or exact)

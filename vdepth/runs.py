@@ -181,11 +181,14 @@ def data_root(cfg) -> str:
 
 
 def evaluation_drives(cfg) -> tuple[str, list[str]]:
-    """``(root, drive names)`` to evaluate on: ``data.val_drives`` (the KITTI preset: the LiDAR clip
-    ``sfnd``), or for the synthetic world without them its last drive, which training holds out."""
+    """``(root, drive names)`` to evaluate on: ``data.eval_drives`` (the KITTI preset: the LiDAR drives of
+    another day and scene, 2011_09_30_drive_0016 and ``sfnd``, which training never sees), else
+    ``data.val_drives``, or for the synthetic world without them its last drive, which training holds out."""
     from . import synthetic
 
     root = data_root(cfg)
+    if cfg.data.eval_drives:
+        return root, [v.strip("/").split("/")[-1] for v in cfg.data.eval_drives]
     if cfg.data.val_drives:
         return root, [v.strip("/").split("/")[-1] for v in cfg.data.val_drives]
     if cfg.data.root == "synthetic" and cfg.data.synthetic_drives > 1 and not cfg.data.train_drives:

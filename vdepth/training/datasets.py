@@ -205,9 +205,14 @@ def build_datasets(cfg: Config) -> tuple[Dataset, Dataset | None]:
         val_drives = val_drives or split_drives
     if d.root == "synthetic" and not val_drives and not train_drives and d.val_fraction > 0 and len(drives) > 1:
         val_drives = [drives[-1].name]
+    eval_keys = {v.strip("/").split("/")[-1] for v in d.eval_drives}
     if not train_drives:
         val_keys = {v.strip("/").split("/")[-1] for v in val_drives}
-        train_drives = [dr.name for dr in drives if dr.has_right and dr.name not in val_keys]
+        train_drives = [dr.name for dr in drives if dr.has_right and dr.name not in val_keys | eval_keys]
+    trained_on_eval = sorted(eval_keys & {t.strip("/").split("/")[-1] for t in train_drives})
+    if trained_on_eval:
+        raise ConfigError(f"data.eval_drives: {trained_on_eval} also in data.train_drives; an evaluation drive "
+                          f"is never trained on")
     static = expand_path(d.static_frames, "data.static_frames") if d.static_frames else None
     train = SnippetDataset(root, drives=train_drives, static_frames=static, min_motion=d.min_motion,
                            train_fraction=d.train_fraction, seed=cfg.runtime.seed, augment=augment,
