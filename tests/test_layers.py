@@ -33,7 +33,7 @@ LAYERS: list[tuple[str, list[str]]] = [
     ("training", ["vdepth.training", "vdepth.training.datasets", "vdepth.training.distributed",
                   "vdepth.training.ema", "vdepth.training.logs", "vdepth.training.step",
                   "vdepth.training.validation", "vdepth.train"]),
-    ("using a trained model", ["vdepth.inference", "vdepth.evaluate", "vdepth.predict", "vdepth.stereo_reference",
+    ("using a trained model", ["vdepth.inference", "vdepth.per_drive", "vdepth.evaluate", "vdepth.predict", "vdepth.stereo_reference",
                                "vdepth.make3d_eval"]),
     ("jobs a user starts", ["vdepth.runs", "vdepth.demo_report", "vdepth.demo", "vdepth.ablate", "vdepth.cli"]),
 ]

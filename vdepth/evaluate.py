@@ -42,6 +42,8 @@ __all__ = [
     "evaluate_drives",
     "read_poses",
     "evaluate_pose",
+    "evaluate_pose_by_drive",
+    "pose_line",
     "format_table",
     "write_json_atomic",
     "add_cli_arguments",
@@ -73,8 +75,11 @@ def resolve_split(split) -> Path:
                             f"(as {split}, {split}.txt or {split}_test_files.txt)")
 
 
-def _evaluation_entries(root, drives, split, max_frames):
-    """List of ``(Drive, frame_id, cam)`` (cam 2 left, 3 right) to evaluate, from a split file or from the drives with GT."""
+def _evaluation_entries(root, drives, split, max_frames, split_present: bool = False, info: dict | None = None):
+    """List of ``(Drive, frame_id, cam)`` (cam 2 left, 3 right) to evaluate, from a split file or from the drives with GT.
+
+    A split frame that is not under ``root`` is an error, unless ``split_present``: then the frames
+    that are present are kept and ``info`` (a dict) gets ``split_total`` and ``split_missing``."""
     from .data import kitti
 
     found = kitti.find_drives(root)
@@ -94,10 +99,12 @@ def _evaluation_entries(root, drives, split, max_frames):
                 missing.append(f"{drive_rel} {frame} {side}")
                 continue
             entries.append((d, frame, cam))
-        if missing:
+        if info is not None:
+            info.update(split_total=len(split_entries), split_missing=len(missing))
+        if missing and not (split_present and entries):
             raise FileNotFoundError(
                 f"split {split}: {len(missing)} of {len(split_entries)} frames are not under {root}, e.g. "
-                + ", ".join(missing[:5]))
+                + ", ".join(missing[:5]) + ("" if split_present else "; --split-present scores the frames that are there"))
         if drives is not None:
             wanted = set(drives)
             entries = [e for e in entries if e[0].name in wanted or f"{e[0].date}/{e[0].name}" in wanted]
@@ -128,7 +135,8 @@ def evaluate_drives(depth_net: torch.nn.Module, root, drives: Sequence[str] | No
                     height: int, width: int, post_process: str = DEFAULT_POST_PROCESS,
                     median_scaling: bool | str = "both", max_frames: int | None = None,
                     crop: str | Sequence[float] | None = "garg", min_depth: float = 1e-3, max_depth: float = 80.0,
-                    batch_size: int = 4, keep_examples: int = 0, progress: bool = False) -> dict:
+                    batch_size: int = 4, keep_examples: int = 0, progress: bool = False,
+                    split_present: bool = False) -> dict:
     """Evaluate a depth network on KITTI-layout drives with ground truth (sec. IV-B; ``06_evaluation``).
 
     Frames: ``split`` (a split file, ``date/drive frame side`` lines, e.g. the 697-frame Eigen test
@@ -137,6 +145,9 @@ def evaluate_drives(depth_net: torch.nn.Module, root, drives: Sequence[str] | No
     ``max_frames``. Each left image is resized to ``height x width`` for the network; the predicted
     disparity is post-processed (``post_process``), resized to the ground truth's resolution and
     converted with the calibration's focal length (at that resolution) and baseline.
+    ``split_present``: score the split's frames that exist under ``root`` (a subset of KITTI raw) instead
+    of failing on the missing ones; ``settings`` then say how many of the split's frames were scored
+    (``split_total``, ``split_missing``).
 
     ``median_scaling``: False = metric depth only (the full method's claim), True = median-scaled
     only (scale-less baselines), ``"both"`` = both side by side. The constant-depth baseline (each
@@ -155,7 +166,8 @@ def evaluate_drives(depth_net: torch.nn.Module, root, drives: Sequence[str] | No
     if median_scaling not in (True, False, "both"):
         raise ValueError(f"median_scaling: expected True, False or 'both', got {median_scaling!r}")
     modes = {"both": ("metric", "median_scaled"), True: ("median_scaled",), False: ("metric",)}[median_scaling]
-    entries = _evaluation_entries(root, drives, split, max_frames)
+    split_info: dict = {}
+    entries = _evaluation_entries(root, drives, split, max_frames, split_present, split_info)
     device, dtype = net_device_dtype(depth_net)
     calibs: dict = {}
     frames_out, examples, skipped = [], [], []
@@ -213,7 +225,7 @@ def evaluate_drives(depth_net: torch.nn.Module, root, drives: Sequence[str] | No
         "settings": {"root": str(root), "drives": sorted({f["drive"] for f in frames_out}),
                      "split": None if split is None else str(split), "height": int(height), "width": int(width),
                      "post_process": post_process, "crop": crop, "min_depth": min_depth, "max_depth": max_depth,
-                     "n_frames": len(frames_out), "skipped": skipped},
+                     "n_frames": len(frames_out), "skipped": skipped, **split_info},
         "mean": mean,
         "frames": frames_out,
     }
@@ -280,6 +292,23 @@ def evaluate_pose(pose_net: torch.nn.Module, root, drives: Sequence[str] | None 
     return out
 
 
+def evaluate_pose_by_drive(pose_net: torch.nn.Module, root, drives: Sequence[str] | None = None, **kwargs) -> dict:
+    """:func:`evaluate_pose` on each drive with ground-truth poses alone (``{drive: result}``, each with
+    both ATEs and the scale ratio); ``{}`` when none has poses."""
+    from .data import kitti
+    from .data.poses import pose_source
+
+    names = [d.name for d in kitti.find_drives(root) if pose_source(d) is not None and (drives is None or d.name in drives)]
+    return {n: evaluate_pose(pose_net, root, drives=[n], **kwargs) for n in names}
+
+
+def pose_line(name: str, p: dict) -> str:
+    """One line of a pose result: both ATEs (metres) and the scale ratio median(gt/pred)."""
+    return (f"{name} ({', '.join(p['pose_sources'].values())}): ATE over {p['n']} {p['snippet_length']}-frame snippets "
+            f"scale-aligned {p['mean']:.4f} +- {p['std']:.4f} m, unscaled {p['mean_unscaled']:.4f} "
+            f"+- {p['std_unscaled']:.4f} m, scale ratio {p['scale_ratio']['median']:.3f} (1.0 = metric)")
+
+
 # --------------------------------------------------------------------------------------------
 # Reporting and the command line
 # --------------------------------------------------------------------------------------------
@@ -312,6 +341,9 @@ def add_cli_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--split", default=None,
                         help="split file of 'date/drive frame side' lines, or a name in $VDEPTH_SPLITS_DIR "
                              "('eigen' = eigen_test_files.txt, the 697 Eigen test frames; needs the full KITTI raw)")
+    parser.add_argument("--split-present", action="store_true",
+                        help="with --split: score the split's frames that are under --data (a subset of KITTI raw, "
+                             "e.g. 5 of the 697 Eigen test frames) and say how many, instead of failing on the others")
     parser.add_argument("--post-process", choices=POST_PROCESS_MODES, default=DEFAULT_POST_PROCESS,
                         help=f"flip post-processing (sec. IV-B; default {DEFAULT_POST_PROCESS})")
     parser.add_argument("--median-scaling", action="store_true",
@@ -412,23 +444,30 @@ def run_cli(args: argparse.Namespace) -> int:
     if args.frames is not None:
         print("vdepth evaluate: --frames applies to --reference sgbm only", file=sys.stderr)
         return 2
+    if args.split_present and not args.split:
+        print("vdepth evaluate: --split-present applies to --split", file=sys.stderr)
+        return 2
     scaling = True if args.median_scaling else (False if args.metric_only else "both")
     try:
         result = evaluate_drives(net, args.data, drives=args.drives, split=args.split, height=int(height),
                                  width=int(width), post_process=args.post_process, median_scaling=scaling,
                                  max_frames=args.max_frames, crop=None if args.crop == "none" else args.crop,
-                                 min_depth=args.min_depth, max_depth=args.max_depth, progress=True)
+                                 min_depth=args.min_depth, max_depth=args.max_depth, progress=True,
+                                 split_present=args.split_present)
     except (OSError, ValueError) as exc:  # missing data, drives or split frames; no ground truth
         print(f"vdepth evaluate: {exc}", file=sys.stderr)
         return 2
     result["settings"]["checkpoint"] = str(args.checkpoint)
     s = result["settings"]
-    print(f"{s['n_frames']} frames of {', '.join(s['drives'])}; input {s['width']}x{s['height']}; "
+    from .per_drive import format_drive_tables, tables_by_drive
+
+    if s.get("split_total"):
+        print(f"split {args.split}: {s['n_frames']} of {s['split_total']} frames scored "
+              f"({s['split_missing']} not under {args.data})")
+    print(f"scoring {len(s['drives'])} drive(s), one table each: {', '.join(s['drives'])}; input {s['width']}x{s['height']}; "
           f"post-processing {s['post_process']}; crop {s['crop']}")
-    print(format_table(result["mean"]))
-    if "median_ratio" in result:
-        r = result["median_ratio"]
-        print(f"median-scaling ratio: {r['mean']:.3f} +- {r['std']:.3f} (1.0 = metric scale)")
+    result["by_drive"] = tables_by_drive(result, row_oracle=True)
+    print(format_drive_tables(result["by_drive"], result["mean"]))
     if args.pose:
         from .checkpoint import inference_state, load_checkpoint
         from .models import build_models
@@ -439,11 +478,20 @@ def run_cli(args: argparse.Namespace) -> int:
             print("vdepth evaluate: --pose: the checkpoint has no pose network", file=sys.stderr)
             return 2
         pose_net.load_state_dict(state)
-        result["pose"] = evaluate_pose(pose_net.to(next(net.parameters()).device), args.data, drives=args.drives, height=int(height),
-                                       width=int(width), snippet_length=5, max_snippets=args.max_frames)
-        p = result["pose"]
-        print(f"pose ATE (5-frame snippets, scale-aligned): {p['mean']:.4f} +- {p['std']:.4f} over {p['n']} snippets; "
-              f"unscaled {p['mean_unscaled']:.4f}; scale ratio {p['scale_ratio']['median']:.3f}")
+        pose_net = pose_net.to(next(net.parameters()).device)
+        result["pose_by_drive"] = evaluate_pose_by_drive(pose_net, args.data, drives=args.drives, height=int(height),
+                                                         width=int(width), snippet_length=5, max_snippets=args.max_frames)
+        if not result["pose_by_drive"]:
+            print(f"vdepth evaluate: --pose: no drive under {args.data} has ground-truth poses", file=sys.stderr)
+            return 2
+        for name, p in result["pose_by_drive"].items():
+            print("pose " + pose_line(name, p))
+        if len(result["pose_by_drive"]) > 1:
+            result["pose"] = evaluate_pose(pose_net, args.data, drives=list(result["pose_by_drive"]), height=int(height),
+                                           width=int(width), snippet_length=5, max_snippets=args.max_frames)
+            print("pose, pooled (extra line): " + pose_line("all", result["pose"]))
+        else:
+            result["pose"] = next(iter(result["pose_by_drive"].values()))
     if args.out:
         write_json_atomic(result, args.out)
         print(f"wrote {args.out}")
