@@ -81,3 +81,21 @@ def make_tiny_kitti(root, drives=("0001",), n_frames: int = 8, height: int = 24,
     for k, d in enumerate(drives):
         make_drive(root, d, n_frames, height, width, right, ext, shift_px, seed=k)
     return root
+
+
+def add_velodyne(drive: Path, frames, n_points: int = 400, seed: int = 0) -> None:
+    """Velodyne scans (KITTI's float32 x, y, z, reflectance) for ``frames`` of ``drive``: points in front
+    of the camera, 3-40 m away, spread over the image."""
+    velo = Path(drive) / "velodyne_points" / "data"
+    velo.mkdir(parents=True, exist_ok=True)
+    rng = np.random.default_rng(seed)
+    for i in frames:
+        cam = rng.uniform([-6, -1.5, 3], [6, 1.6, 40], (n_points, 3))
+        scan = np.concatenate([cam @ R_VELO, np.ones((n_points, 1))], 1).astype(np.float32)
+        scan.tofile(velo / f"{int(i):010d}.bin")
+
+
+def add_odometry_poses(drive: Path, n_frames: int, step_m: float = 1.0) -> None:
+    """``odometry_poses.txt``: camera 0 moving ``step_m`` forward (+z) per frame, no rotation."""
+    rows = [[1, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1, step_m * i] for i in range(n_frames)]
+    (Path(drive) / "odometry_poses.txt").write_text("\n".join(fmt(r) for r in rows) + "\n")

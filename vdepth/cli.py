@@ -1,4 +1,4 @@
-"""The ``vdepth`` command: ``vdepth prepare | train | evaluate | predict | ablate | demo``.
+"""The ``vdepth`` command: ``vdepth prepare | train | evaluate | predict | ablate | crossval | demo``.
 
 Each sub-command lives in the module that owns the work; that module exposes
 ``add_cli_arguments(parser)`` and ``run_cli(args) -> int``. This file only dispatches, and imports
@@ -16,6 +16,7 @@ COMMANDS = {
     "evaluate": ("vdepth.evaluate", "evaluate a checkpoint against LiDAR or exact ground truth"),
     "predict": ("vdepth.predict", "image, folder or video -> disparity images and metric depth"),
     "ablate": ("vdepth.ablate", "train and evaluate the ablations with one budget and seed"),
+    "crossval": ("vdepth.crossval", "leave one stereo drive out: train on the others, score it and the extra drives"),
     "demo": ("vdepth.demo", "the main job: prepare, train, evaluate, write a report"),
 }
 

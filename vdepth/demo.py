@@ -5,15 +5,19 @@ interruption does not redo it):
 
 1. **prepare**: the data. Without ``VDEPTH_KITTI_ROOT`` the synthetic world
    (:func:`vdepth.synthetic.make_world`, exact depth and poses); with it, the real KITTI subset
-   (checked: the training drive 0001 with both cameras, the LiDAR clip ``sfnd`` with its scans).
+   (checked: the training drives 0001 and 0009 with both cameras, the evaluation drives 0016 and ``sfnd``
+   with their scans).
 2. **train**: the CPU preset (``configs/kitti_subset_cpu.toml`` or ``configs/synthetic_cpu.toml``)
    within its time budget (``--budget-minutes`` for longer runs), by :func:`vdepth.train.fit`;
    an interrupted run resumes from ``last.pt`` with the budget that is left
    (:func:`vdepth.runs.train_within_budget`).
-3. **evaluate** (sec. IV-B): the held-out drive (the LiDAR clip, or the synthetic world's last
-   drive) in metres without any scaling (the paper's claim), median-scaled, against the
-   constant-depth predictor handed each image's ground-truth median and against the untrained
-   network; every flip post-processing variant; the pose ATE where exact poses exist.
+3. **evaluate** (sec. IV-B, :mod:`vdepth.demo_eval`): each evaluation drive alone (on the KITTI preset
+   0016 and ``sfnd``, never seen by training; the synthetic world's last drive) in metres without any
+   scaling (the paper's claim) and median-scaled, beside the constant handed each image's ground-truth
+   median, the drive's row oracle and the untrained network; every flip post-processing variant; on
+   KITTI also the held-out end of each training drive (LiDAR on 0009, SGBM on 0001), the Eigen test
+   frames present here beside the paper's Table 2, and the pose ATE (scale-aligned, unscaled, scale
+   ratio) on each drive with ground-truth poses.
 4. **figures**: input / predicted depth / ground truth / error map for a few frames, disparity
    samples, loss curves per term of eq. 11 and validation curves from ``train_log.jsonl``.
 5. **report**: ``<out>/report.md`` (:mod:`vdepth.demo_report`) and ``<out>/results.json`` (atomic), with
@@ -35,6 +39,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .demo_eval import EVALUATION_PROTOCOL, evaluate_run
 from .demo_report import TARGETS, write_report
 from .inference import DEFAULT_POST_PROCESS, POST_PROCESS_MODES
 from .runs import (MEMORY_LIMIT_MB, Interrupted, JobError, StageState, choose_data, command_line, config_fingerprint,
@@ -112,56 +117,9 @@ def prepare_data(cfg, kind: str) -> dict:
 # Stage 3: evaluation
 # --------------------------------------------------------------------------------------------
 
-# Bumped when the evaluation stage computes something new, so that a finished demo re-evaluates
-# (and re-draws) on its next run instead of reusing results of the older protocol.
-EVALUATION_PROTOCOL = 2  # 2: the held-out end of the training drive against SGBM
-
-
 def _evaluate(cfg, checkpoint: str, post_process: str) -> dict:
-    """The model with every post-processing variant, and the untrained network (seeded like fit's)."""
-    import torch
-
-    from .models import build_models
-
-    model = evaluate_checkpoint(cfg, checkpoint, post_process)
-    variants = {post_process: {"metric": model["mean"]["metric"], "median_scaled": model["mean"]["median_scaled"]}}
-    for mode in POST_PROCESS_MODES:
-        if mode != post_process:
-            r = evaluate_checkpoint(cfg, checkpoint, mode, with_pose=False)
-            variants[mode] = {"metric": r["mean"]["metric"], "median_scaled": r["mean"]["median_scaled"]}
-    torch.manual_seed(cfg.runtime.seed)
-    untrained_net, _ = build_models(cfg)
-    untrained = evaluate_checkpoint(cfg, None, post_process, depth_net=untrained_net, with_pose=False)
-    out = {"model": model, "post_process_variants": variants,
-           "untrained": {"mean": untrained["mean"], "median_ratio": untrained["median_ratio"]}}
-    holdout = _holdout_against_sgbm(cfg, checkpoint, untrained_net, post_process)
-    if holdout is not None:
-        out["holdout_sgbm"] = holdout
-    return out
-
-
-def _holdout_against_sgbm(cfg, checkpoint: str, untrained_net, post_process: str) -> dict | None:
-    """Real KITTI with ``data.holdout_frames``: the model and the untrained network against SGBM's depth
-    (``vdepth.stereo_reference``, a classical reference, not ground truth) on the held-out end of each
-    training drive, at full resolution. None on the synthetic world (its held-out drive has exact depth)."""
-    from .data.kitti import find_drives
-    from .inference import load_for_inference
-    from .stereo_reference import drive_against_sgbm
-    from .training.datasets import holdout_frames_by_drive
-
-    d = cfg.data
-    if d.root == "synthetic" or not d.holdout_frames:
-        return None
-    drives = {dr.name: dr for dr in find_drives(data_root(cfg))}
-    net = load_for_inference(checkpoint, "cpu")[0]
-    result = {"drives": {}, "frames": 0}
-    for name, frames in holdout_frames_by_drive(cfg).items():
-        args = (drives[name], frames, d.height, d.width, post_process)
-        model, untrained = drive_against_sgbm(net, *args), drive_against_sgbm(untrained_net, *args)
-        untrained.pop("frames")
-        result["drives"][name] = {"frames": model.pop("frames"), "model": model, "untrained": untrained}
-        result["frames"] += len(frames)
-    return result
+    """The model on the preset's protocol (:func:`vdepth.demo_eval.evaluate_run`)."""
+    return evaluate_run(cfg, checkpoint, post_process)
 
 
 # --------------------------------------------------------------------------------------------
@@ -231,7 +189,7 @@ def make_figures(cfg, evaluation: dict, train_rec: dict, out: Path, n_examples: 
         terms = _loss_terms(train_recs)
         val_recs = [r for r in records if r.get("kind") == "val"]
         val_keys = [k for k in ("abs_rel", "abs_rel_med", "photometric", "photo_temporal", "photo_stereo",
-                                "holdout_photo_stereo", "holdout_photo_temporal")
+                                "holdout_abs_rel", "holdout_abs_rel_med", "holdout_photo_stereo", "holdout_photo_temporal")
                     if any(k in r for r in val_recs)]
         for name, recs, keys, title in (
                 ("loss_curves", train_recs, terms,
@@ -370,8 +328,8 @@ def add_cli_arguments(parser: argparse.ArgumentParser) -> None:
                         help=f"flip post-processing of the headline numbers (default {DEFAULT_POST_PROCESS}; "
                              f"every variant is reported)")
     parser.add_argument("--checkpoint", choices=["last", "best"], default="last",
-                        help="evaluate last.pt (default) or best.pt (chosen on the held-out drive's validation "
-                             "metric, which is the evaluation drive itself)")
+                        help="evaluate last.pt (default) or best.pt (chosen on the validation metric: on the KITTI "
+                             "preset the held-out end of the training drives, never an evaluation drive)")
     parser.add_argument("--examples", type=int, default=3, help="frames shown in the depth figure (default 3)")
 
 

@@ -5,16 +5,20 @@ from __future__ import annotations
 from pathlib import Path
 
 from .metrics import METRIC_NAMES
+from .per_drive import PAPER_TABLE2_OURS
 from .runs import beats, fmt, verdict, write_text_atomic
 
-__all__ = ["TARGETS", "write_report"]
+__all__ = ["TARGETS", "write_report", "drive_verdicts"]
 
-# The issue's targets for the CPU presets (metric Abs Rel, no scaling), stated beside the result.
+# The issue's targets for the CPU presets, stated beside the result. The KITTI preset's are per drive
+# (issue 18): drive 0016 metric Abs Rel <= 0.195 with d<1.25 above its row oracle's, sfnd below its constant.
 TARGETS = {
     "synthetic": [("metric Abs Rel <= 0.10", 0.10)],
-    "kitti": [("beats the constant-depth predictor handed the GT median", None),
-              ("metric Abs Rel <= 0.25", 0.25)],
+    "kitti": [("2011_09_30_drive_0016: metric Abs Rel <= 0.195 and d<1.25 above the row oracle's", 0.195),
+              ("each evaluation drive: metric Abs Rel below its row oracle's", None),
+              ("2011_09_26_drive_sfnd: metric Abs Rel below its constant's", None)],
 }
+TARGET_DRIVE_0016 = "2011_09_30_drive_0016_sync"
 
 _TABLE_HEADS = ["", "Abs Rel", "Sq Rel", "RMSE", "RMSE log", "d<1.25", "d<1.25^2", "d<1.25^3"]
 
@@ -56,6 +60,89 @@ def _beyond_paper_line(config: dict) -> str:
     return "- Beyond the paper: " + ("; ".join(parts) if parts else "none") + "."
 
 
+def _table(rows: list[tuple[str, dict]]) -> list[str]:
+    return ["| " + " | ".join(_TABLE_HEADS) + " |", "|" + "---|" * len(_TABLE_HEADS)] + [_metric_row(l, m) for l, m in rows]
+
+
+def drive_verdicts(name: str, mean: dict) -> list[str]:
+    """The verdicts of one drive's table: metric depth against its constant and its row oracle, and the
+    issue's target for drive 0016."""
+    m = mean["metric"]
+    lines = [f"- {name}: metric Abs Rel {m['abs_rel']:.3f} {verdict(m['abs_rel'], mean['constant_gt_median']['abs_rel'])} "
+             f"the constant ({mean['constant_gt_median']['abs_rel']:.3f})"]
+    if "row_oracle" in mean:
+        ro = mean["row_oracle"]
+        lines[0] += (f" and {verdict(m['abs_rel'], ro['abs_rel'])} the row oracle ({ro['abs_rel']:.3f}; d<1.25 "
+                     f"{m['a1']:.3f} vs {ro['a1']:.3f}).")
+        if name == TARGET_DRIVE_0016:
+            ok = m["abs_rel"] <= 0.195 and m["a1"] > ro["a1"]
+            lines.append(f"- Target (drive 0016 metric Abs Rel <= 0.195 with d<1.25 above the row oracle's): "
+                         f"{'reached' if ok else 'not reached'} (Abs Rel {m['abs_rel']:.3f}, d<1.25 {m['a1']:.3f} vs {ro['a1']:.3f}).")
+    return lines
+
+
+def _kitti_sections(ev: dict, untrained: dict) -> list[str]:
+    """Cross-drive tables, the in-domain held-out frames, the Eigen subset and the pose, per drive."""
+    L = ["### Cross-drive: drives training never saw", "",
+         "Each drive alone (adding a drive adds a table and changes no other number), against its LiDAR; beside "
+         "the model, the constant handed each image's LiDAR median and the row oracle (each image row's median "
+         "LiDAR depth over the drive's frames: knows the road, nothing of the scene).", ""]
+    for name, t in ev["model"]["by_drive"].items():
+        rows = [("**model, metric (no scaling)**", t["mean"]["metric"]), ("model, median-scaled", t["mean"]["median_scaled"]),
+                ("constant = LiDAR median", t["mean"]["constant_gt_median"])]
+        if "row_oracle" in t["mean"]:
+            rows.append(("row oracle (drive's row medians)", t["mean"]["row_oracle"]))
+        if name in untrained.get("by_drive", {}):
+            rows.append(("untrained network, metric", untrained["by_drive"][name]["mean"]["metric"]))
+        L += [f"**{name}**: {t['n_frames']} frames with a LiDAR scan; median-scaling ratio "
+              f"{fmt((t.get('median_ratio') or {}).get('mean'))}.", "", *_table(rows), "", *drive_verdicts(name, t["mean"]), ""]
+    pooled = ev["model"]["mean"]
+    L += [f"Pooled over all {ev['model']['n_frames']} frames (an extra line: it weighs drives by frame count):", "",
+          *_table([("pooled, metric", pooled["metric"]), ("pooled, median-scaled", pooled["median_scaled"])]), ""]
+    held = ev.get("in_domain") or {}
+    if held:
+        L += ["### In-domain: the held-out end of each training drive", "",
+              "Frames no training snippet touched (`data.holdout_frames`); validation and `best.pt` use these only. "
+              "Against LiDAR where the drive has scans; drive 0001 has none, so it is scored against the depth of "
+              "OpenCV's SGBM on the full-size stereo pair (a classical reference with holes, not ground truth).", ""]
+        for name, h in held.items():
+            m = h["mean"]
+            rows = [("model, metric (no scaling)", m["metric"]), ("model, median-scaled", m["median_scaled"])]
+            if h["reference"] == "lidar":
+                rows += [("constant = LiDAR median", m["constant_gt_median"])]
+                rows += [("row oracle (these frames)", m["row_oracle"])] if "row_oracle" in m else []
+            else:
+                rows += [("constant = SGBM median", m["constant_ref_median"])]
+            rows.append(("untrained network, metric", h["untrained"]["metric"]))
+            ref = "LiDAR" if h["reference"] == "lidar" else "SGBM (not ground truth)"
+            L += [f"**{name}**, frames {int(h['frames'][0])}-{int(h['frames'][1])}, against {ref}:", "", *_table(rows), ""]
+    eig = ev.get("eigen") or {}
+    if "error" in eig:
+        L += ["### Eigen test split", "", f"Not scored: {eig['error']}", ""]
+    elif eig:
+        L += [f"### The paper's Table 2 layout: {eig['n_frames']} of {eig['split_total']} Eigen test frames", "",
+              f"The frames of `{eig['split']}` present here on drives not trained on ({', '.join(eig['drives'])}); "
+              f"{eig['present_on_training_drives']} more are present on training drives and left out. "
+              f"{eig['n_frames']} frames of one drive, not the paper's 697 of 28 drives: a sanity check, not a reproduction.", "",
+              *_table([("**model, metric (no scaling)**", eig["mean"]["metric"]), ("model, median-scaled", eig["mean"]["median_scaled"]),
+                       ("constant = LiDAR median", eig["mean"]["constant_gt_median"])]
+                      + [("row oracle (these frames)", t["mean"]["row_oracle"]) for t in eig["by_drive"].values()
+                         if "row_oracle" in t["mean"]][:1]
+                      + [("paper, Table 2 \"Ours\" (697 frames)", PAPER_TABLE2_OURS)]), ""]
+    poses = ev.get("pose_by_drive") or {}
+    if poses:
+        L += ["### Pose", "", "Absolute trajectory error of 5-frame snippets (metres; SfMLearner's protocol) against "
+              "each drive's ground-truth poses: scale-aligned, and unscaled (the network's own metric scale) with the "
+              "scale ratio median(gt . pred / pred . pred) (1.0 = metric).", "",
+              "| drive | poses | snippets | ATE scale-aligned | ATE unscaled | scale ratio |", "|---|---|---|---|---|---|"]
+        for name, p in poses.items():
+            L.append(f"| {name}{' (a training drive)' if p.get('trained_on') else ''} | {', '.join(p['pose_sources'].values())} | "
+                     f"{p['n']} | {p['mean']:.4f} +- {p['std']:.4f} | {p['mean_unscaled']:.4f} +- {p['std_unscaled']:.4f} | "
+                     f"{p['scale_ratio']['median']:.3f} |")
+        L.append("")
+    return L
+
+
 def write_report(out: Path, results: dict) -> str:
     """``out/report.md`` from the demo's results (atomic); returns the text."""
     ev, tr, prep, hw = results["evaluation"], results["train"], results["data"], results["hardware"]
@@ -68,33 +155,30 @@ def write_report(out: Path, results: dict) -> str:
           + " and evaluated on held-out frames.", ""]
     L += ["```", results["command"], "```", ""]
     L += ["## Metrics", "",
-          f"{ev['model']['n_frames']} frames of {', '.join(ev['model']['drives'])} against {prep['gt_source']}; "
-          f"depth capped to [1e-3, 80] m, Garg crop, disparity resized to the ground truth's resolution; "
-          f"flip post-processing `{pp}`; checkpoint `{Path(ev['model']['checkpoint']).name}` (step {tr['step']}).", ""]
-    L += ["| " + " | ".join(_TABLE_HEADS) + " |", "|" + "---|" * len(_TABLE_HEADS)]
-    L.append(_metric_row("**model, metric (no scaling)**", mean["metric"]))
-    L.append(_metric_row("model, median-scaled", mean["median_scaled"]))
-    L.append(_metric_row("constant depth = GT median", mean["constant_gt_median"]))
-    L.append(_metric_row("untrained network, metric", ev["untrained"]["mean"]["metric"]))
-    L.append(_metric_row("untrained network, median-scaled", ev["untrained"]["mean"]["median_scaled"]))
-    L += ["", *_verdicts(prep["kind"], ev), ""]
-    for name, h in (ev.get("holdout_sgbm") or {}).get("drives", {}).items():
-        L += ["### The held-out end of the training drive, against classical stereo", "",
-              f"Frames {int(h['frames'][0])}-{int(h['frames'][1])} of {name}, which no training snippet touched "
-              f"(`data.holdout_frames`), against the depth of OpenCV's SGBM on the full-size stereo pair "
-              f"(`vdepth.stereo_reference`: a classical reference with holes and its own errors, not ground truth). "
-              f"It tells how well the network learned depth on the road it was trained on; the LiDAR clip above "
-              f"tells how well that transfers to another scene.", "",
-              "| " + " | ".join(_TABLE_HEADS) + " |", "|" + "---|" * len(_TABLE_HEADS),
-              _metric_row("model, metric (no scaling)", h["model"]["metric"]),
-              _metric_row("model, median-scaled", h["model"]["median_scaled"]),
-              _metric_row("constant depth = SGBM median", h["model"]["constant_ref_median"]),
-              _metric_row("untrained network, metric", h["untrained"]["metric"]), ""]
-    L += ["### Flip post-processing (sec. IV-B, GUIDE sec. 4)", "",
-          "| post-processing | Abs Rel metric | Abs Rel median-scaled | d<1.25 metric |", "|---|---|---|---|"]
+          f"Against {prep['gt_source']}; depth capped to [1e-3, 80] m, Garg crop, disparity resized to the ground "
+          f"truth's resolution; flip post-processing `{pp}`; checkpoint `{Path(ev['model']['checkpoint']).name}` "
+          f"(step {tr['step']}).", ""]
+    if prep["kind"] == "synthetic":
+        L += [f"{ev['model']['n_frames']} frames of {', '.join(ev['model']['drives'])}:", "",
+              *_table([("**model, metric (no scaling)**", mean["metric"]), ("model, median-scaled", mean["median_scaled"]),
+                       ("constant depth = GT median", mean["constant_gt_median"]),
+                       ("untrained network, metric", ev["untrained"]["mean"]["metric"]),
+                       ("untrained network, median-scaled", ev["untrained"]["mean"]["median_scaled"])]),
+              "", *_verdicts(prep["kind"], ev), ""]
+    else:
+        L += _kitti_sections(ev, ev["untrained"])
+        L += [f"- Training {'improved on' if beats(mean['metric']['abs_rel'], ev['untrained']['mean']['metric']['abs_rel']) else 'did NOT improve on'} "
+              f"the untrained network on the evaluation drives (pooled metric Abs Rel {mean['metric']['abs_rel']:.3f} vs "
+              f"{ev['untrained']['mean']['metric']['abs_rel']:.3f}).", ""]
+    names = list(ev["model"].get("by_drive", {}))
+    L += ["### Flip post-processing (sec. IV-B)", "",
+          "| post-processing | Abs Rel metric (pooled) | Abs Rel median-scaled (pooled) | d<1.25 metric (pooled) | "
+          + " | ".join(f"Abs Rel metric, {n}" for n in names) + " |", "|---|---|---|---|" + "---|" * len(names)]
     for mode, v in ev["post_process_variants"].items():
         label = f"`{mode}`" + (" (used above)" if mode == pp else "")
-        L.append(f"| {label} | {fmt(v['metric']['abs_rel'])} | {fmt(v['median_scaled']['abs_rel'])} | {fmt(v['metric']['a1'])} |")
+        per = [fmt(v.get("by_drive", {}).get(n, {}).get("mean", {}).get("metric", {}).get("abs_rel")) for n in names]
+        L.append(f"| {label} | {fmt(v['mean']['metric']['abs_rel'])} | {fmt(v['mean']['median_scaled']['abs_rel'])} | "
+                 f"{fmt(v['mean']['metric']['a1'])} | " + " | ".join(per) + " |")
     L.append("")
     pose = ev["model"].get("pose")
     if pose and "mean" in pose:
@@ -106,7 +190,8 @@ def write_report(out: Path, results: dict) -> str:
           f"- Data: trained on {', '.join(f'{n} ({c} frames)' for n, c in prep['train_frames'].items())}"
           + (f" but the last {results['config']['data']['holdout_frames']} of each, held out"
              if results["config"]["data"].get("holdout_frames") else "") + "; "
-          f"evaluated on {', '.join(f'{n} ({c} frames with ground truth)' for n, c in prep['eval_gt_frames'].items())}.",
+          f"evaluated on {', '.join(f'{n} ({c} frames with ground truth)' for n, c in prep['eval_gt_frames'].items())}"
+          + (", which training never saw" if prep["kind"] != "synthetic" else "") + ".",
           f"- Input {results['config']['data']['width']}x{results['config']['data']['height']}, batch "
           f"{results['config']['optim']['batch_size']}, lr {results['config']['optim']['lr']}, DepthNet base channels "
           f"{results['config']['model']['base_channels']}, SSIM weight {results['config']['loss']['ssim_weight']}.",
@@ -120,11 +205,11 @@ def write_report(out: Path, results: dict) -> str:
                                 "depth) and the Abs Rel error (green 0, red >= 0.5), one colour scale per row.",
                 "disparity": "Input and the network's left disparity (fraction of width, bright = near) at the network's "
                              "resolution. Watch the upper part of the image: a band saturated at the largest disparity "
-                             "is the failure GUIDE sec. 8 describes.",
+                             "is the row-prior failure (far everywhere above the road).",
                 "loss_curves": "Training loss per term of eq. 11 from train_log.jsonl (unweighted, summed over scales).",
-                "val_curves": "Held-out metrics at each validation: on the evaluation drive itself (so they are not "
-                              "used to pick the evaluated checkpoint unless --checkpoint best) and, as holdout_*, on "
-                              "the held-out end of the training drive (data.holdout_frames).",
+                "val_curves": "Validation metrics at each validation (holdout_*: the held-out end of the training "
+                              "drives, data.holdout_frames, the only frames validation and best.pt use; abs_rel "
+                              "there is against drive 0009's LiDAR).",
                 "training_sample": "fit()'s last disparity sample of a fixed validation frame."}
     L += ["## Figures", ""]
     for name, file in figs.items():

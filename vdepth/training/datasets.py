@@ -372,8 +372,10 @@ def make_loaders(cfg: Config, device: torch.device, world: int, process_rank: in
         raise ValueError(f"training set has {n_train} snippets: fewer than the global batch "
                          f"({cfg.optim.batch_size}); lower optim.batch_size or add data")
     sampler = EpochSampler(n_train, world, process_rank, rt.seed)
+    from ..data.snippets import collate_snippets  # drives of several dates: ground truth of several sizes
+
     loader_kw = dict(num_workers=rt.num_workers, pin_memory=device.type == "cuda",
-                     persistent_workers=rt.num_workers > 0, worker_init_fn=ignore_sigint)
+                     persistent_workers=rt.num_workers > 0, worker_init_fn=ignore_sigint, collate_fn=collate_snippets)
     train_loader = DataLoader(EpochIndexed(train_dataset), batch_size=local_batch, sampler=sampler,
                               drop_last=True, **loader_kw)
     val_loader = None
@@ -381,9 +383,10 @@ def make_loaders(cfg: Config, device: torch.device, world: int, process_rank: in
         n_val_workers = min(rt.num_workers, 2)  # persistent: their frame caches survive between validations
         val_loader = DataLoader(val_dataset, batch_size=max(1, local_batch), shuffle=False,
                                 num_workers=n_val_workers, persistent_workers=n_val_workers > 0,
-                                worker_init_fn=ignore_sigint)
+                                worker_init_fn=ignore_sigint, collate_fn=collate_snippets)
     holdout_loader = None
     if holdout_dataset is not None:
-        holdout_loader = DataLoader(holdout_dataset, batch_size=max(1, local_batch), shuffle=False)
+        holdout_loader = DataLoader(holdout_dataset, batch_size=max(1, local_batch), shuffle=False,
+                                    collate_fn=collate_snippets)
     return Loaders(train_loader, sampler, val_loader, holdout_loader, train_dataset, val_dataset, local_batch,
                    steps_per_epoch)

@@ -70,14 +70,16 @@ def validate(depth_net: DepthNet, pose_net: PoseMaskNet | None, loader, loss_cfg
                 add("loss", float(total(batch, depth, pose, loss_cfg)["total"]), n)
             if "gt_depth" in batch:
                 gt = batch["gt_depth"]
-                disp_up = F.interpolate(dl, size=gt.shape[-2:], mode="bilinear", align_corners=False)
-                focal0 = batch["focal"].reshape(-1) * gt.shape[-1] / W
-                pred = disparity_to_depth_m(disp_up, focal0, batch["baseline"].reshape(-1))
+                # gt_hw (vdepth.data.snippets.collate_snippets): each item's own size in a batch of mixed sizes
+                sizes = batch["gt_hw"].tolist() if "gt_hw" in batch else [tuple(gt.shape[-2:])] * n
                 for i in range(n):
-                    g = gt[i, 0].cpu().numpy()
+                    h, w = (int(v) for v in sizes[i])
+                    g = gt[i, 0, :h, :w].cpu().numpy()
                     if not (g > 0).any():
                         continue
-                    p = pred[i, 0].float().cpu().numpy()
+                    disp_up = F.interpolate(dl[i:i + 1], size=(h, w), mode="bilinear", align_corners=False)
+                    focal0 = batch["focal"].reshape(-1)[i:i + 1] * w / W
+                    p = disparity_to_depth_m(disp_up, focal0, batch["baseline"].reshape(-1)[i:i + 1])[0, 0].float().cpu().numpy()
                     try:
                         for suffix, med in (("", False), ("_med", True)):
                             m = depth_metrics(g, p, median_scaling=med)
