@@ -96,7 +96,7 @@ def test_metrics_table_matches_the_results_and_an_independent_oracle(finished):
     assert mean["metric"]["abs_rel"] == pytest.approx(again["mean"]["metric"]["abs_rel"], rel=1e-9)
     variants = results["evaluation"]["post_process_variants"]
     assert set(variants) == set(E.POST_PROCESS_MODES)
-    assert variants["none"]["metric"]["abs_rel"] == pytest.approx(
+    assert variants["none"]["mean"]["metric"]["abs_rel"] == pytest.approx(
         E.evaluate_drives(net, root, drives=[drive.name], height=64, width=128, post_process="none",
                           median_scaling=False)["mean"]["metric"]["abs_rel"], rel=1e-9)
 
@@ -249,19 +249,33 @@ def test_prepare_checks_the_kitti_subset(tmp_path, monkeypatch):
     assert kind == "kitti" and path.name == "kitti_subset_cpu.toml"
     cfg = runs.load_job_config(path, kind, [], tmp_path / "t")
     prep = demo.prepare_data(cfg, kind)
-    assert prep["train_drives"] == ["2011_09_26_drive_0001_sync"] and prep["train_frames"] == {"2011_09_26_drive_0001_sync": 108}
-    assert prep["eval_gt_frames"] == {"2011_09_26_drive_sfnd_sync": 20} and prep["gt_source"] == "Velodyne scans"
+    assert prep["train_drives"] == ["2011_09_26_drive_0001_sync", "2011_09_26_drive_0009_sync"]
+    assert prep["train_frames"] == {"2011_09_26_drive_0001_sync": 108, "2011_09_26_drive_0009_sync": 51}
+    assert prep["eval_gt_frames"] == {"2011_09_30_drive_0016_sync": 51, "2011_09_26_drive_sfnd_sync": 20}
+    assert prep["gt_source"] == "Velodyne scans"
+    # validation and best.pt see the training drives' held-out frames only, never an evaluation drive
+    assert cfg.data.val_drives == [] and cfg.data.val_fraction == 0.0
+    from vdepth.training.datasets import build_datasets, holdout_frames_by_drive, snippet_info
+
+    held = holdout_frames_by_drive(cfg)
+    assert {n: (f[0], f[-1]) for n, f in held.items()} == {"2011_09_26_drive_0001_sync": ("0000000096", "0000000107"),
+                                                          "2011_09_26_drive_0009_sync": ("0000000039", "0000000050")}
+    train_set, val_set = build_datasets(cfg)
+    assert val_set is None
+    seen = {(rel.split("/")[-1], f) for i in range(len(train_set)) for rel, ids in [snippet_info(train_set, i)] for f in ids}
+    assert not seen & {(n, f) for n, fs in held.items() for f in fs}
+    assert {n for n, _ in seen} == {"2011_09_26_drive_0001_sync", "2011_09_26_drive_0009_sync"}
 
 
-def test_holdout_against_sgbm_on_a_tiny_kitti_tree(tmp_path):
-    """The demo's classical-stereo check of the held-out frames: every held-out frame is scored, the
-    model and the untrained network separately; the synthetic world and holdout_frames = 0 skip it."""
+def test_held_out_in_domain_on_a_tiny_kitti_tree(tmp_path):
+    """The demo's in-domain check of the held-out frames: a drive without LiDAR against SGBM, every held-out
+    frame scored, the model and the untrained network separately; holdout_frames = 0 skips it."""
     import dataclasses
 
     import torch
 
     from tiny_kitti import make_tiny_kitti
-    from vdepth import demo, train
+    from vdepth import demo_eval, train
 
     root = tmp_path / "kitti"
     make_tiny_kitti(root, drives=("0001",), n_frames=8, height=64, width=320)
@@ -272,13 +286,12 @@ def test_holdout_against_sgbm_on_a_tiny_kitti_tree(tmp_path):
     net, _ = train.build_models(cfg)
     ckpt = tmp_path / "model.pt"
     torch.save({"config": dataclasses.asdict(cfg), "depth_net": net.state_dict()}, ckpt)
-    res = demo._holdout_against_sgbm(cfg, str(ckpt), net.eval(), "none")
-    h = res["drives"][name]
-    assert res["frames"] == 3 and h["frames"] == ["0000000005", "0000000007"]
-    assert h["model"]["n_frames"] == h["untrained"]["n_frames"] == 3
-    assert h["model"]["metric"]["abs_rel"] == pytest.approx(h["untrained"]["metric"]["abs_rel"])  # same weights
-    assert demo._holdout_against_sgbm(dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, holdout_frames=0)),
-                                      str(ckpt), net, "none") is None
+    res = demo_eval.held_out_in_domain(cfg, str(ckpt), net.eval(), "none")
+    h = res[name]
+    assert h["reference"] == "sgbm" and h["frames"] == ["0000000005", "0000000007"] and h["n_frames"] == 3
+    assert h["mean"]["metric"]["abs_rel"] == pytest.approx(h["untrained"]["metric"]["abs_rel"])  # same weights
+    assert demo_eval.held_out_in_domain(dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, holdout_frames=0)),
+                                        str(ckpt), net, "none") is None
 
 
 def test_report_names_the_choices_beyond_the_paper():
