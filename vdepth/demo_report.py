@@ -166,10 +166,10 @@ def write_report(out: Path, results: dict) -> str:
                        ("untrained network, median-scaled", ev["untrained"]["mean"]["median_scaled"])]),
               "", *_verdicts(prep["kind"], ev), ""]
     else:
-        L += _kitti_sections(ev, ev["untrained"])
         L += [f"- Training {'improved on' if beats(mean['metric']['abs_rel'], ev['untrained']['mean']['metric']['abs_rel']) else 'did NOT improve on'} "
               f"the untrained network on the evaluation drives (pooled metric Abs Rel {mean['metric']['abs_rel']:.3f} vs "
               f"{ev['untrained']['mean']['metric']['abs_rel']:.3f}).", ""]
+        L += _kitti_sections(ev, ev["untrained"])
     names = list(ev["model"].get("by_drive", {}))
     L += ["### Flip post-processing (sec. IV-B)", "",
           "| post-processing | Abs Rel metric (pooled) | Abs Rel median-scaled (pooled) | d<1.25 metric (pooled) | "
