@@ -462,8 +462,9 @@ def run_cli(args: argparse.Namespace) -> int:
     from .per_drive import format_drive_tables, tables_by_drive
 
     if s.get("split_total"):
-        print(f"split {args.split}: {s['n_frames']} of {s['split_total']} frames scored "
-              f"({s['split_missing']} not under {args.data})")
+        other = s["split_total"] - s["split_missing"] - s["n_frames"] - len(s["skipped"])  # --drives left them out
+        print(f"split {args.split}: {s['n_frames']} of {s['split_total']} frames scored ({s['split_missing']} not under "
+              f"{args.data}" + (f"; {other} on drives not in --drives" if other else "") + ")")
     print(f"scoring {len(s['drives'])} drive(s), one table each: {', '.join(s['drives'])}; input {s['width']}x{s['height']}; "
           f"post-processing {s['post_process']}; crop {s['crop']}")
     result["by_drive"] = tables_by_drive(result, row_oracle=True)
