@@ -526,7 +526,7 @@ def test_cli_writes_json(tmp_path, capsys):
     assert rc == 0
     printed = capsys.readouterr().out
     assert "metric (no scaling)" in printed and "median-scaled" in printed and "constant = GT median" in printed
-    assert "pose ATE" in printed
+    assert "(poses_02.txt): ATE over 1 5-frame snippets scale-aligned" in printed and "unscaled" in printed
     res = json.loads(out.read_text())
     assert res["settings"]["n_frames"] == 3 and res["settings"]["height"] == 16
     assert set(res["mean"]) == {"metric", "median_scaled", "constant_gt_median"}
