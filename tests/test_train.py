@@ -487,7 +487,7 @@ def test_vdepth_train_command_dispatches_here(capsys):
     from vdepth import cli
 
     assert cli.main(["train", "--config", str(REPO / "configs" / "kitti_subset_cpu.toml"), "--print-config"]) == 0
-    assert 'train_drives = ["2011_09_26_drive_0001_sync"]' in capsys.readouterr().out
+    assert 'train_drives = ["2011_09_26_drive_0001_sync", "2011_09_26_drive_0009_sync"]' in capsys.readouterr().out
 
 
 # ------------------------------------------------------------------------------------ real datasets
@@ -529,19 +529,27 @@ def test_torchrun_two_processes_through_the_cli(tmp_path):
 @pytest.mark.kitti
 @pytest.mark.skipif(not os.environ.get("VDEPTH_KITTI_ROOT"), reason="needs the real KITTI subset (VDEPTH_KITTI_ROOT)")
 def test_kitti_subset_preset_datasets(tmp_path):
+    """The preset's protocol: drives 0001 and 0009 trained on but their last 12 frames, no validation drive,
+    the held-out frames validated (with 0009's LiDAR), the evaluation drives never in a dataset of fit."""
     cfg = train.load_config(REPO / "configs" / "kitti_subset_cpu.toml", [f"runtime.out_dir={tmp_path}"])
     tr, val = train.build_datasets(cfg)
-    assert len(tr) == 90 and {snippet_info(tr, i)[0].split("/")[-1] for i in range(len(tr))} == {"2011_09_26_drive_0001_sync"}
-    held = train.build_holdout_dataset(cfg)  # data.holdout_frames = 16: frames 92-107, targets 93-106
-    assert [snippet_info(held, i)[1][1] for i in (0, len(held) - 1)] == ["0000000093", "0000000106"]
-    assert max(int(f) for i in range(len(tr)) for f in snippet_info(tr, i)[1]) == 91
-    assert "right" in held[0]
-    assert len(val) == 19  # val_gt_only: targets 2, 4, ..., 38 (the frames with a Velodyne scan)
-    assert [snippet_info(val, i)[1][1] for i in (0, 18)] == ["0000000002", "0000000038"]
-    item = val[0]  # the LiDAR clip has no right camera: temporal photometric error and depth metrics only
-    assert "right" not in item and item["tgt"].shape == (3, cfg.data.height, cfg.data.width) and item["gt_depth"].shape == (1, 375, 1242)
-    assert (item["gt_depth"] > 0).sum() > 1000
+    assert val is None and cfg.data.eval_drives == ["2011_09_30_drive_0016_sync", "2011_09_26_drive_sfnd_sync"]
+    by_drive = {}
+    for i in range(len(tr)):
+        rel, ids = snippet_info(tr, i)
+        by_drive.setdefault(rel.split("/")[-1], set()).update(int(f) for f in ids)
+    assert len(tr) == 94 + 37  # 96 frames of 0001 and 39 of 0009, 3-frame snippets
+    assert {n: max(f) for n, f in by_drive.items()} == {"2011_09_26_drive_0001_sync": 95, "2011_09_26_drive_0009_sync": 38}
+    held = train.build_holdout_dataset(cfg)  # frames 96-107 of 0001 and 39-50 of 0009: 10 snippets each
+    targets = [(snippet_info(held, i)[0].split("/")[-1], snippet_info(held, i)[1][1]) for i in range(len(held))]
+    assert len(held) == 20 and targets[0] == ("2011_09_26_drive_0001_sync", "0000000097")
+    assert targets[-1] == ("2011_09_26_drive_0009_sync", "0000000049")
+    item = held[len(held) - 1]  # drive 0009: a right image and a Velodyne scan
+    assert "right" in item and item["gt_depth"].shape == (1, 375, 1242) and (item["gt_depth"] > 0).sum() > 1000
     assert torch.allclose(item["K"][0, 0], item["focal"]) and 0.5 < float(item["baseline"]) < 0.6
+    with pytest.raises(train.ConfigError, match="also in data.train_drives"):
+        train.build_datasets(train.load_config(REPO / "configs" / "kitti_subset_cpu.toml", [
+            f"runtime.out_dir={tmp_path}", 'data.eval_drives=["2011_09_26_drive_0009_sync"]']))
 
 
 def test_split_files_select_the_listed_targets(tmp_path, tiny_world):
