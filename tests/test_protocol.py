@@ -269,3 +269,25 @@ def test_crossval_folds_are_checked():
     assert crossval.folds(["a", "b", "c"]) == [("a", ["b", "c"]), ("b", ["a", "c"]), ("c", ["a", "b"])]
     with pytest.raises(JobError, match="at least 2 stereo drives"):
         crossval.folds(["a"])
+
+
+def test_validation_scores_each_item_of_a_mixed_size_batch_at_its_own_size(tree):
+    """Drives of two dates in one batch (collate_snippets pads the ground truth): validation's depth metrics
+    equal those of each item validated alone."""
+    from torch.utils.data import DataLoader, Subset
+
+    from vdepth.data.snippets import SnippetDataset, collate_snippets
+    from vdepth.training.validation import validate
+
+    cfg = _cfg(tree, tree.parent / "unused")
+    ds = SnippetDataset(str(tree), drives=[D09, D16], height=64, width=128, augment=None)
+    first16 = next(i for i in range(len(ds)) if ds.snippet_info(i)[0].endswith(D16))
+    pair = Subset(ds, [0, first16])
+    assert pair[0]["gt_depth"].shape != pair[1]["gt_depth"].shape
+    torch.manual_seed(0)
+    net, pose = train.build_models(cfg)
+    dev = torch.device("cpu")
+    both = validate(net, pose, DataLoader(pair, batch_size=2, collate_fn=collate_snippets), cfg.loss, dev)
+    alone = [validate(net, pose, DataLoader(Subset(ds, [i]), batch_size=1), cfg.loss, dev) for i in (0, first16)]
+    for k in ("abs_rel", "rmse", "a1", "abs_rel_med"):
+        assert both[k] == pytest.approx(np.mean([a[k] for a in alone]), rel=1e-5), k
