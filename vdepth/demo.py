@@ -43,7 +43,7 @@ from .demo_eval import EVALUATION_PROTOCOL, evaluate_run
 from .demo_report import TARGETS, write_report
 from .inference import DEFAULT_POST_PROCESS, POST_PROCESS_MODES
 from .runs import (MEMORY_LIMIT_MB, Interrupted, JobError, StageState, choose_data, command_line, config_fingerprint,
-                   data_root, eval_device, evaluate_checkpoint, evaluation_drives, hardware, peak_rss_mb,
+                   data_root, eval_device, evaluation_drives, hardware, peak_rss_mb,
                    train_within_budget, write_json_atomic)
 
 __all__ = ["TARGETS", "run_demo", "prepare_data", "make_figures", "write_report", "add_cli_arguments", "run_cli"]
