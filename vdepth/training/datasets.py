@@ -205,9 +205,14 @@ def build_datasets(cfg: Config) -> tuple[Dataset, Dataset | None]:
         val_drives = val_drives or split_drives
     if d.root == "synthetic" and not val_drives and not train_drives and d.val_fraction > 0 and len(drives) > 1:
         val_drives = [drives[-1].name]
+    eval_keys = {v.strip("/").split("/")[-1] for v in d.eval_drives}
     if not train_drives:
         val_keys = {v.strip("/").split("/")[-1] for v in val_drives}
-        train_drives = [dr.name for dr in drives if dr.has_right and dr.name not in val_keys]
+        train_drives = [dr.name for dr in drives if dr.has_right and dr.name not in val_keys | eval_keys]
+    trained_on_eval = sorted(eval_keys & {t.strip("/").split("/")[-1] for t in train_drives})
+    if trained_on_eval:
+        raise ConfigError(f"data.eval_drives: {trained_on_eval} also in data.train_drives; an evaluation drive "
+                          f"is never trained on")
     static = expand_path(d.static_frames, "data.static_frames") if d.static_frames else None
     train = SnippetDataset(root, drives=train_drives, static_frames=static, min_motion=d.min_motion,
                            train_fraction=d.train_fraction, seed=cfg.runtime.seed, augment=augment,
@@ -367,8 +372,10 @@ def make_loaders(cfg: Config, device: torch.device, world: int, process_rank: in
         raise ValueError(f"training set has {n_train} snippets: fewer than the global batch "
                          f"({cfg.optim.batch_size}); lower optim.batch_size or add data")
     sampler = EpochSampler(n_train, world, process_rank, rt.seed)
+    from ..data.snippets import collate_snippets  # drives of several dates: ground truth of several sizes
+
     loader_kw = dict(num_workers=rt.num_workers, pin_memory=device.type == "cuda",
-                     persistent_workers=rt.num_workers > 0, worker_init_fn=ignore_sigint)
+                     persistent_workers=rt.num_workers > 0, worker_init_fn=ignore_sigint, collate_fn=collate_snippets)
     train_loader = DataLoader(EpochIndexed(train_dataset), batch_size=local_batch, sampler=sampler,
                               drop_last=True, **loader_kw)
     val_loader = None
@@ -376,9 +383,10 @@ def make_loaders(cfg: Config, device: torch.device, world: int, process_rank: in
         n_val_workers = min(rt.num_workers, 2)  # persistent: their frame caches survive between validations
         val_loader = DataLoader(val_dataset, batch_size=max(1, local_batch), shuffle=False,
                                 num_workers=n_val_workers, persistent_workers=n_val_workers > 0,
-                                worker_init_fn=ignore_sigint)
+                                worker_init_fn=ignore_sigint, collate_fn=collate_snippets)
     holdout_loader = None
     if holdout_dataset is not None:
-        holdout_loader = DataLoader(holdout_dataset, batch_size=max(1, local_batch), shuffle=False)
+        holdout_loader = DataLoader(holdout_dataset, batch_size=max(1, local_batch), shuffle=False,
+                                    collate_fn=collate_snippets)
     return Loaders(train_loader, sampler, val_loader, holdout_loader, train_dataset, val_dataset, local_batch,
                    steps_per_epoch)
