@@ -21,7 +21,7 @@ PACKAGE = "vdepth"
 # Bottom to top. A module may import from its own layer and from the layers above it in this list.
 LAYERS: list[tuple[str, list[str]]] = [
     ("foundations: numpy and torch helpers, no networks",
-     ["vdepth", "vdepth.atomic", "vdepth.geometry", "vdepth.image", "vdepth.metrics", "vdepth.viz"]),
+     ["vdepth", "vdepth.atomic", "vdepth.errors", "vdepth.geometry", "vdepth.image", "vdepth.metrics", "vdepth.viz"]),
     ("sampling and networks", ["vdepth.warp", "vdepth.resnet", "vdepth.nets"]),
     ("losses", ["vdepth.losses"]),
     ("data", ["vdepth.data", "vdepth.data.augment", "vdepth.data.download", "vdepth.data.hints", "vdepth.data.kitti",

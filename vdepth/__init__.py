@@ -12,6 +12,7 @@ The package is built in layers; a module imports only from its own layer and the
     4  data/, synthetic                           KITTI, snippets, augmentation, SGBM hints; the synthetic world
     3  losses                                     eq. 2, 3, 7-11
     2  warp, nets                                 eq. 7 sampling; DepthNet, PoseMaskNet
-    1  atomic, geometry, image, metrics, viz      files, eq. 1 and 4-6, resizing, Eigen metrics and ATE (numpy), figures
+    1  atomic, errors, geometry, image,         files, the error types, eq. 1 and 4-6, resizing,
+       metrics, viz                               Eigen metrics and ATE (numpy), figures
 """
 __version__ = "0.1.0"

@@ -249,7 +249,7 @@ def run_cli(args: argparse.Namespace) -> int:
     except (Interrupted, KeyboardInterrupt) as e:
         print(f"vdepth ablate: interrupted ({e or 'KeyboardInterrupt'}); run the same command again to resume",
               file=sys.stderr)
-        return 130
+        return 143 if "SIGTERM" in str(e) else 130  # 128 + the signal's number
     print(json.dumps({n: {"abs_rel_metric": r["abs_rel_metric"], "abs_rel_median_scaled": r["abs_rel_median_scaled"],
                           "steps": r["steps"]} for n, r in results.items()}))
     return 0

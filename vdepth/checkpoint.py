@@ -6,8 +6,9 @@ as nested dicts), ``depth_net``, ``pose_net`` (None without the temporal term), 
 also ``depth_net_ema``, ``pose_net_ema`` and ``ema_n_averaged``; ``optimizer``, ``scheduler``,
 ``epoch``, ``step``, ``rng`` (the Python, numpy and torch states and the sampler position ``sampler``:
 ``seed``, ``epoch``, ``batches_done``, ``world``, ``local_batch``), ``best_metric``, ``best_metric_name``,
-``nonfinite_steps``, ``elapsed_s`` (training seconds over every invocation) and ``vdepth_checkpoint``
-(the format version, 1). :func:`training_checkpoint` builds it, :func:`restore_training` resumes from it,
+``nonfinite_steps``, ``elapsed_s`` (training seconds over every invocation), ``camera`` (the training
+camera of eq. 1: ``focal_over_width`` -- ``fx / W`` -- and ``baseline_m``, or None when the data has no
+calibration; older checkpoints lack the key) and ``vdepth_checkpoint`` (the format version, 1). :func:`training_checkpoint` builds it, :func:`restore_training` resumes from it,
 :func:`init_from_checkpoint` starts a new run from its weights, and :func:`load_depth_net` /
 :func:`inference_state` hand its (averaged) weights to evaluation. Taught in ``05_training``.
 """
@@ -23,13 +24,14 @@ import torch
 
 from .atomic import atomic_path
 from .config import Config, ModelConfig, OptimConfig, config_from_dict
+from .errors import CheckpointError, CheckpointNotFound
 from .models import ARCHITECTURE_FIELDS, build_depth_net
 from .nets import DepthNet, PoseMaskNet
 
 __all__ = [
     "CHECKPOINT_VERSION", "RunCounters", "TrainingState", "atomic_save", "rng_state", "set_rng_state",
     "load_checkpoint", "inference_state", "load_depth_net", "init_from_checkpoint", "resolve_resume",
-    "training_checkpoint", "restore_training",
+    "training_checkpoint", "restore_training", "load_weights",
 ]
 
 CHECKPOINT_VERSION = 1
@@ -101,15 +103,41 @@ def load_checkpoint(path: str | os.PathLike, map_location="cpu") -> dict:
     """A checkpoint written by :func:`vdepth.train.fit` (a dict, see the module docstring), with a clear error if unreadable."""
     path = Path(path)
     if not path.is_file():
-        raise FileNotFoundError(f"{path}: checkpoint not found")
+        raise CheckpointNotFound(f"{path}: checkpoint not found")
     try:
         ckpt = torch.load(path, map_location=map_location, weights_only=True)
     except Exception as e:  # noqa: BLE001 - any unpickling failure means the same thing here
-        raise ValueError(f"{path}: not a readable vdepth checkpoint ({type(e).__name__}: {e})") from None
+        first = str(e).strip().splitlines()[0] if str(e).strip() else ""
+        raise CheckpointError(f"{path}: not a readable vdepth checkpoint ({type(e).__name__}: {first})") from None
+    if not isinstance(ckpt, dict):
+        raise CheckpointError(f"{path}: not a vdepth checkpoint (holds a {type(ckpt).__name__}, not a dict)")
     for key in ("config", "depth_net"):
         if key not in ckpt:
-            raise ValueError(f"{path}: checkpoint lacks {key!r} (keys: {sorted(ckpt)})")
+            raise CheckpointError(f"{path}: checkpoint lacks {key!r} (keys: {sorted(ckpt)})")
     return ckpt
+
+
+def load_weights(net: torch.nn.Module, state: dict, path, what: str = "depth_net", hint: str = "") -> None:
+    """``net.load_state_dict(state)``; a :class:`CheckpointError` naming ``path``, ``what`` and the first
+    mismatches (not PyTorch's dump of every one) when they do not fit, or when a weight is not finite."""
+    if not isinstance(state, dict):
+        raise CheckpointError(f"{path}: {what} holds no weights")
+    for name, value in state.items():
+        if torch.is_tensor(value) and value.is_floating_point() and not bool(torch.isfinite(value).all()):
+            raise CheckpointError(f"{path}: {what} weight {name!r} is not finite (NaN or inf); the run diverged")
+    own = net.state_dict()
+    missing = [k for k in own if k not in state]
+    unexpected = [k for k in state if k not in own]
+    shapes = [f"{k} {tuple(state[k].shape)} there, {tuple(own[k].shape)} here" for k in own
+              if k in state and torch.is_tensor(state[k]) and tuple(state[k].shape) != tuple(own[k].shape)]
+    if missing or unexpected or shapes:
+        parts = []
+        for label, items in (("missing", missing), ("unexpected", unexpected), ("other shape", shapes)):
+            if items:
+                more = f" and {len(items) - 2} more" if len(items) > 2 else ""
+                parts.append(f"{len(items)} {label} ({', '.join(items[:2])}{more})")
+        raise CheckpointError(f"{path}: {what} weights do not fit this architecture{hint}: {'; '.join(parts)}")
+    net.load_state_dict(state)
 
 
 def inference_state(ckpt: dict, net: str = "depth_net") -> dict | None:
@@ -123,9 +151,12 @@ def load_depth_net(path: str | os.PathLike, map_location="cpu") -> tuple[DepthNe
     """``(DepthNet in eval mode with the checkpoint's weights, its Config)`` from ``last.pt``/``best.pt``:
     the moving average of the weights when the run kept one (``optim.ema_decay``)."""
     ckpt = load_checkpoint(path, map_location)
-    cfg = config_from_dict(ckpt["config"], source=f"{path} (config)")
+    try:
+        cfg = config_from_dict(ckpt["config"], source=f"{path} (config)")
+    except ValueError as e:
+        raise CheckpointError(f"{path}: its config is not one this vdepth reads ({e})") from None
     depth_net = build_depth_net(cfg)
-    depth_net.load_state_dict(inference_state(ckpt, "depth_net"))
+    load_weights(depth_net, inference_state(ckpt, "depth_net"), path)
     if isinstance(map_location, (str, torch.device)):
         depth_net.to(map_location)
     return depth_net.eval(), cfg
@@ -146,19 +177,13 @@ def init_from_checkpoint(depth_net: DepthNet, pose_net: PoseMaskNet | None, path
     differ = [f"model.{k}: {theirs[k]!r} there, {getattr(model, k)!r} here" for k in ARCHITECTURE_FIELDS
               if k in theirs and theirs[k] != getattr(model, k)]
     if differ:
-        raise ValueError(f"{path}: model.init_checkpoint has another architecture ({'; '.join(differ)})")
-    try:
-        depth_net.load_state_dict(inference_state(ckpt, "depth_net"))
-    except RuntimeError as e:
-        raise ValueError(f"{path}: depth_net weights do not fit this model.* config ({e})") from None
+        raise CheckpointError(f"{path}: model.init_checkpoint has another architecture ({'; '.join(differ)})")
+    load_weights(depth_net, inference_state(ckpt, "depth_net"), path, hint=" (this model.* config)")
     pose_loaded = False
     pose_state = inference_state(ckpt, "pose_net")
     if pose_net is not None and pose_state is not None:
-        try:
-            pose_net.load_state_dict(pose_state)
-        except RuntimeError as e:
-            raise ValueError(f"{path}: pose_net weights do not fit this config (data.snippet_length, "
-                             f"model.with_mask, loss.use_mask) ({e})") from None
+        load_weights(pose_net, pose_state, path, "pose_net",
+                     " (data.snippet_length, model.with_mask, loss.use_mask)")
         pose_loaded = True
     return {"path": str(path), "checkpoint_step": int(ckpt.get("step", 0)), "pose_net": pose_loaded}
 
@@ -177,8 +202,9 @@ def resolve_resume(resume, out_dir: Path) -> Path | None:
 
 
 def training_checkpoint(cfg: Config, state: TrainingState, counters: RunCounters, *, world: int, local_batch: int,
-                        elapsed_s: float) -> dict:
-    """The checkpoint dict of a run (module docstring); ``elapsed_s``: training seconds over every invocation."""
+                        elapsed_s: float, camera: dict | None = None) -> dict:
+    """The checkpoint dict of a run (module docstring); ``elapsed_s``: training seconds over every invocation;
+    ``camera``: ``{"focal_over_width", "baseline_m"}`` of the training data (eq. 1), or None."""
     ema_state = {}
     if state.depth_ema is not None:
         ema_state = {"depth_net_ema": state.depth_ema.module.state_dict(),
@@ -192,7 +218,7 @@ def training_checkpoint(cfg: Config, state: TrainingState, counters: RunCounters
             "rng": {**rng_state(), "sampler": {"seed": seed, "epoch": c.epoch, "batches_done": c.batches_done,
                                                 "world": world, "local_batch": local_batch}},
             "best_metric": c.best_metric, "best_metric_name": c.best_name, "nonfinite_steps": c.nonfinite_steps,
-            "elapsed_s": elapsed_s, "vdepth_checkpoint": CHECKPOINT_VERSION}
+            "elapsed_s": elapsed_s, "camera": camera, "vdepth_checkpoint": CHECKPOINT_VERSION}
 
 
 def restore_training(path: str | os.PathLike, state: TrainingState, optim: OptimConfig, world: int) -> RunCounters:
@@ -200,17 +226,17 @@ def restore_training(path: str | os.PathLike, state: TrainingState, optim: Optim
     ``state`` and return its counters. Raises ``ValueError`` naming the file when the checkpoint lacks
     a network or average this config trains, or was saved mid-epoch with another process layout."""
     ckpt = load_checkpoint(path, map_location="cpu")
-    state.depth_net.load_state_dict(ckpt["depth_net"])
+    load_weights(state.depth_net, ckpt["depth_net"], path, hint=" (resume with the run's own config)")
     if state.pose_net is not None:
         if ckpt.get("pose_net") is None:
-            raise ValueError(f"{path}: checkpoint has no pose_net but this config trains one")
-        state.pose_net.load_state_dict(ckpt["pose_net"])
+            raise CheckpointError(f"{path}: checkpoint has no pose_net but this config trains one")
+        load_weights(state.pose_net, ckpt["pose_net"], path, "pose_net", " (resume with the run's own config)")
     state.optimizer.load_state_dict(ckpt["optimizer"])
     state.scheduler.load_state_dict(ckpt["scheduler"])
     for ema, key in ((state.depth_ema, "depth_net"), (state.pose_ema, "pose_net")):
         if ema is not None:
             if ckpt.get(f"{key}_ema") is None:
-                raise ValueError(f"{path}: checkpoint has no {key}_ema but optim.ema_decay is "
+                raise CheckpointError(f"{path}: checkpoint has no {key}_ema but optim.ema_decay is "
                                  f"{optim.ema_decay}; resume with the run's own config")
             ema.module.load_state_dict(ckpt[f"{key}_ema"])
             ema.n_averaged.fill_(int(ckpt["ema_n_averaged"]))
@@ -219,7 +245,7 @@ def restore_training(path: str | os.PathLike, state: TrainingState, optim: Optim
                            batches_done=int(sampler_state["batches_done"]))
     if int(sampler_state["world"]) * int(sampler_state["local_batch"]) != optim.batch_size or \
             (counters.batches_done and int(sampler_state["world"]) != world):
-        raise ValueError(f"{path}: saved mid-epoch with {sampler_state['world']} processes x "
+        raise CheckpointError(f"{path}: saved mid-epoch with {sampler_state['world']} processes x "
                          f"{sampler_state['local_batch']} items; resume with the same layout")
     counters.best_metric, counters.best_name = ckpt.get("best_metric"), ckpt.get("best_metric_name")
     counters.nonfinite_steps = int(ckpt.get("nonfinite_steps", 0))

@@ -12,6 +12,7 @@ from __future__ import annotations
 import dataclasses
 import difflib
 import json
+import math
 import os
 import tomllib
 import types
@@ -20,6 +21,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
+from .errors import ConfigError
 from .losses import LossConfig
 
 __all__ = [
@@ -181,6 +183,9 @@ class RuntimeConfig:
 
     def __post_init__(self):
         _check_choice("runtime.device", self.device, ("auto", "cpu", "cuda"))
+        if not self.out_dir.strip():
+            raise ValueError("runtime.out_dir: empty; name an output folder (an empty one would write into the "
+                             "current folder)")
         _check("runtime", num_workers=(self.num_workers, 0), num_threads=(self.num_threads, 0),
                log_every=(self.log_every, 1), val_every_epochs=(self.val_every_epochs, 0),
                sample_every=(self.sample_every, 0), checkpoint_every=(self.checkpoint_every, 0))
@@ -200,8 +205,6 @@ class Config:
     runtime: RuntimeConfig = field(default_factory=RuntimeConfig)
 
 
-class ConfigError(ValueError):
-    """A config file or override names an unknown field or gives a value of the wrong type."""
 
 
 _SECTIONS = {f.name: f.type for f in dataclasses.fields(Config)}
@@ -243,6 +246,8 @@ def _coerce(value: Any, hint, where: str, raw: str | None = None):
             return value
     elif hint is float:
         if isinstance(value, (int, float)) and not isinstance(value, bool):
+            if not math.isfinite(value):  # TOML has nan and inf; no field of a run means either
+                raise ConfigError(f"{where}: expected a finite number, got {value!r}")
             return float(value)
     elif hint is str:
         if isinstance(value, str):
@@ -283,7 +288,37 @@ def config_from_dict(d: dict, source: str = "config") -> Config:
             sections[name] = cls(**kwargs)
         except (ValueError, TypeError) as e:
             raise ConfigError(f"{source}: [{name}]: {e}") from None
-    return Config(**sections)
+    config = Config(**sections)
+    problem = _range_problem(config)
+    if problem:
+        raise ConfigError(f"{source}: {problem}")
+    return config
+
+
+# (section, field, lowest, highest, lowest allowed?, highest allowed?): the physical ranges of the float
+# fields that their dataclasses do not check themselves (None: no bound; a None value passes).
+_RANGES = [
+    ("data", "min_motion", 0.0, None, True, True), ("model", "max_disp", 0.0, 1.0, False, True),
+    ("model", "pose_scale", 0.0, None, False, True), ("model", "translation_scale", 0.0, None, True, True),
+    *[("loss", k, 0.0, None, True, True) for k in ("lambda_a", "lambda_c", "lambda_s", "lambda_e", "ssim_weight")],
+    ("optim", "beta1", 0.0, 1.0, True, False), ("optim", "beta2", 0.0, 1.0, True, False),
+    ("optim", "weight_decay", 0.0, None, True, True), ("optim", "lr_decay_factor", 0.0, 1.0, False, True),
+    ("optim", "time_budget_s", 0.0, None, False, True), ("optim", "grad_clip", 0.0, None, False, True),
+]
+
+
+def _range_problem(config: Config) -> str:
+    """The first field of ``_RANGES`` out of its range, as ``section.field: expected ..., got ...`` ("" if none)."""
+    for section, name, lo, hi, lo_ok, hi_ok in _RANGES:
+        value = getattr(getattr(config, section), name)
+        if value is None:
+            continue
+        ok = (lo is None or (value >= lo if lo_ok else value > lo)) and (hi is None or (value <= hi if hi_ok else value < hi))
+        if not ok:
+            low = "" if lo is None else f"{'>=' if lo_ok else '>'} {lo:g}"
+            high = "" if hi is None else f"{'<=' if hi_ok else '<'} {hi:g}"
+            return f"{section}.{name}: expected a value {' and '.join(b for b in (low, high) if b)}, got {value!r}"
+    return ""
 
 
 def _parse_value(text: str):

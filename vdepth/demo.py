@@ -388,7 +388,7 @@ def run_cli(args: argparse.Namespace) -> int:
     except (Interrupted, KeyboardInterrupt) as e:
         print(f"vdepth demo: interrupted ({e or 'KeyboardInterrupt'}); run the same command again to resume",
               file=sys.stderr)
-        return 130
+        return 143 if "SIGTERM" in str(e) else 130  # 128 + the signal's number
     m = results["evaluation"]["model"]["mean"]
     print(json.dumps({"report": str(Path(args.out) / "report.md"),
                       "abs_rel_metric": m["metric"]["abs_rel"], "abs_rel_median_scaled": m["median_scaled"]["abs_rel"],

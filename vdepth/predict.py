@@ -30,6 +30,7 @@ import torch
 import torch.nn.functional as F
 
 from .atomic import atomic_write_bytes
+from .errors import InputError
 from .image import resize_image
 from .inference import DEFAULT_POST_PROCESS, POST_PROCESS_MODES, load_for_inference, predict_disparity
 
@@ -49,10 +50,6 @@ __all__ = [
 
 IMAGE_EXTENSIONS = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".ppm", ".webp")
 VIDEO_EXTENSIONS = (".mp4", ".avi", ".mov", ".mkv", ".webm", ".m4v", ".mpg", ".mpeg")
-
-
-class InputError(ValueError):
-    """An input path is missing, empty, or cannot be decoded."""
 
 
 @dataclass

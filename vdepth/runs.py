@@ -24,6 +24,8 @@ import time
 from pathlib import Path
 from typing import Any
 
+from .errors import VdepthError
+
 __all__ = [
     "PRESETS", "JobError", "Interrupted", "configs_dir", "choose_data", "load_job_config", "evaluation_drives",
     "data_root", "config_fingerprint", "train_within_budget", "StageState", "hardware", "peak_rss_mb", "write_text_atomic",
@@ -35,7 +37,7 @@ FIT_RECORD = "fit_record.json"  # written beside last.pt when a run has finished
 MEMORY_LIMIT_MB = 3072.0  # the demo's promise: peak resident memory under 3 GB
 
 
-class JobError(RuntimeError):
+class JobError(VdepthError, RuntimeError):
     """A user-facing error (missing data, a bad config, an output folder made with another config)."""
 
 

@@ -58,6 +58,7 @@ from .checkpoint import (RunCounters, TrainingState, atomic_save, inference_stat
                          load_checkpoint, load_depth_net, resolve_resume, restore_training, training_checkpoint)
 from .config import (Config, ConfigError, DataConfig, ModelConfig, OptimConfig, RuntimeConfig, apply_overrides,
                      config_from_dict, config_to_toml, expand_path, load_config)
+from .errors import OutputError, writable_folder
 from .models import build_models
 from .resnet import load_resnet_weights
 from .training.datasets import Loaders, build_datasets, build_holdout_dataset, holdout_frames_by_drive, make_loaders
@@ -72,7 +73,7 @@ __all__ = [
     "NonFiniteLossError", "load_config", "config_from_dict", "config_to_toml", "apply_overrides",
     "build_datasets", "build_holdout_dataset", "holdout_frames_by_drive", "build_models", "fit", "validate",
     "init_from_checkpoint", "load_depth_net", "load_checkpoint", "inference_state",
-    "add_cli_arguments", "run_cli", "main",
+    "add_cli_arguments", "run_cli", "main", "check_run_folder", "training_camera",
 ]
 
 
@@ -85,19 +86,23 @@ class NonFiniteLossError(RuntimeError):
 # ============================================================================================
 
 def fit(config: Config, *, resume: str | bool | None = None, train_dataset: Dataset | None = None,
-        val_dataset: Dataset | None = None) -> dict:
+        val_dataset: Dataset | None = None, overwrite: bool = True) -> dict:
     """Train with ``config`` and return ``{"status", "step", "epoch", "final_metrics", "best_metric",
     "checkpoints": {"last", "best"}, "log_path", "out_dir", "nonfinite_steps", "seconds"}``.
 
     ``resume``: a checkpoint path, or ``"last"``/True for ``<out_dir>/last.pt`` (``"auto"``: that file if
     it exists); it restores networks, optimiser, scheduler, step, epoch, sampler position and RNG states.
     ``train_dataset``/``val_dataset`` replace the datasets ``config.data`` describes (tests, notebooks).
+    ``overwrite=False`` (what ``vdepth train`` passes unless ``--overwrite``): without ``resume``, an ``out_dir``
+    that holds ``last.pt`` or ``best.pt`` is an :class:`~vdepth.errors.OutputError` naming it and its step;
+    with ``overwrite`` (the API's default: notebooks rerun their cells) the old run's files are removed first.
     ``status``: ``"completed"``, ``"max_steps"``, ``"time_budget"`` or ``"signal:SIGINT"`` (``SIGTERM``).
     Raises :class:`NonFiniteLossError` after ``optim.max_nonfinite`` non-finite steps in a row (having
     saved ``last.pt`` with the last finite weights). Under ``torchrun`` it trains with
     DistributedDataParallel; rank 0 logs and saves. Taught in ``05_training``.
     """
     cfg, t_start = config, time.time()
+    check_run_folder(cfg.runtime.out_dir, resume, overwrite)
     device = select_device(cfg.runtime.device)
     created_group = init_distributed(device)
     try:
@@ -152,6 +157,7 @@ class _Run:
     out_dir: Path
     sample_img: torch.Tensor | None  # rank 0: the frame of the disparity samples
     saved_best: Path | None          # best.pt once written (or kept from the run being resumed)
+    camera: dict | None = None       # the training camera saved in checkpoints (training_camera)
     bar: ProgressBar | None = None
     final_metrics: dict = field(default_factory=dict)
     last_val_step: int = -1
@@ -165,7 +171,7 @@ class _Run:
 
     def checkpoint(self) -> dict:
         return training_checkpoint(self.cfg, self.state, self.counters, world=self.world,
-                                   local_batch=self.loaders.local_batch, elapsed_s=self.elapsed_s())
+                                   local_batch=self.loaders.local_batch, elapsed_s=self.elapsed_s(), camera=self.camera)
 
     def save_last(self) -> None:
         if self.is_main:
@@ -229,7 +235,54 @@ def _start(cfg: Config, device: torch.device, resume, train_dataset, val_dataset
     best = out_dir / "best.pt"
     return _Run(cfg, device, world, is_main, t_start, loaders, state, module, ddp, params, counters, logger, out_dir,
                 sample_img=loaders.sample_image() if is_main else None,
-                saved_best=best if best.is_file() and resume_path is not None else None)
+                saved_best=best if best.is_file() and resume_path is not None else None,
+                camera=training_camera(loaders.train_dataset))
+
+
+RUN_FILES = ("last.pt", "best.pt")  # what makes a folder hold a run (train_log.jsonl alone holds no weights)
+
+
+def check_run_folder(out_dir: str | os.PathLike, resume, overwrite: bool) -> None:
+    """Refuse an ``out_dir`` that is empty, not a writable folder, or holds a run that this call would
+    replace (``last.pt``/``best.pt``, without ``resume``); with ``overwrite`` the old run's files go."""
+    if not str(out_dir).strip():
+        raise OutputError("runtime.out_dir: empty; name an output folder (--out), an empty one would write "
+                          "the run into the current folder")
+    out_dir = Path(out_dir)
+    problem = writable_folder(out_dir, "runtime.out_dir")
+    if problem:
+        raise OutputError(problem)
+    held = [out_dir / n for n in RUN_FILES if (out_dir / n).is_file()]
+    if not held or resume not in (None, False, ""):
+        return
+    if overwrite:
+        for path in held + [out_dir / "train_log.jsonl"]:
+            path.unlink(missing_ok=True)
+        return
+    try:
+        step = f"step {int(load_checkpoint(held[0]).get('step', 0))}"
+    except (OSError, ValueError):
+        step = "an unreadable checkpoint"
+    raise OutputError(f"{out_dir}: holds a run ({held[0].name} at {step}); pass --resume to continue it, "
+                      f"--overwrite to replace it, or choose another --out")
+
+
+def training_camera(dataset) -> dict | None:
+    """``{"focal_over_width", "baseline_m"}`` of eq. 1 for the first training drive (its calibration:
+    ``fx / W`` and the stereo baseline), looked up through ``Subset`` wrappers; None when the dataset
+    has no calibration (a dataset given to :func:`fit` directly, without ``drives`` and ``_calib``)."""
+    for _ in range(8):
+        if hasattr(dataset, "drives") and hasattr(dataset, "_calib") and len(dataset.drives):
+            try:
+                calib = dataset._calib(dataset.drives[0])
+                f, b = float(calib.K_02[0, 0]) / float(calib.image_size_hw[1]), float(calib.baseline_m)
+            except (AttributeError, KeyError, IndexError, TypeError, ValueError):
+                return None
+            return {"focal_over_width": f, "baseline_m": b} if np.isfinite([f, b]).all() and f > 0 and b > 0 else None
+        dataset = getattr(dataset, "dataset", None)
+        if dataset is None:
+            return None
+    return None
 
 
 def _prepare_process(cfg: Config, device: torch.device, world: int) -> int:
@@ -368,12 +421,14 @@ def add_cli_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--resume", nargs="?", const="last", default=None, metavar="CHECKPOINT",
                         help="resume from CHECKPOINT (default: <out_dir>/last.pt)")
     parser.add_argument("--out", default=None, help="output folder (overrides runtime.out_dir)")
+    parser.add_argument("--overwrite", action="store_true",
+                        help="replace the run the output folder holds (default: refuse; --resume continues it)")
     parser.add_argument("--print-config", action="store_true", help="print the resolved config as TOML and exit")
 
 
 def run_cli(args: argparse.Namespace) -> int:
     overrides = [o for group in args.overrides for o in group]
-    if args.out:
+    if args.out is not None:
         overrides.append(f"runtime.out_dir={args.out}")
     try:
         cfg = load_config(args.config, overrides)
@@ -384,13 +439,15 @@ def run_cli(args: argparse.Namespace) -> int:
         print(config_to_toml(cfg))
         return 0
     try:
-        result = fit(cfg, resume=args.resume)
+        result = fit(cfg, resume=args.resume, overwrite=args.overwrite)
     except NonFiniteLossError as e:
         print(f"vdepth train: {e}", file=sys.stderr)
         return 3
     if rank() == 0 and int(os.environ.get("RANK", "0")) == 0:
         print(json.dumps({k: v for k, v in result.items()}, default=str))
-    return 130 if result["status"].startswith("signal") else 0
+    if result["status"].startswith("signal"):
+        return 143 if result["status"] == "signal:SIGTERM" else 130  # 128 + the signal's number
+    return 0
 
 
 def main(argv: list[str] | None = None) -> int:

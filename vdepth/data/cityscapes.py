@@ -44,6 +44,7 @@ from typing import Iterable
 
 import numpy as np
 
+from ..errors import DataError
 from .kitti import Drive, frame_id, read_image_uint8
 from .snippets import SnippetDataset, SnippetError
 
@@ -79,14 +80,14 @@ def read_camera_json(path: str | os.PathLike) -> tuple[np.ndarray, float]:
     except FileNotFoundError:
         raise FileNotFoundError(f"{path}: Cityscapes camera file not found") from None
     except (OSError, ValueError) as e:
-        raise ValueError(f"{path}: not a readable JSON camera file ({e})") from None
+        raise DataError(f"{path}: not a readable JSON camera file ({e})") from None
     values = {}
     for section, key in (("intrinsic", "fx"), ("intrinsic", "fy"), ("intrinsic", "u0"), ("intrinsic", "v0"),
                          ("extrinsic", "baseline")):
         v = cam.get(section, {}).get(key) if isinstance(cam, dict) and isinstance(cam.get(section), dict) else None
         positive = key not in ("u0", "v0")
         if isinstance(v, bool) or not isinstance(v, (int, float)) or not (v > 0 if positive else v >= 0):
-            raise ValueError(f"{path}: {section}.{key} is {v!r}, expected a {'positive' if positive else 'non-negative'} "
+            raise DataError(f"{path}: {section}.{key} is {v!r}, expected a {'positive' if positive else 'non-negative'} "
                              f"number ({'metres' if key == 'baseline' else 'pixels'})")
         values[key] = float(v)
     K = np.array([[values["fx"], 0.0, values["u0"]], [0.0, values["fy"], values["v0"]], [0.0, 0.0, 1.0]])
@@ -116,9 +117,9 @@ class CityscapesSnippets(SnippetDataset):
     def __init__(self, root, height: int, width: int, split: str = "train", cities: Iterable[str] | None = None,
                  keep_fraction: float = CITYSCAPES_KEEP_FRACTION, frame_step: int = CITYSCAPES_FRAME_STEP, **kwargs):
         if not 0.0 < float(keep_fraction) <= 1.0:
-            raise ValueError(f"keep_fraction: expected a fraction of the rows in (0, 1], got {keep_fraction}")
+            raise DataError(f"keep_fraction: expected a fraction of the rows in (0, 1], got {keep_fraction}")
         if int(frame_step) < 1:
-            raise ValueError(f"frame_step: expected >= 1, got {frame_step}")
+            raise DataError(f"frame_step: expected >= 1, got {frame_step}")
         if "drives" in kwargs:
             raise TypeError("CityscapesSnippets: select sequences with cities=, not drives=")
         self.split, self.keep_fraction, self.frame_step = str(split), float(keep_fraction), int(frame_step)
@@ -158,7 +159,7 @@ class CityscapesSnippets(SnippetDataset):
                                         frames=ids, ext_left=".png", has_right=bool(right), ext_right=".png",
                                         right_frames=right, drive_id=seq))
         if not drives:
-            raise ValueError(f"{left_root}: no Cityscapes frames (<city>_<seq>_<frame>_leftImg8bit.png) in "
+            raise DataError(f"{left_root}: no Cityscapes frames (<city>_<seq>_<frame>_leftImg8bit.png) in "
                              f"{cities or 'any city folder'}")
         return drives
 
@@ -218,7 +219,7 @@ def cityscapes_datasets(root, data, *, augment=None, stereo_hints: bool = False,
     ground-truth options raise ``ValueError`` naming the field."""
     set_fields = [f"data.{k}" for k in _KITTI_ONLY if getattr(data, k)]
     if set_fields:
-        raise ValueError(f"data.dataset = 'cityscapes': {', '.join(set_fields)} apply to KITTI only")
+        raise DataError(f"data.dataset = 'cityscapes': {', '.join(set_fields)} apply to KITTI only")
     common = dict(height=data.height, width=data.width, snippet_length=data.snippet_length, cache=data.cache,
                   on_error=data.on_error)
     train = CityscapesSnippets(root, split="train", cities=data.train_drives or None, min_motion=data.min_motion,

@@ -26,6 +26,7 @@ import zipfile
 from pathlib import Path
 from typing import Callable, Iterable
 
+from ..errors import VdepthError
 from .kitti import atomic_write_text, read_split
 
 __all__ = ["KITTI_BASE_URL", "read_archive_list", "archives_for_split", "download_file", "verify_zip",
@@ -35,7 +36,7 @@ KITTI_BASE_URL = "https://s3.eu-central-1.amazonaws.com/avg-kitti/raw_data"
 _CHUNK = 1 << 20
 
 
-class DownloadError(RuntimeError):
+class DownloadError(VdepthError, RuntimeError):
     """A download failed or produced a file that is not a valid zip."""
 
 

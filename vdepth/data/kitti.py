@@ -33,6 +33,7 @@ import numpy as np
 import torch
 
 from ..atomic import atomic_write_bytes, atomic_write_text  # noqa: F401  (re-exported)
+from ..errors import DataError
 from ..geometry import scale_intrinsics, stereo_baseline
 from .splits import IMAGE_EXTENSIONS, SplitEntry, check_split, frame_id, read_split, write_split  # noqa: F401
 
@@ -82,7 +83,7 @@ DEFAULT_GT_CONVENTION = "monodepth2"
 # calibration
 # --------------------------------------------------------------------------------------------
 
-class CalibError(ValueError):
+class CalibError(DataError):
     """A calibration file is missing, lacks a key, or has a malformed line."""
 
 
@@ -130,7 +131,7 @@ class KittiCalib:
 
 def _check_cam(cam: int) -> int:
     if cam not in (2, 3):
-        raise ValueError(f"cam: expected 2 (left colour camera) or 3 (right colour camera), got {cam!r}")
+        raise DataError(f"cam: expected 2 (left colour camera) or 3 (right colour camera), got {cam!r}")
     return cam
 
 
@@ -267,17 +268,17 @@ def drive_camera(drive: "Drive", height: int | None = None, width: int | None = 
     reads ``z = focal_px * baseline_m / d`` with ``d`` in pixels of ``image_hw``.
     """
     if (height is None) != (width is None):
-        raise ValueError(f"drive_camera: give both height and width or neither, got {height} x {width}")
+        raise DataError(f"drive_camera: give both height and width or neither, got {height} x {width}")
     date_dir = Path(drive.path).parent
     if calib is None:
         calib = read_calib(date_dir)
     elif calib.date_dir and Path(calib.date_dir).name != drive.date:
-        raise ValueError(f"drive_camera: calibration of {calib.date_dir} given for drive {drive.rel} "
+        raise DataError(f"drive_camera: calibration of {calib.date_dir} given for drive {drive.rel} "
                          f"(each date has its own calibration)")
     H0, W0 = calib.size_hw(cam)
     H, W = (H0, W0) if height is None else (int(height), int(width))
     if H <= 0 or W <= 0:
-        raise ValueError(f"drive_camera: expected a positive image size, got {H} x {W}")
+        raise DataError(f"drive_camera: expected a positive image size, got {H} x {W}")
     K = scale_intrinsics(torch.from_numpy(calib.K(cam).copy()), W / W0, H / H0).numpy()
     return DriveCamera(K=K, focal_px=float(K[0, 0]), baseline_m=float(calib.baseline_m), image_hw=(H, W))
 
@@ -293,7 +294,7 @@ def _ids_with_ext(folder: Path, exts: Sequence[str]) -> tuple[list[str], str | N
             ids.append(stem)
             seen_ext.add(ext)
     if len(seen_ext) > 1:
-        raise ValueError(f"{folder}: frames with mixed extensions {sorted(seen_ext)}; expected one of {list(exts)}")
+        raise DataError(f"{folder}: frames with mixed extensions {sorted(seen_ext)}; expected one of {list(exts)}")
     return sorted(ids), (seen_ext.pop() if seen_ext else None)
 
 
@@ -329,7 +330,7 @@ def find_drives(root: str | os.PathLike) -> list[Drive]:
                 if d is not None:
                     drives.append(d)
     if not drives:
-        raise ValueError(f"{root}: no drives found (expected DATE/DATE_drive_ID_sync/image_02/data/*.png|.jpg)")
+        raise DataError(f"{root}: no drives found (expected DATE/DATE_drive_ID_sync/image_02/data/*.png|.jpg)")
     return drives
 
 
@@ -366,7 +367,7 @@ def right_path(drive: Drive, frame: str | int) -> str:
 # images and scans
 # --------------------------------------------------------------------------------------------
 
-class ImageReadError(ValueError):
+class ImageReadError(DataError):
     """An image file exists but cannot be decoded."""
 
 
@@ -393,13 +394,13 @@ def read_velodyne(path: str | os.PathLike) -> np.ndarray:
         raise FileNotFoundError(f"{path}: Velodyne scan not found")
     raw = np.fromfile(path, dtype="<f4")
     if raw.size % 4:
-        raise ValueError(f"{path}: Velodyne scan holds {raw.size} float32 values, expected a multiple of 4 (x, y, z, r)")
+        raise DataError(f"{path}: Velodyne scan holds {raw.size} float32 values, expected a multiple of 4 (x, y, z, r)")
     return raw.reshape(-1, 4).astype(np.float32, copy=False)
 
 
 def _check_convention(convention: str) -> str:
     if convention not in GT_CONVENTIONS:
-        raise ValueError(f"convention: expected one of {GT_CONVENTIONS}, got {convention!r}")
+        raise DataError(f"convention: expected one of {GT_CONVENTIONS}, got {convention!r}")
     return convention
 
 
@@ -441,14 +442,14 @@ def velodyne_to_depth(points: np.ndarray, calib: KittiCalib, image_size_hw: tupl
     """
     pts = np.asarray(points)
     if pts.ndim != 2 or pts.shape[1] not in (3, 4):
-        raise ValueError(f"points: expected shape N x 4 (or N x 3), got {' x '.join(map(str, pts.shape))}")
+        raise DataError(f"points: expected shape N x 4 (or N x 3), got {' x '.join(map(str, pts.shape))}")
     _check_convention(convention)
     H0, W0 = calib.size_hw(cam)
     H, W = (H0, W0) if image_size_hw is None else (int(image_size_hw[0]), int(image_size_hw[1]))
     P = calib.P_velo_to_image(cam)
     if convention == "monodepth2":
         if (H, W) != (H0, W0):
-            raise ValueError(f"velodyne_to_depth: convention 'monodepth2' is defined at the calibration's image "
+            raise DataError(f"velodyne_to_depth: convention 'monodepth2' is defined at the calibration's image "
                              f"size {H0} x {W0}, got image_size_hw {H} x {W}; use convention='pixel_centre'")
         pts = pts[pts[:, 0] >= 0]
     xyz1 = np.concatenate([pts[:, :3].astype(np.float64), np.ones((len(pts), 1))], axis=1)
@@ -492,7 +493,7 @@ def load_gt_depth(drive: Drive, frame: str | int, calib: KittiCalib, cam: int = 
         if depth.ndim == 3 and depth.shape[0] == 1:
             depth = depth[0]
         if depth.ndim != 2:
-            raise ValueError(f"{exact}: expected an H x W depth map, got shape {depth.shape}")
+            raise DataError(f"{exact}: expected an H x W depth map, got shape {depth.shape}")
         return depth.astype(np.float32, copy=False)
     scan = os.path.join(drive.path, "velodyne_points", "data", fid + ".bin")
     if os.path.isfile(scan):

@@ -21,6 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..errors import DataError
 from .kitti import read_image_uint8
 from .mat5 import read_mat5
 
@@ -45,7 +46,7 @@ def _by_name(root: Path, prefix: str, suffixes: tuple[str, ...]) -> dict[str, Pa
         if p.is_file() and p.suffix.lower() in suffixes:
             name = p.name[len(prefix): -len(p.suffix)]
             if name in found:
-                raise ValueError(f"{root}: two files for Make3D image {name!r}: {found[name]} and {p}")
+                raise DataError(f"{root}: two files for Make3D image {name!r}: {found[name]} and {p}")
             found[name] = p
     return found
 
@@ -63,7 +64,7 @@ def find_make3d_pairs(root: str | os.PathLike) -> list[Make3DPair]:
     depths = _by_name(root, _DEPTH, (".mat",))
     pairs = [Make3DPair(n, str(images[n]), str(depths[n])) for n in sorted(set(images) & set(depths))]
     if not pairs:
-        raise ValueError(f"{root}: no Make3D pair (img-<name>.jpg with depth_sph_corr-<name>.mat); found "
+        raise DataError(f"{root}: no Make3D pair (img-<name>.jpg with depth_sph_corr-<name>.mat); found "
                          f"{len(images)} photographs without depth and {len(depths)} depth files without a photograph")
     return pairs
 
@@ -72,7 +73,7 @@ def read_make3d_depth(path: str | os.PathLike) -> np.ndarray:
     """The laser depth of a ``depth_sph_corr-*.mat`` file: ``55 x 305`` float32 metres, row 0 at the top."""
     grid = read_mat5(path, names="Position3DGrid")["Position3DGrid"]
     if grid.ndim != 3 or grid.shape[2] <= MAKE3D_DEPTH_CHANNEL:
-        raise ValueError(f"{path}: Position3DGrid has shape {grid.shape}, expected rows x cols x 4 "
+        raise DataError(f"{path}: Position3DGrid has shape {grid.shape}, expected rows x cols x 4 "
                          f"(channel {MAKE3D_DEPTH_CHANNEL} = depth in metres)")
     return np.ascontiguousarray(grid[:, :, MAKE3D_DEPTH_CHANNEL], dtype=np.float32)
 

@@ -28,6 +28,8 @@ from pathlib import Path
 
 import numpy as np
 
+from ..errors import DataError
+
 __all__ = ["Mat5Error", "read_mat5"]
 
 MI_MATRIX, MI_COMPRESSED = 14, 15
@@ -39,7 +41,7 @@ _MX_NAMES = {1: "cell", 2: "struct", 3: "object", 4: "char", 5: "sparse"}
 _COMPLEX, _LOGICAL = 0x0800, 0x0200
 
 
-class Mat5Error(ValueError):
+class Mat5Error(DataError):
     """A MAT-file that is not MATLAB 5 format, is truncated, or holds a variable this reader does not handle."""
 
 

@@ -39,6 +39,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..errors import DataError
 from ..synthetic import read_poses as read_pose_file
 from .kitti import CalibError, Drive, KittiCalib, _calib_matrix, frame_id, parse_calib_file, read_calib
 
@@ -90,7 +91,7 @@ def _conjugate(T_a_b: np.ndarray, T_b0_bi: np.ndarray) -> np.ndarray:
 def _check_poses(T, name: str) -> np.ndarray:
     T = np.asarray(T, dtype=np.float64)
     if T.ndim != 3 or T.shape[1:] != (4, 4):
-        raise ValueError(f"{name}: expected N x 4 x 4 poses, got shape {T.shape}")
+        raise DataError(f"{name}: expected N x 4 x 4 poses, got shape {T.shape}")
     return T
 
 
@@ -128,13 +129,13 @@ def read_oxts(drive: Drive, frames=None) -> np.ndarray:
         try:
             values = [float(v) for v in text]
         except ValueError:
-            raise ValueError(f"{path}: expected {len(OXTS_FIELDS)} numbers (lat lon alt roll pitch yaw ...), "
+            raise DataError(f"{path}: expected {len(OXTS_FIELDS)} numbers (lat lon alt roll pitch yaw ...), "
                              f"got {' '.join(text[:8])!r}...") from None
         if len(values) != len(OXTS_FIELDS):
-            raise ValueError(f"{path}: expected {len(OXTS_FIELDS)} numbers (lat lon alt roll pitch yaw ...), got {len(values)}")
+            raise DataError(f"{path}: expected {len(OXTS_FIELDS)} numbers (lat lon alt roll pitch yaw ...), got {len(values)}")
         rows.append(values)
     if not rows:
-        raise ValueError(f"{drive.path}: no frames to read oxts records for")
+        raise DataError(f"{drive.path}: no frames to read oxts records for")
     return np.asarray(rows, dtype=np.float64)
 
 
@@ -152,9 +153,9 @@ def read_timestamps(path: str | os.PathLike) -> np.ndarray:
             t = datetime.strptime(whole, "%Y-%m-%d %H:%M:%S").replace(tzinfo=timezone.utc).timestamp()
             seconds.append(t + (float("0." + frac) if frac else 0.0))
         except ValueError:
-            raise ValueError(f"{path}, line {lineno}: expected 'YYYY-MM-DD HH:MM:SS.fffffffff', got {line.strip()!r}") from None
+            raise DataError(f"{path}, line {lineno}: expected 'YYYY-MM-DD HH:MM:SS.fffffffff', got {line.strip()!r}") from None
     if not seconds:
-        raise ValueError(f"{path}: no timestamps")
+        raise DataError(f"{path}: no timestamps")
     s = np.asarray(seconds, dtype=np.float64)
     return s - s[0]
 
@@ -183,7 +184,7 @@ def oxts_to_imu_poses(oxts: np.ndarray) -> np.ndarray:
     """
     oxts = np.asarray(oxts, dtype=np.float64)
     if oxts.ndim != 2 or oxts.shape[1] < 6 or len(oxts) == 0:
-        raise ValueError(f"oxts: expected N x 30 records (at least lat lon alt roll pitch yaw), got shape {oxts.shape}")
+        raise DataError(f"oxts: expected N x 30 records (at least lat lon alt roll pitch yaw), got shape {oxts.shape}")
     lat, lon, alt, roll, pitch, yaw = oxts[:, :6].T
     scale = np.cos(lat[0] * np.pi / 180.0)
     tx = scale * EARTH_RADIUS_M * lon * np.pi / 180.0
@@ -222,7 +223,7 @@ def _rows_for_frames(T: np.ndarray, drive: Drive, path: Path) -> np.ndarray:
     """Line ``int(frame)`` of a pose file for each frame of the drive (line i belongs to frame i)."""
     idx = np.array([int(f) for f in drive.frames])
     if len(idx) and idx.max() >= len(T):
-        raise ValueError(f"{path}: {len(T)} poses, but the drive has frame {drive.frames[int(np.argmax(idx))]} "
+        raise DataError(f"{path}: {len(T)} poses, but the drive has frame {drive.frames[int(np.argmax(idx))]} "
                          f"(expected one line per frame, line i for frame i)")
     return T[idx]
 

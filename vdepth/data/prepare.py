@@ -33,6 +33,7 @@ from typing import Iterable, Sequence
 import cv2
 import numpy as np
 
+from ..errors import DataError
 from ..image import resize_image
 from .kitti import (CAM_TO_CAM, DEFAULT_GT_CONVENTION, GT_CONVENTIONS, VELO_TO_CAM, Drive, atomic_write_bytes,
                     atomic_write_text, check_split, find_drives, frame_id, get_drive, load_gt_depth, parse_calib_file,
@@ -48,7 +49,7 @@ SNIPPETS_FILE = "snippets.txt"
 LEGACY_GT_CONVENTION = "pixel_centre"
 
 
-class PrepareError(RuntimeError):
+class PrepareError(DataError, RuntimeError):
     """Some frames could not be prepared (the message lists every one)."""
 
 
@@ -136,17 +137,17 @@ def prepare_kitti(root: str | os.PathLike, out_root: str | os.PathLike, height: 
     t0 = time.perf_counter()
     ext = ext if ext.startswith(".") else "." + ext
     if ext not in (".png", ".jpg", ".jpeg"):
-        raise ValueError(f"ext: expected .png or .jpg, got {ext!r}")
+        raise DataError(f"ext: expected .png or .jpg, got {ext!r}")
     root, out_root = Path(root), Path(out_root)
     if root.resolve() == out_root.resolve():
-        raise ValueError(f"out_root: must differ from root ({root})")
+        raise DataError(f"out_root: must differ from root ({root})")
     selected = _select(find_drives(root), drives)
     info_path = out_root / INFO_FILE
     params = {"height": int(height), "width": int(width), "ext": ext, "source": str(root.resolve())}
     if info_path.is_file():
         old = json.loads(info_path.read_text())
         if any(old.get(k) != v for k, v in params.items() if k != "source"):
-            raise ValueError(f"{out_root}: already holds frames prepared with "
+            raise DataError(f"{out_root}: already holds frames prepared with "
                              f"{ {k: old.get(k) for k in params if k != 'source'} }; asked for "
                              f"{ {k: v for k, v in params.items() if k != 'source'} }: use another folder")
     out_root.mkdir(parents=True, exist_ok=True)
@@ -264,13 +265,13 @@ def export_gt_depth(root: str | os.PathLike, entries, out_path: str | os.PathLik
     :func:`load_gt_depths`.
     """
     if convention not in GT_CONVENTIONS:
-        raise ValueError(f"convention: expected one of {GT_CONVENTIONS}, got {convention!r}")
+        raise DataError(f"convention: expected one of {GT_CONVENTIONS}, got {convention!r}")
     root = Path(root)
     if isinstance(entries, (str, os.PathLike)):
         entries = read_split(entries)
     entries = list(entries)
     if not entries:
-        raise ValueError("export_gt_depth: the split has no entries")
+        raise DataError("export_gt_depth: the split has no entries")
     check_split(root, entries, require_gt=True)
     drives = {d.rel: d for d in find_drives(root)}
     calibs = {}
@@ -298,13 +299,13 @@ def load_gt_depths(path: str | os.PathLike, convention: str = DEFAULT_GT_CONVENT
     never mixed unnoticed.
     """
     if convention not in GT_CONVENTIONS:
-        raise ValueError(f"convention: expected one of {GT_CONVENTIONS}, got {convention!r}")
+        raise DataError(f"convention: expected one of {GT_CONVENTIONS}, got {convention!r}")
     with np.load(path, allow_pickle=False) as z:
         if "entries" not in z:
-            raise ValueError(f"{path}: not a ground-truth file of export_gt_depth (no 'entries' array)")
+            raise DataError(f"{path}: not a ground-truth file of export_gt_depth (no 'entries' array)")
         written = str(z["convention"]) if "convention" in z else LEGACY_GT_CONVENTION
         if written != convention:
-            raise ValueError(f"{path}: ground truth written with the {written!r} LiDAR pixel convention, asked for "
+            raise DataError(f"{path}: ground truth written with the {written!r} LiDAR pixel convention, asked for "
                              f"{convention!r}; re-export it (vdepth prepare gt --convention {convention}) or pass "
                              f"convention={written!r}")
         entries = [tuple(str(e).split()) for e in z["entries"]]

@@ -25,6 +25,7 @@ from torch.utils.data import Dataset
 
 from ..geometry import scale_intrinsics
 from ..image import resize_image  # re-exported: vdepth.data.snippets.resize_image
+from ..errors import DataError
 from .augment import Augment
 from .hints import add_stereo_hint
 from .kitti import (Drive, KittiCalib, camera_path, drive_camera, find_drives, frame_id, get_drive, load_gt_depth,
@@ -36,7 +37,7 @@ __all__ = ["SnippetDataset", "SnippetError", "read_static_frames", "snippet_moti
 GT_KEYS = ("gt_depth", "gt_depth_right")  #: items' ground truth, each at its drive's own image size
 
 
-class SnippetError(ValueError):
+class SnippetError(DataError):
     """A snippet cannot be built: missing right frame, unreadable image, cameras of different sizes."""
 
 
@@ -52,7 +53,7 @@ def read_static_frames(path: str | os.PathLike) -> set[tuple[str, str]]:
             if not parts:
                 continue
             if len(parts) != 3 or not parts[2].isdigit():
-                raise ValueError(f"{path}, line {lineno}: malformed entry {line.strip()!r}, "
+                raise DataError(f"{path}, line {lineno}: malformed entry {line.strip()!r}, "
                                  f"expected 'DATE DATE_drive_ID_sync FRAME'")
             out.add((parts[1].strip("/").split("/")[-1], frame_id(parts[2])))
     return out
@@ -122,13 +123,13 @@ class SnippetDataset(Dataset):
                  augment: Augment | None = None, cache: bool = True, on_error: str = "raise",
                  stereo_hints: bool = False):
         if on_error not in ("raise", "skip"):
-            raise ValueError(f"on_error: expected 'raise' or 'skip', got {on_error!r}")
+            raise DataError(f"on_error: expected 'raise' or 'skip', got {on_error!r}")
         if snippet_length < 3 or snippet_length % 2 == 0:
-            raise ValueError(f"snippet_length: expected an odd number >= 3 (target in the middle), got {snippet_length}")
+            raise DataError(f"snippet_length: expected an odd number >= 3 (target in the middle), got {snippet_length}")
         if not 0.0 < float(train_fraction) <= 1.0:
-            raise ValueError(f"train_fraction: expected a fraction in (0, 1], got {train_fraction}")
+            raise DataError(f"train_fraction: expected a fraction in (0, 1], got {train_fraction}")
         if int(height) <= 0 or int(width) <= 0:
-            raise ValueError(f"height, width: expected positive sizes, got {height} x {width}")
+            raise DataError(f"height, width: expected positive sizes, got {height} x {width}")
         self.root = str(root)
         self.height, self.width = int(height), int(width)
         self.snippet_length = snippet_length
@@ -176,7 +177,7 @@ class SnippetDataset(Dataset):
         if self.skipped:
             warnings.warn(self.report(), stacklevel=2)
         if not snippets:
-            raise ValueError(f"{self.root}: no snippets left ({self.report()})")
+            raise DataError(f"{self.root}: no snippets left ({self.report()})")
 
     # ---------------------------------------------------------------------------------- setup
     # A reader of another layout (vdepth.data.cityscapes) overrides _select_drives, _read_calibs, _calib,
@@ -380,7 +381,7 @@ def collate_snippets(items: Sequence[dict]) -> dict:
     from torch.utils.data import default_collate
 
     if not items:
-        raise ValueError("collate_snippets: no items")
+        raise DataError("collate_snippets: no items")
     rest = default_collate([{k: v for k, v in it.items() if k not in GT_KEYS} for it in items])
     for key in GT_KEYS:
         if key not in items[0]:

@@ -7,6 +7,7 @@ from pathlib import Path
 from typing import Iterable
 
 from ..atomic import atomic_write_text
+from ..errors import DataError
 
 __all__ = ["IMAGE_EXTENSIONS", "SplitEntry", "frame_id", "read_split", "write_split", "check_split"]
 
@@ -20,7 +21,7 @@ def frame_id(frame: str | int) -> str:
     """A frame number as KITTI's 10-digit id: ``473`` or ``'0000000473'`` -> ``'0000000473'``."""
     s = str(frame).strip()
     if not s.isdigit():
-        raise ValueError(f"frame id: expected a non-negative integer, got {frame!r}")
+        raise DataError(f"frame id: expected a non-negative integer, got {frame!r}")
     return f"{int(s):010d}"
 
 
@@ -40,7 +41,7 @@ def read_split(path: str | os.PathLike) -> list[SplitEntry]:
             if not parts:
                 continue
             if len(parts) != 3 or parts[2] not in ("l", "r") or not parts[1].isdigit() or "/" not in parts[0]:
-                raise ValueError(f"{path}, line {lineno}: malformed entry {line.strip()!r}, "
+                raise DataError(f"{path}, line {lineno}: malformed entry {line.strip()!r}, "
                                  f"expected 'DATE/DATE_drive_ID_sync FRAME l|r'")
             entries.append((parts[0].strip("/"), frame_id(parts[1]), parts[2]))
     return entries
@@ -51,7 +52,7 @@ def write_split(path: str | os.PathLike, entries: Iterable[SplitEntry]) -> None:
     lines = []
     for drive_rel, frame, side in entries:
         if side not in ("l", "r"):
-            raise ValueError(f"split entry {drive_rel} {frame}: side must be 'l' or 'r', got {side!r}")
+            raise DataError(f"split entry {drive_rel} {frame}: side must be 'l' or 'r', got {side!r}")
         lines.append(f"{drive_rel} {frame_id(frame)} {side}\n")
     atomic_write_text(path, "".join(lines))
 

@@ -23,6 +23,7 @@ from torch.utils.data import DataLoader, Dataset, Sampler, Subset
 from torch.utils.data.distributed import DistributedSampler
 
 from ..atomic import atomic_write_text
+from ..errors import DataError
 from ..config import Config, ConfigError, expand_path
 from .distributed import barrier, rank
 
@@ -49,7 +50,7 @@ class _LeftOnlySnippets(Dataset):
         self._frames: dict[str, torch.Tensor] = {}  # resized frames (uint8), read once
         self._gt: dict[str, torch.Tensor] = {}
         if not self.snippets:
-            raise ValueError(f"{root}: drives {drives} hold no snippet of {snippet_length} frames")
+            raise DataError(f"{root}: drives {drives} hold no snippet of {snippet_length} frames")
 
     def __len__(self) -> int:
         return len(self.snippets)
@@ -107,7 +108,7 @@ def _filter_targets(ds, targets: set[tuple[str, str]], where: str):
         if (rel.split("/")[-1], ids[len(ids) // 2]) in targets:
             keep.append(i)
     if not keep:
-        raise ValueError(f"{where}: no snippet of the dataset has its target in the split")
+        raise DataError(f"{where}: no snippet of the dataset has its target in the split")
     return Subset(ds, keep)
 
 
@@ -120,7 +121,7 @@ def _gt_subset(ds, drives_by_name: dict):
         if ids[len(ids) // 2] in set(d.velodyne_frames) | set(d.gt_depth_frames):
             keep.append(i)
     if not keep:
-        raise ValueError("data.val_gt_only: no validation snippet has ground truth at its target frame")
+        raise DataError("data.val_gt_only: no validation snippet has ground truth at its target frame")
     return Subset(ds, keep)
 
 
@@ -364,7 +365,7 @@ def make_loaders(cfg: Config, device: torch.device, world: int, process_rank: in
     n_train = len(train_dataset)
     steps_per_epoch = (n_train // world) // local_batch
     if steps_per_epoch == 0:
-        raise ValueError(f"training set has {n_train} snippets: fewer than the global batch "
+        raise DataError(f"training set has {n_train} snippets: fewer than the global batch "
                          f"({cfg.optim.batch_size}); lower optim.batch_size or add data")
     sampler = EpochSampler(n_train, world, process_rank, rt.seed)
     loader_kw = dict(num_workers=rt.num_workers, pin_memory=device.type == "cuda",
