@@ -30,8 +30,8 @@ import torch
 import torch.nn.functional as F
 
 from .atomic import atomic_write_bytes
-from .errors import InputError
-from .image import resize_image
+from .errors import DeviceError, InputError, check_positive
+from .image import resize_image, truncation_problem
 from .inference import DEFAULT_POST_PROCESS, POST_PROCESS_MODES, load_for_inference, predict_disparity
 
 __all__ = [
@@ -44,6 +44,8 @@ __all__ = [
     "list_inputs",
     "predict_frame",
     "predict_path",
+    "output_stems",
+    "check_cli_values",
     "add_cli_arguments",
     "run_cli",
 ]
@@ -90,16 +92,19 @@ def camera_from_config(config, checkpoint: dict | None = None) -> Camera | None:
     """The training camera from a checkpoint's config (or the checkpoint dict itself), or None.
 
     Looks for ``focal_over_width`` and ``baseline_m`` (at the top level or in a ``camera`` dict)
-    first, then reads the calibration of the training data root (``data.root``; the first of
-    ``data.train_drives`` if set, else the first drive) with ``vdepth.data.kitti.read_calib``.
-    Returns None when neither is available (e.g. the training data is not on this machine).
+    first (what :func:`vdepth.train.fit` stores), then -- for checkpoints written before it stored one --
+    reads the calibration of the training data root when that is an absolute path (``data.root``; the
+    first of ``data.train_drives`` if set, else the first drive) with ``vdepth.data.kitti.read_calib``.
+    Returns None when neither is available (the training data is not on this machine, or its root is
+    relative and so would depend on the current folder).
     """
     for src in (_get(checkpoint, "camera"), checkpoint, _get(config, "camera"), config):
         f, b = _get(src, "focal_over_width"), _get(src, "baseline_m")
         if f and b:
             return Camera(float(f), float(b), "checkpoint")
     root = _training_root(config)
-    if root is None or not Path(root).is_dir():
+    # a relative root (a synthetic run's "<out_dir>/synthetic_world") would depend on the current folder
+    if root is None or not os.path.isabs(root) or not Path(root).is_dir():
         return None
     try:
         from .data import kitti
@@ -119,6 +124,8 @@ def read_image(path) -> np.ndarray:
     path = os.fspath(path)
     if not os.path.isfile(path):
         raise InputError(f"{path}: image not found")
+    if problem := truncation_problem(path):
+        raise InputError(f"{path}: {problem}")
     img = cv2.imread(path, cv2.IMREAD_COLOR)
     if img is None:
         raise InputError(f"{path}: cannot decode image (expected one of {', '.join(IMAGE_EXTENSIONS)})")
@@ -141,6 +148,13 @@ def list_inputs(path) -> tuple[str, list[Path]]:
         return "video", [path]
     raise InputError(f"{path}: unknown input type {path.suffix!r}; expected an image ({', '.join(IMAGE_EXTENSIONS)}), "
                      f"a video ({', '.join(VIDEO_EXTENSIONS)}) or a folder")
+
+
+def output_stems(paths: list[Path]) -> list[str]:
+    """The name each input's outputs start with: its stem, or its whole name when stems clash
+    (``a.jpg`` and ``a.png`` give ``a.jpg_disp.png`` and ``a.png_disp.png``, not one ``a_disp.png``)."""
+    stems = [p.stem.lower() for p in paths]
+    return [p.name if stems.count(p.stem.lower()) > 1 else p.stem for p in paths]
 
 
 def _video_frames(path: Path, max_frames: int | None) -> tuple[Iterator[np.ndarray], int, float]:
@@ -183,6 +197,10 @@ def predict_frame(depth_net: torch.nn.Module, image: np.ndarray, height: int, wi
     """
     if image.ndim != 3 or image.shape[2] != 3:
         raise ValueError(f"image: expected H x W x 3 RGB, got shape {image.shape}")
+    if focal_px is not None:
+        check_positive("focal_px", focal_px, unit=" (pixels)")
+    if baseline_m is not None:
+        check_positive("baseline_m", baseline_m, unit=" (metres)")
     H, W = image.shape[:2]
     p = next(iter(depth_net.parameters()), None)
     device, dtype = (p.device, p.dtype) if p is not None else (torch.device("cpu"), torch.float32)
@@ -192,6 +210,8 @@ def predict_frame(depth_net: torch.nn.Module, image: np.ndarray, height: int, wi
     if disp.shape[-2:] != (H, W):
         disp = F.interpolate(disp, size=(H, W), mode="bilinear", align_corners=False)
     disp_np = disp[0, 0].cpu().numpy()
+    if not np.isfinite(disp_np).all():
+        raise InputError(f"the network's disparity is not finite at {int((~np.isfinite(disp_np)).sum())} pixels")
     f = focal_px if focal_px is not None else (camera.focal_px(W) if camera is not None else None)
     b = baseline_m if baseline_m is not None else (camera.baseline_m if camera is not None else None)
     if f is None or b is None:
@@ -235,6 +255,10 @@ def predict_path(depth_net: torch.nn.Module, input_path, out_dir, *, height: int
     from .viz import colorize_disparity
 
     kind, paths = list_inputs(input_path)
+    if max_frames is not None and max_frames < 1:
+        raise InputError(f"max_frames: expected a frame count >= 1, got {max_frames}")
+    if vmax is not None:
+        check_positive("vmax", vmax, unit=" (fraction of width)")
     has_cam = (focal_px is not None or camera is not None) and (baseline_m is not None or camera is not None)
     if save_depth and not has_cam:
         raise ValueError("predict: metric depth needs the focal length and baseline: the checkpoint has no calibration, "
@@ -245,13 +269,17 @@ def predict_path(depth_net: torch.nn.Module, input_path, out_dir, *, height: int
     kw = dict(height=height, width=width, camera=camera, focal_px=focal_px, baseline_m=baseline_m, post_process=post_process)
 
     if kind in ("image", "folder"):
-        for p in tqdm(paths, desc="predict", unit="image", disable=not progress):
-            disp, depth = predict_frame(depth_net, read_image(p), **kw)
-            png = out_dir / f"{p.stem}_disp.png"
+        for p, stem in zip(tqdm(paths, desc="predict", unit="image", disable=not progress), output_stems(paths)):
+            image = read_image(p)
+            try:
+                disp, depth = predict_frame(depth_net, image, **kw)
+            except InputError as e:
+                raise InputError(f"{p}: {e}") from None
+            png = out_dir / f"{stem}_disp.png"
             _write_png(png, colorize_disparity(disp, vmax=vmax))
             written.append(str(png))
             if save_depth:
-                npy = out_dir / f"{p.stem}_depth.npy"
+                npy = out_dir / f"{stem}_depth.npy"
                 _write_npy(npy, depth)
                 written.append(str(npy))
         return {"kind": kind, "n_frames": len(paths), "written": written}
@@ -259,11 +287,14 @@ def predict_path(depth_net: torch.nn.Module, input_path, out_dir, *, height: int
     video = paths[0]
     frames, total, fps = _video_frames(video, max_frames)
     depth_dir = out_dir / f"{video.stem}_depth"
-    writer, tmp_video, n = None, None, 0
+    writer, tmp_video, n_done = None, None, 0
     final_video = out_dir / f"{video.stem}_disp.mp4"
     try:
         for n, rgb in enumerate(tqdm(frames, total=total or None, desc="predict", unit="frame", disable=not progress)):
-            disp, depth = predict_frame(depth_net, rgb, **kw)
+            try:
+                disp, depth = predict_frame(depth_net, rgb, **kw)
+            except InputError as e:
+                raise InputError(f"{video} frame {n}: {e}") from None
             if vmax is None:
                 vmax = float(np.percentile(disp, 95.0)) or 1.0
             colour = colorize_disparity(disp, vmax=vmax)
@@ -275,6 +306,9 @@ def predict_path(depth_net: torch.nn.Module, input_path, out_dir, *, height: int
                 if writer is None:
                     fd, tmp_video = tempfile.mkstemp(prefix=f".{final_video.stem}.", suffix=".mp4", dir=out_dir)
                     os.close(fd)
+                    umask = os.umask(0)
+                    os.umask(umask)
+                    os.chmod(tmp_video, 0o666 & ~umask)  # the permissions of every other output (mkstemp: 0600)
                     h, w = colour.shape[:2]
                     writer = cv2.VideoWriter(tmp_video, cv2.VideoWriter_fourcc(*"mp4v"), fps, (w, h))
                     if not writer.isOpened():
@@ -284,7 +318,7 @@ def predict_path(depth_net: torch.nn.Module, input_path, out_dir, *, height: int
                 npy = depth_dir / f"{n:06d}.npy"
                 _write_npy(npy, depth)
                 written.append(str(npy))
-        n += 1
+            n_done = n + 1
         if writer is not None:
             writer.release()
             writer = None
@@ -296,7 +330,7 @@ def predict_path(depth_net: torch.nn.Module, input_path, out_dir, *, height: int
             writer.release()
         if tmp_video is not None and os.path.exists(tmp_video):
             os.unlink(tmp_video)
-    return {"kind": kind, "n_frames": n, "fps": fps, "written": written}
+    return {"kind": kind, "n_frames": n_done, "fps": fps, "written": written}
 
 
 def add_cli_arguments(parser: argparse.ArgumentParser) -> None:
@@ -320,13 +354,32 @@ def add_cli_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--device", default=None, help="torch device (default: cuda if available, else cpu)")
 
 
+def check_cli_values(args: argparse.Namespace) -> None:
+    """:class:`InputError` naming the option whose value is impossible (before anything is loaded)."""
+    for name, unit in (("focal", " (pixels)"), ("baseline", " (metres)"), ("vmax", " (fraction of width)")):
+        if getattr(args, name) is not None:
+            check_positive(f"--{name}", getattr(args, name), unit=unit)
+    for name in ("height", "width", "max_frames"):
+        value = getattr(args, name)
+        if value is not None and value < 1:
+            raise InputError(f"--{name.replace('_', '-')}: expected an integer >= 1, got {value}")
+    if args.device is not None:
+        try:
+            torch.device(args.device)
+        except RuntimeError:
+            raise DeviceError(f"--device: {args.device!r} is not a torch device (expected e.g. cpu, cuda, cuda:0)") from None
+        if args.device.startswith("cuda") and not torch.cuda.is_available():
+            raise DeviceError(f"--device: {args.device!r} requested but torch.cuda.is_available() is False")
+
+
 def run_cli(args: argparse.Namespace) -> int:
     """``vdepth predict``: returns 0 on success, 2 on bad input (with a message on stderr)."""
     ckpt = Path(args.checkpoint)
     try:
+        check_cli_values(args)
         list_inputs(args.input)
         net, config, height, width = load_for_inference(ckpt, args.device, args.height, args.width)
-    except (InputError, ValueError) as exc:
+    except (InputError, DeviceError, ValueError) as exc:
         print(f"vdepth predict: {exc}", file=sys.stderr)
         return 2
     camera = None

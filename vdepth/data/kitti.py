@@ -35,36 +35,14 @@ import torch
 from ..atomic import atomic_write_bytes, atomic_write_text  # noqa: F401  (re-exported)
 from ..errors import DataError
 from ..geometry import scale_intrinsics, stereo_baseline
+from ..image import truncation_problem
 from .splits import IMAGE_EXTENSIONS, SplitEntry, check_split, frame_id, read_split, write_split  # noqa: F401
 
 __all__ = [
-    "CalibError",
-    "KittiCalib",
-    "read_calib",
-    "parse_calib_file",
-    "Drive",
-    "DriveCamera",
-    "drive_camera",
-    "find_drives",
-    "get_drive",
-    "frame_id",
-    "left_path",
-    "right_path",
-    "camera_path",
-    "load_image",
-    "ImageReadError",
-    "read_velodyne",
-    "velodyne_to_depth",
-    "load_gt_depth",
-    "GT_CONVENTIONS",
-    "DEFAULT_GT_CONVENTION",
-    "SplitEntry",
-    "read_split",
-    "write_split",
-    "check_split",
-    "atomic_write_bytes",
-    "atomic_write_text",
-    "IMAGE_EXTENSIONS",
+    "CalibError", "KittiCalib", "read_calib", "parse_calib_file", "Drive", "DriveCamera", "drive_camera",
+    "find_drives", "get_drive", "frame_id", "left_path", "right_path", "camera_path", "load_image", "ImageReadError",
+    "read_velodyne", "velodyne_to_depth", "load_gt_depth", "GT_CONVENTIONS", "DEFAULT_GT_CONVENTION", "SplitEntry",
+    "read_split", "write_split", "check_split", "atomic_write_bytes", "atomic_write_text", "IMAGE_EXTENSIONS",
 ]
 
 CAM_TO_CAM = "calib_cam_to_cam.txt"
@@ -368,7 +346,7 @@ def right_path(drive: Drive, frame: str | int) -> str:
 # --------------------------------------------------------------------------------------------
 
 class ImageReadError(DataError):
-    """An image file exists but cannot be decoded."""
+    """An image file exists but cannot be decoded, or is truncated (:func:`vdepth.image.truncation_problem`)."""
 
 
 def read_image_uint8(path: str | os.PathLike) -> np.ndarray:
@@ -376,6 +354,8 @@ def read_image_uint8(path: str | os.PathLike) -> np.ndarray:
     path = os.fspath(path)
     if not os.path.isfile(path):
         raise FileNotFoundError(f"{path}: image not found")
+    if problem := truncation_problem(path):
+        raise ImageReadError(f"{path}: {problem}")
     img = cv2.imread(path, cv2.IMREAD_COLOR)
     if img is None:
         raise ImageReadError(f"{path}: cannot decode image (expected a readable .png or .jpg)")
