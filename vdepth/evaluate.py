@@ -382,6 +382,27 @@ def _run_against_sgbm(args: argparse.Namespace, net, height: int, width: int) ->
     return out
 
 
+def _pose_net_for(args: argparse.Namespace, config):
+    """``--pose``: the checkpoint's pose network, or an :class:`~vdepth.errors.InputError` when it has none
+    or no drive under ``--data`` has ground-truth poses (checked before any depth is evaluated)."""
+    from .checkpoint import inference_state, load_checkpoint, load_weights
+    from .data.kitti import find_drives
+    from .data.poses import pose_source
+    from .errors import InputError
+    from .models import build_models
+
+    state = inference_state(load_checkpoint(args.checkpoint), "pose_net")
+    _, pose_net = build_models(config)
+    if state is None or pose_net is None:
+        raise InputError("--pose: the checkpoint has no pose network")
+    if not any(pose_source(d) is not None and (args.drives is None or d.name in args.drives)
+               for d in find_drives(args.data)):
+        raise InputError(f"--pose: no drive under {args.data} has ground-truth poses (poses_02.txt, "
+                         f"odometry_poses.txt or oxts/)")
+    load_weights(pose_net, state, args.checkpoint, "pose_net")
+    return pose_net
+
+
 def run_cli(args: argparse.Namespace) -> int:
     """``vdepth evaluate``: print a table of the metrics and optionally write them as JSON."""
     if args.median_scaling and args.metric_only:
@@ -413,6 +434,7 @@ def run_cli(args: argparse.Namespace) -> int:
         print("vdepth evaluate: --frames applies to --reference sgbm only", file=sys.stderr)
         return 2
     scaling = True if args.median_scaling else (False if args.metric_only else "both")
+    pose_net = _pose_net_for(args, config) if args.pose else None  # before the depth metrics: fail early
     try:
         result = evaluate_drives(net, args.data, drives=args.drives, split=args.split, height=int(height),
                                  width=int(width), post_process=args.post_process, median_scaling=scaling,
@@ -429,16 +451,7 @@ def run_cli(args: argparse.Namespace) -> int:
     if "median_ratio" in result:
         r = result["median_ratio"]
         print(f"median-scaling ratio: {r['mean']:.3f} +- {r['std']:.3f} (1.0 = metric scale)")
-    if args.pose:
-        from .checkpoint import inference_state, load_checkpoint
-        from .models import build_models
-
-        state = inference_state(load_checkpoint(args.checkpoint), "pose_net")
-        _, pose_net = build_models(config)
-        if state is None or pose_net is None:
-            print("vdepth evaluate: --pose: the checkpoint has no pose network", file=sys.stderr)
-            return 2
-        pose_net.load_state_dict(state)
+    if pose_net is not None:
         result["pose"] = evaluate_pose(pose_net.to(next(net.parameters()).device), args.data, drives=args.drives, height=int(height),
                                        width=int(width), snippet_length=5, max_snippets=args.max_frames)
         p = result["pose"]

@@ -69,7 +69,17 @@ def _per_batch(value: ScalarOrBatch, like: torch.Tensor, name: str) -> torch.Ten
     raise ValueError(f"{name}: expected a number or a tensor of {like.shape[0]} values, got shape {tuple(t.shape)}")
 
 
+def _positive_param(value: ScalarOrBatch, like: torch.Tensor, name: str) -> torch.Tensor:
+    """:func:`_per_batch`, and ``ValueError`` naming ``name`` unless every value is finite and > 0."""
+    t = _per_batch(value, like, name)
+    if not bool(torch.isfinite(t).all()) or bool((t <= 0).any()):
+        raise ValueError(f"{name}: expected finite values > 0, got {t.flatten().tolist()[:4]}")
+    return t
+
+
 def _positive_or_floor(x: torch.Tensor, eps: float | None, name: str) -> torch.Tensor:
+    if not bool(torch.isfinite(x).all()):  # NaN passes "> 0" checks and the floor alike
+        raise ValueError(f"{name}: {int((~torch.isfinite(x)).sum())} values are not finite (NaN or inf)")
     if eps is None:
         if bool((x <= 0).any()):
             raise ValueError(
@@ -87,9 +97,10 @@ def disp_to_depth(disp: torch.Tensor, focal: ScalarOrBatch, baseline: ScalarOrBa
     ``focal`` is the horizontal focal length in pixels of the image ``disp`` belongs to, ``baseline``
     the stereo baseline in metres; each a number or one value per batch item. A non-positive
     disparity raises ``ValueError`` unless ``eps`` is given, in which case disparities are floored
-    at ``eps`` pixels (depth is then at most ``f b / eps``). Taught in ``01_stereo_geometry``.
+    at ``eps`` pixels (depth is then at most ``f b / eps``). A non-finite disparity, or a focal length
+    or baseline that is not finite and > 0, is always a ``ValueError``. Taught in ``01_stereo_geometry``.
     """
-    fb = _per_batch(focal, disp, "focal") * _per_batch(baseline, disp, "baseline")
+    fb = _positive_param(focal, disp, "focal") * _positive_param(baseline, disp, "baseline")
     return fb / _positive_or_floor(disp, eps, "disp")
 
 
@@ -99,7 +110,7 @@ def depth_to_disp(depth: torch.Tensor, focal: ScalarOrBatch, baseline: ScalarOrB
 
     Same arguments and the same rule for non-positive input as :func:`disp_to_depth`.
     """
-    fb = _per_batch(focal, depth, "focal") * _per_batch(baseline, depth, "baseline")
+    fb = _positive_param(focal, depth, "focal") * _positive_param(baseline, depth, "baseline")
     return fb / _positive_or_floor(depth, eps, "depth")
 
 
@@ -130,8 +141,11 @@ def stereo_baseline(P_left: torch.Tensor, P_right: torch.Tensor) -> float:
     P_right = torch.as_tensor(P_right, dtype=torch.float64)
     check_shape("P_left", P_left, (3, 4))
     check_shape("P_right", P_right, (3, 4))
+    for name, P in (("P_left", P_left), ("P_right", P_right)):
+        if not bool(torch.isfinite(P).all()) or not float(P[0, 0]) > 0:
+            raise ValueError(f"{name}: expected finite values and a focal length P[0, 0] > 0, got {P[0].tolist()}")
     b = float(P_left[0, 3] / P_left[0, 0] - P_right[0, 3] / P_right[0, 0])
-    if b <= 0:
+    if not b > 0:
         raise ValueError(f"stereo_baseline: the right camera must lie to the right of the left one, got {b:.4f} m")
     return b
 

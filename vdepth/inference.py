@@ -24,6 +24,7 @@ import torch
 import torch.nn.functional as F
 
 from .checkpoint import load_depth_net
+from .errors import CheckpointError, DeviceError
 from .geometry import check_shape, invert_pose, pose_vec2mat
 from .nets import disparity_to_depth_m
 
@@ -38,6 +39,7 @@ __all__ = [
     "predict_snippet_trajectory",
     "config_input_size",
     "load_for_inference",
+    "inference_device",
 ]
 
 POST_PROCESS_MODES = ("none", "paper", "swapped", "mean")
@@ -181,6 +183,20 @@ def config_input_size(config) -> tuple[int | None, int | None]:
     return (int(h) if h else None), (int(w) if w else None)
 
 
+def inference_device(name: str | None) -> torch.device:
+    """``--device``: a torch device name (None: CUDA when available, else CPU); a :class:`DeviceError`
+    when it is malformed (``gpu0``) or names CUDA on a machine without it."""
+    if name is None:
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    try:
+        device = torch.device(name)
+    except (RuntimeError, TypeError):
+        raise DeviceError(f"--device: {name!r} is not a torch device (expected cpu, cuda or cuda:N)") from None
+    if device.type == "cuda" and not torch.cuda.is_available():
+        raise DeviceError(f"--device: {name!r} requested but torch.cuda.is_available() is False")
+    return device
+
+
 def load_for_inference(checkpoint, device=None, height=None, width=None):
     """The depth network of ``checkpoint`` on ``device`` and the input size to run it at.
 
@@ -190,14 +206,17 @@ def load_for_inference(checkpoint, device=None, height=None, width=None):
     """
     ckpt = Path(checkpoint)
     if not ckpt.is_file():
-        raise ValueError(f"checkpoint {ckpt} not found")
+        raise CheckpointError(f"checkpoint {ckpt} not found")
+    torch_device = inference_device(device)
     try:
         net, config = load_depth_net(ckpt)
+    except CheckpointError:
+        raise
     except (OSError, ValueError) as exc:
-        raise ValueError(str(exc)) from exc
-    net = net.to(torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu")))
+        raise CheckpointError(str(exc)) from exc
+    net = net.to(torch_device)
     cfg_h, cfg_w = config_input_size(config)
     height, width = height or cfg_h, width or cfg_w
     if not height or not width:
-        raise ValueError(f"{ckpt}: the checkpoint's config has no height/width; pass --height and --width")
+        raise CheckpointError(f"{ckpt}: the checkpoint's config has no height/width; pass --height and --width")
     return net, config, int(height), int(width)

@@ -363,13 +363,6 @@ def check_cli_values(args: argparse.Namespace) -> None:
         value = getattr(args, name)
         if value is not None and value < 1:
             raise InputError(f"--{name.replace('_', '-')}: expected an integer >= 1, got {value}")
-    if args.device is not None:
-        try:
-            torch.device(args.device)
-        except RuntimeError:
-            raise DeviceError(f"--device: {args.device!r} is not a torch device (expected e.g. cpu, cuda, cuda:0)") from None
-        if args.device.startswith("cuda") and not torch.cuda.is_available():
-            raise DeviceError(f"--device: {args.device!r} requested but torch.cuda.is_available() is False")
 
 
 def run_cli(args: argparse.Namespace) -> int:
