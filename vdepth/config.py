@@ -377,6 +377,8 @@ def load_config(path: str | os.PathLike | None, overrides: list[str] | None = No
                 d = tomllib.load(f)
         except tomllib.TOMLDecodeError as e:
             raise ConfigError(f"{path}: not valid TOML: {e}") from None
+        except UnicodeDecodeError as e:
+            raise ConfigError(f"{path}: not UTF-8 text (byte {e.start}: {e.reason}); a TOML file is UTF-8") from None
         config = config_from_dict(d, source=str(path))
     return apply_overrides(config, overrides)
 

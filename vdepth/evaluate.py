@@ -190,7 +190,7 @@ def evaluate_drives(depth_net: torch.nn.Module, root, drives: Sequence[str] | No
             calibs[date_dir] = kitti.read_calib(date_dir)
         calib = calibs[date_dir]
         gt = kitti.load_gt_depth(drive, frame, calib, cam=cam)
-        if gt is None:
+        if gt is None or not (np.asarray(gt) > 0).any():  # no scan, or an empty one: skipped, and named
             skipped.append(f"{drive.name} {frame}")
             continue
         gt = np.asarray(gt, dtype=np.float32)

@@ -33,7 +33,7 @@ from typing import Iterable, Sequence
 import cv2
 import numpy as np
 
-from ..errors import DataError
+from ..errors import DataError, InputError
 from ..image import resize_image
 from .kitti import (CAM_TO_CAM, DEFAULT_GT_CONVENTION, GT_CONVENTIONS, VELO_TO_CAM, Drive, atomic_write_bytes,
                     atomic_write_text, check_split, find_drives, frame_id, get_drive, load_gt_depth, parse_calib_file,
@@ -135,6 +135,10 @@ def prepare_kitti(root: str | os.PathLike, out_root: str | os.PathLike, height: 
     listing every frame that failed, after writing all the others (a rerun retries only those).
     """
     t0 = time.perf_counter()
+    for name, value, low in (("height", height, 1), ("width", width, 1), ("snippet_length", snippet_length, 3),
+                             ("workers", workers, 1), ("limit", limit, 0)):
+        if value is not None and not int(value) >= low:
+            raise InputError(f"{name}: expected an integer >= {low}, got {value}")
     ext = ext if ext.startswith(".") else "." + ext
     if ext not in (".png", ".jpg", ".jpeg"):
         raise DataError(f"ext: expected .png or .jpg, got {ext!r}")
@@ -276,14 +280,19 @@ def export_gt_depth(root: str | os.PathLike, entries, out_path: str | os.PathLik
     drives = {d.rel: d for d in find_drives(root)}
     calibs = {}
     arrays = {"entries": np.array([f"{r} {frame_id(f)} {s}" for r, f, s in entries]), "convention": np.array(convention)}
-    n_points = 0
+    n_points, empty = 0, []
     for i, (rel, f, side) in enumerate(entries):
         d = drives[rel.strip("/")]
         if d.date not in calibs:
             calibs[d.date] = read_calib(root / d.date)
         depth = load_gt_depth(d, f, calibs[d.date], cam=2 if side == "l" else 3, convention=convention)
+        if not (depth > 0).any():
+            empty.append(f"{rel} {frame_id(f)} {side}")
         arrays[f"depth_{i:05d}"] = depth
         n_points += int((depth > 0).sum())
+    if empty:  # an all-zero map would pass for ground truth and score nothing; nothing is written
+        raise DataError(f"export_gt_depth: {len(empty)} entries have no ground-truth point in the image "
+                        f"(an empty or out-of-view scan): {', '.join(empty[:5])}" + (" ..." if len(empty) > 5 else ""))
     buf = io.BytesIO()
     np.savez_compressed(buf, **arrays)
     atomic_write_bytes(out_path, buf.getvalue())
@@ -359,6 +368,10 @@ def run_kitti(args) -> int:
                           snippet_length=args.snippet_length, static_frames=args.static_frames, ext=args.ext,
                           workers=args.workers, progress=not args.no_progress)
     print(json.dumps(stats))
+    if stats["snippets"] == 0:  # the frames are written; but nothing could train on them
+        raise DataError(f"{args.out}: 0 training snippets (a snippet needs {args.snippet_length} consecutive frames "
+                        f"whose target has a right camera, image_03); the frames were written and can be "
+                        f"evaluated, not trained on")
     return 0
 
 
@@ -368,6 +381,8 @@ def run_gt(args) -> int:
 
 
 def run_download(args) -> int:
+    if args.retries < 0:
+        raise InputError(f"--retries: expected an integer >= 0, got {args.retries}")
     from .download import KITTI_BASE_URL, archives_for_split, download_kitti, read_archive_list
     urls = (read_archive_list(args.archives) if args.archives
             else archives_for_split(args.split, args.base_url or KITTI_BASE_URL))
