@@ -14,11 +14,9 @@ from __future__ import annotations
 
 import argparse
 import importlib
-import signal
 import sys
-import traceback
 
-from .errors import VdepthError
+from .errors import run_command
 
 COMMANDS = {
     "prepare": ("vdepth.data.prepare", "prepare data: resize KITTI drives into snippets, export LiDAR ground truth, write the synthetic world"),
@@ -28,23 +26,6 @@ COMMANDS = {
     "ablate": ("vdepth.ablate", "train and evaluate the ablations with one budget and seed"),
     "demo": ("vdepth.demo", "the main job: prepare, train, evaluate, write a report"),
 }
-
-EXIT_USER_ERROR = 2
-EXIT_SIGINT = 130
-EXIT_SIGTERM = 143
-
-
-class Terminated(KeyboardInterrupt):
-    """Raised in the main thread by SIGTERM, so that it unwinds (and cleans up) as SIGINT does."""
-
-
-_got_sigterm = False
-
-
-def _on_sigterm(signum, frame):
-    global _got_sigterm
-    _got_sigterm = True
-    raise Terminated("SIGTERM")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -61,43 +42,12 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def _one_line(exc: BaseException) -> str:
-    """The message of a user error on one line (an ``OSError`` as ``strerror: filename``)."""
-    if isinstance(exc, OSError) and not isinstance(exc, VdepthError) and exc.strerror:
-        text = f"{exc.filename}: {exc.strerror}" if exc.filename else exc.strerror
-    else:
-        text = str(exc) or type(exc).__name__
-    return "; ".join(line.strip() for line in text.splitlines() if line.strip())
-
-
 def main(argv: list[str] | None = None) -> int:
     if argv is not None:
         sys.argv = [sys.argv[0], *argv]
     args = build_parser().parse_args()
-    previous = None
-    try:
-        previous = signal.signal(signal.SIGTERM, _on_sigterm)
-    except ValueError:  # not the main thread
-        pass
-    try:
-        module = importlib.import_module(COMMANDS[args.command][0])
-        rc = int(module.run_cli(args) or 0)
-        # a command that caught the interrupt itself (demo, ablate) reports 130; SIGTERM's is 143
-        return EXIT_SIGTERM if _got_sigterm and rc == EXIT_SIGINT else rc
-    except Terminated:
-        print(f"vdepth {args.command}: stopped by SIGTERM", file=sys.stderr)
-        return EXIT_SIGTERM
-    except KeyboardInterrupt:
-        print(f"vdepth {args.command}: interrupted", file=sys.stderr)
-        return EXIT_SIGINT
-    except (VdepthError, OSError) as exc:
-        if args.debug:
-            traceback.print_exc()
-        print(f"vdepth {args.command}: {_one_line(exc)}", file=sys.stderr)
-        return EXIT_USER_ERROR
-    finally:
-        if previous is not None:
-            signal.signal(signal.SIGTERM, previous)
+    module = importlib.import_module(COMMANDS[args.command][0])
+    return run_command(args.command, lambda: module.run_cli(args), debug=args.debug)
 
 
 if __name__ == "__main__":

@@ -8,10 +8,18 @@ from __future__ import annotations
 
 import math
 import os
+import signal
+import sys
+import traceback
+from typing import Callable
 
 __all__ = ["VdepthError", "ConfigError", "InputError", "DataError", "CheckpointError", "DeviceError",
            "OutputError", "CheckpointNotFound", "check_finite", "check_positive",
-           "writable_folder"]
+           "writable_folder", "Terminated", "run_command", "EXIT_USER_ERROR", "EXIT_SIGINT", "EXIT_SIGTERM"]
+
+EXIT_USER_ERROR = 2
+EXIT_SIGINT = 130   # 128 + SIGINT
+EXIT_SIGTERM = 143  # 128 + SIGTERM
 
 
 class VdepthError(Exception):
@@ -87,3 +95,52 @@ def writable_folder(path, name: str = "--out") -> str:
         if len(part.encode()) > 255:
             return f"{name}: {path} has a name longer than 255 bytes"
     return ""
+
+
+class Terminated(KeyboardInterrupt):
+    """Raised in the main thread by SIGTERM under :func:`run_command`, so that it unwinds (``finally``
+    blocks remove temporary files) exactly as SIGINT does."""
+
+
+def _one_line(exc: BaseException) -> str:
+    """The message of a user error on one line (an ``OSError`` as ``filename: strerror``)."""
+    if isinstance(exc, OSError) and not isinstance(exc, VdepthError) and exc.strerror:
+        text = f"{exc.filename}: {exc.strerror}" if exc.filename else exc.strerror
+    else:
+        text = str(exc) or type(exc).__name__
+    return "; ".join(line.strip() for line in text.splitlines() if line.strip())
+
+
+def run_command(command: str, run: Callable[[], int], debug: bool = False) -> int:
+    """The one error path of every command: ``run()``'s exit status, or ``vdepth COMMAND: message`` on
+    stderr and 2 for a :class:`VdepthError` or an ``OSError`` (with the traceback when ``debug``);
+    130 on SIGINT, 143 on SIGTERM (handled like SIGINT while ``run`` runs). Other exceptions are bugs
+    and propagate with their traceback."""
+    got = {"term": False}
+
+    def on_term(signum, frame):
+        got["term"] = True
+        raise Terminated("SIGTERM")
+
+    try:
+        previous = signal.signal(signal.SIGTERM, on_term)
+    except ValueError:  # not the main thread
+        previous = None
+    try:
+        rc = int(run() or 0)
+        # a command that caught the interrupt itself (demo, ablate) reports 130; SIGTERM's is 143
+        return EXIT_SIGTERM if got["term"] and rc == EXIT_SIGINT else rc
+    except Terminated:
+        print(f"vdepth {command}: stopped by SIGTERM", file=sys.stderr)
+        return EXIT_SIGTERM
+    except KeyboardInterrupt:
+        print(f"vdepth {command}: interrupted", file=sys.stderr)
+        return EXIT_SIGINT
+    except (VdepthError, OSError) as exc:
+        if debug:
+            traceback.print_exc()
+        print(f"vdepth {command}: {_one_line(exc)}", file=sys.stderr)
+        return EXIT_USER_ERROR
+    finally:
+        if previous is not None:
+            signal.signal(signal.SIGTERM, previous)

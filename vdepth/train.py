@@ -58,7 +58,7 @@ from .checkpoint import (RunCounters, TrainingState, atomic_save, inference_stat
                          load_checkpoint, load_depth_net, resolve_resume, restore_training, training_checkpoint)
 from .config import (Config, ConfigError, DataConfig, ModelConfig, OptimConfig, RuntimeConfig, apply_overrides,
                      config_from_dict, config_to_toml, expand_path, load_config)
-from .errors import OutputError, writable_folder
+from .errors import OutputError, run_command, writable_folder
 from .models import build_models
 from .resnet import load_resnet_weights
 from .training.datasets import Loaders, build_datasets, build_holdout_dataset, holdout_frames_by_drive, make_loaders
@@ -430,11 +430,7 @@ def run_cli(args: argparse.Namespace) -> int:
     overrides = [o for group in args.overrides for o in group]
     if args.out is not None:
         overrides.append(f"runtime.out_dir={args.out}")
-    try:
-        cfg = load_config(args.config, overrides)
-    except ConfigError as e:
-        print(f"vdepth train: {e}", file=sys.stderr)
-        return 2
+    cfg = load_config(args.config, overrides)  # a ConfigError is reported by run_command
     if args.print_config:
         print(config_to_toml(cfg))
         return 0
@@ -453,7 +449,9 @@ def run_cli(args: argparse.Namespace) -> int:
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m vdepth.train", description="train depth + pose networks from a TOML config")
     add_cli_arguments(parser)
-    return run_cli(parser.parse_args(argv))
+    parser.add_argument("--debug", action="store_true", help="show the traceback of an error instead of one line")
+    args = parser.parse_args(argv)
+    return run_command("train", lambda: run_cli(args), debug=args.debug)
 
 
 if __name__ == "__main__":

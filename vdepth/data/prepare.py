@@ -33,7 +33,7 @@ from typing import Iterable, Sequence
 import cv2
 import numpy as np
 
-from ..errors import DataError, InputError
+from ..errors import DataError, InputError, run_command
 from ..image import resize_image
 from .kitti import (CAM_TO_CAM, DEFAULT_GT_CONVENTION, GT_CONVENTIONS, VELO_TO_CAM, Drive, atomic_write_bytes,
                     atomic_write_text, check_split, find_drives, frame_id, get_drive, load_gt_depth, parse_calib_file,
@@ -437,4 +437,4 @@ def main(argv: list[str] | None = None, action: str | None = None) -> int:
         add(parser)
         args = parser.parse_args(argv)
         args.action = action
-    return int(run_cli(args) or 0)
+    return run_command("prepare", lambda: run_cli(args))
