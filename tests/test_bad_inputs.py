@@ -273,6 +273,8 @@ def test_complete_images_with_zero_padding_pass(tmp_path):
         assert truncation_problem(img) == ""
     (tmp_path / "x.bmp").write_bytes(b"BM" + b"\x00" * 10)
     assert truncation_problem(tmp_path / "x.bmp") == ""  # not a JPEG or PNG: left to the decoder
+    (tmp_path / "empty.png").write_bytes(b"")
+    assert truncation_problem(tmp_path / "empty.png") == "empty file (0 bytes)"
 
 
 def test_truncation_check_costs_little(tmp_path):
@@ -493,3 +495,22 @@ def test_sigterm_during_training_exits_143_with_last_pt(tmp_path, kitti):
     _, err = proc.communicate(timeout=120)
     assert proc.returncode == 143, err.decode()
     assert (out / "last.pt").is_file() and no_temporary_files(out)
+
+
+def test_an_empty_velodyne_scan_is_skipped_and_named(tmp_path):
+    from vdepth.evaluate import evaluate_drives
+
+    root = make_tiny_kitti(tmp_path / "k", drives=("0001",), height=24, width=40)
+    velo = root / DATE / DRIVE / "velodyne_points" / "data"
+    velo.mkdir(parents=True)
+    rng = np.random.default_rng(0)
+    # Velodyne x forward, y left, z up: points 5-15 m ahead, inside the camera's view
+    pts = np.stack([rng.uniform(5, 15, 400), rng.uniform(-1, 1, 400), rng.uniform(-0.3, 0.3, 400),
+                    np.ones(400)], 1).astype("<f4")
+    pts.tofile(velo / "0000000003.bin")
+    (velo / "0000000004.bin").write_bytes(b"")
+    torch.manual_seed(0)
+    result = evaluate_drives(DepthNet(base_channels=4, n_levels=4), root, height=64, width=128, crop=None,
+                             post_process="none")
+    assert result["settings"]["n_frames"] == 1
+    assert result["settings"]["skipped"] == [f"{DRIVE} 0000000004"]

@@ -107,7 +107,7 @@ def load_checkpoint(path: str | os.PathLike, map_location="cpu") -> dict:
     try:
         ckpt = torch.load(path, map_location=map_location, weights_only=True)
     except Exception as e:  # noqa: BLE001 - any unpickling failure means the same thing here
-        first = str(e).strip().splitlines()[0] if str(e).strip() else ""
+        first = str(e).strip().splitlines()[0].split(". ")[0] if str(e).strip() else ""  # not torch's essay
         raise CheckpointError(f"{path}: not a readable vdepth checkpoint ({type(e).__name__}: {first})") from None
     if not isinstance(ckpt, dict):
         raise CheckpointError(f"{path}: not a vdepth checkpoint (holds a {type(ckpt).__name__}, not a dict)")

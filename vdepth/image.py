@@ -20,7 +20,8 @@ _PNG_IEND = b"IEND\xaeB`\x82"  # the IEND chunk's type and CRC: the last 8 bytes
 
 
 def truncation_problem(path: str | os.PathLike) -> str:
-    """Why the JPEG or PNG at ``path`` is incomplete, or "" (other formats, and complete files, pass).
+    """Why the JPEG or PNG at ``path`` is incomplete (or the file empty), or "" (other formats, and
+    complete files, pass).
 
     The format is told by the first bytes, not the name. A JPEG must end with its end-of-image
     marker ``FF D9``; zero bytes after it are allowed (padding some writers add), anything else after
@@ -32,6 +33,8 @@ def truncation_problem(path: str | os.PathLike) -> str:
         head = f.read(8)
         f.seek(0, os.SEEK_END)
         size = f.tell()
+        if size == 0:
+            return "empty file (0 bytes)"
         f.seek(max(0, size - _TAIL_BYTES))
         tail = f.read().rstrip(b"\x00")
     if head[:3] == b"\xff\xd8\xff" and not tail.endswith(b"\xff\xd9"):
