@@ -303,6 +303,22 @@ def test_clashing_stems_keep_their_extension(capsys, tmp_path, old_checkpoint):
                                                   "a.png_disp.png", "b_depth.npy", "b_disp.png"]
 
 
+def test_predict_refuses_to_write_into_its_input_folder(capsys, tmp_path, old_checkpoint):
+    write_image(tmp_path / "in" / "a.png")
+    before = digest(tmp_path / "in")
+    rc, _, err = vdepth(capsys, "predict", tmp_path / "in", "--checkpoint", old_checkpoint, "--out", tmp_path / "in",
+                        "--focal", "30", "--baseline", "0.5")
+    assert rc == 2
+    one_line_error(err, "predict", "input folder", "--out")
+    assert digest(tmp_path / "in") == before
+
+
+def test_evaluate_height_zero_is_not_the_default(capsys, trained, kitti):
+    rc, _, err = vdepth(capsys, "evaluate", "--checkpoint", trained / "last.pt", "--data", kitti, "--height", "0")
+    assert rc == 2
+    one_line_error(err, "evaluate", "--height")
+
+
 def _write_video(path: Path, n: int, h=32, w=48) -> Path:
     writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), 10.0, (w, h))
     if not writer.isOpened():

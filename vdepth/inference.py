@@ -24,7 +24,7 @@ import torch
 import torch.nn.functional as F
 
 from .checkpoint import load_depth_net
-from .errors import CheckpointError, DeviceError
+from .errors import CheckpointError, DeviceError, InputError
 from .geometry import check_shape, invert_pose, pose_vec2mat
 from .nets import disparity_to_depth_m
 
@@ -207,6 +207,9 @@ def load_for_inference(checkpoint, device=None, height=None, width=None):
     ckpt = Path(checkpoint)
     if not ckpt.is_file():
         raise CheckpointError(f"checkpoint {ckpt} not found")
+    for name, value in (("--height", height), ("--width", width)):
+        if value is not None and not int(value) >= 1:  # 0 is not "the default"
+            raise InputError(f"{name}: expected an integer >= 1, got {value}")
     torch_device = inference_device(device)
     try:
         net, config = load_depth_net(ckpt)

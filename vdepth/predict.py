@@ -264,6 +264,9 @@ def predict_path(depth_net: torch.nn.Module, input_path, out_dir, *, height: int
         raise ValueError("predict: metric depth needs the focal length and baseline: the checkpoint has no calibration, "
                          "pass focal_px (pixels at the input resolution) and baseline_m (metres), or save_depth=False")
     out_dir = Path(out_dir)
+    if kind == "folder" and out_dir.resolve() == Path(input_path).resolve():
+        raise InputError(f"{out_dir}: the output folder is the input folder; its outputs would be read as inputs "
+                         f"by the next run: choose another --out")
     out_dir.mkdir(parents=True, exist_ok=True)
     written: list[str] = []
     kw = dict(height=height, width=width, camera=camera, focal_px=focal_px, baseline_m=baseline_m, post_process=post_process)
