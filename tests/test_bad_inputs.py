@@ -344,7 +344,8 @@ def test_video_counts_are_the_frames_written_and_the_mp4_is_0644(capsys, tmp_pat
 # ----------------------------------------------------------------------------- config values
 
 @pytest.mark.parametrize("override, needle", [
-    ("optim.time_budget_s=-5", "optim.time_budget_s"), ("optim.lr=nan", "optim.lr"), ("optim.lr=inf", "optim.lr"),
+    ("optim.time_budget_s=-5", "optim.time_budget_s"), ("optim.time_budget_s=nan", "optim.time_budget_s"),
+    ("optim.lr=nan", "optim.lr"), ("optim.lr=inf", "optim.lr"),
     ("loss.lambda_s=-1", "loss.lambda_s"), ("optim.beta1=1.5", "optim.beta1"), ("optim.grad_clip=0", "optim.grad_clip"),
     ("model.max_disp=0", "max_disp"), ("data.height=0", "data.height"), ("data.snippet_length=0", "snippet_length"),
     ("runtime.device=gpu0", "runtime.device"),

@@ -303,7 +303,7 @@ _RANGES = [
     *[("loss", k, 0.0, None, True, True) for k in ("lambda_a", "lambda_c", "lambda_s", "lambda_e", "ssim_weight")],
     ("optim", "beta1", 0.0, 1.0, True, False), ("optim", "beta2", 0.0, 1.0, True, False),
     ("optim", "weight_decay", 0.0, None, True, True), ("optim", "lr_decay_factor", 0.0, 1.0, False, True),
-    ("optim", "time_budget_s", 0.0, None, False, True), ("optim", "grad_clip", 0.0, None, False, True),
+    ("optim", "time_budget_s", 0.0, None, True, True), ("optim", "grad_clip", 0.0, None, False, True),
 ]
 
 
