@@ -249,8 +249,8 @@ def train_within_budget(cfg) -> dict:
         saved = config_fingerprint(config_from_dict(ckpt["config"], source=f"{last} (config)"))
         if saved != fingerprint:
             diff = _differences(saved, fingerprint)
-            raise JobError(f"{last} was trained with another config ({'; '.join(diff[:6])}); "
-                           f"use another output folder or delete {out}")
+            raise JobError(f"{last} was trained with another config ({'; '.join(diff[:6])}) and holds step "
+                           f"{int(ckpt.get('step', 0))}; use another output folder or delete {out}")
         resumed_from, spent = int(ckpt["step"]), float(ckpt.get("elapsed_s", 0.0))
         prev_status = json.loads(record_path.read_text()).get("status") if record_path.is_file() else None
         del ckpt
