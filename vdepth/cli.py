@@ -4,11 +4,12 @@ Each sub-command lives in the module that owns the work; that module exposes
 ``add_cli_arguments(parser)`` and ``run_cli(args) -> int``. This file only dispatches, and imports
 a module only when its command is run (so ``vdepth --help`` stays fast).
 
-One error path: an error a user can cause (:class:`vdepth.errors.VdepthError` -- a config, input,
-data, checkpoint, device or output error -- or an ``OSError`` of the file system) becomes the line
-``vdepth <command>: <message>`` on stderr and exit status 2; ``--debug`` shows its traceback. Any other
-exception is a bug and keeps its traceback. SIGTERM is handled like SIGINT (the same clean-up: ``finally``
-blocks remove temporary files) and exits 143 (128 + 15); SIGINT exits 130.
+One error path (:func:`vdepth.errors.run_command`): an error a user can cause
+(:class:`vdepth.errors.VdepthError` -- a config, input, data, checkpoint, device or output error -- or
+an ``OSError`` of the file system) becomes the line ``vdepth <command>: <message>`` on stderr and exit
+status 2; ``vdepth --debug <command>`` shows its traceback. Any other exception is a bug and keeps its
+traceback. SIGTERM is handled like SIGINT (the same clean-up: ``finally`` blocks remove temporary
+files) and exits 143 (128 + 15); SIGINT exits 130.
 """
 from __future__ import annotations
 
