@@ -139,17 +139,31 @@ def test_train_bad_output_folder(capsys, tmp_path, kitti, out, needle, monkeypat
     assert not (tmp_path / "last.pt").exists() and (tmp_path / "FILE").read_text() == "not a folder"
 
 
-@pytest.mark.skipif(os.geteuid() == 0, reason="root writes into read-only folders")
-def test_train_unwritable_output_folder(capsys, tmp_path, kitti):
+def test_train_unwritable_output_folder(capsys, tmp_path, kitti, monkeypatch):
     locked = tmp_path / "locked"
     locked.mkdir()
+    if os.geteuid() == 0:  # root writes into read-only folders: play the ordinary user's view of it
+        real_access = os.access
+        monkeypatch.setattr(os, "access", lambda p, mode: False if Path(p) == locked else real_access(p, mode))
     locked.chmod(0o500)
     try:
         rc, _, err = vdepth(capsys, "train", "--config", write_config(tmp_path / "a.toml", kitti), "--out", locked / "R")
     finally:
         locked.chmod(0o700)
     assert rc == 2
-    one_line_error(err, "train", "not writable")
+    one_line_error(err, "train", str(locked), "not writable")
+    assert not (locked / "R").exists()
+
+
+@pytest.mark.parametrize("out, needle", [("FILE", "FILE"), ("FILE/sub", "FILE/sub"), ("o" * 300, "o" * 300)])
+def test_predict_bad_output_folder(capsys, tmp_path, old_checkpoint, out, needle):
+    (tmp_path / "FILE").write_text("not a folder")
+    img = write_image(tmp_path / "f.png")
+    rc, _, err = vdepth(capsys, "predict", img, "--checkpoint", old_checkpoint, "--out", tmp_path / out,
+                        "--focal", "30", "--baseline", "0.5")
+    assert rc == 2
+    one_line_error(err, "predict", needle)
+    assert (tmp_path / "FILE").read_text() == "not a folder"
 
 
 # ----------------------------------------------------------------------------- 2. self-contained checkpoints
