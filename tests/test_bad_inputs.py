@@ -327,10 +327,16 @@ def test_predict_refuses_to_write_into_its_input_folder(capsys, tmp_path, old_ch
     assert digest(tmp_path / "in") == before
 
 
-def test_evaluate_height_zero_is_not_the_default(capsys, trained, kitti):
-    rc, _, err = vdepth(capsys, "evaluate", "--checkpoint", trained / "last.pt", "--data", kitti, "--height", "0")
+@pytest.mark.parametrize("args, needle", [
+    (["--height", "0"], "--height"), (["--max-frames", "0"], "--max-frames"), (["--min-depth", "nan"], "--min-depth"),
+    (["--max-depth", "inf"], "--max-depth"), (["--min-depth", "90"], "--min-depth, --max-depth"),
+])
+def test_evaluate_impossible_values(capsys, tmp_path, trained, kitti, args, needle):
+    rc, out, err = vdepth(capsys, "evaluate", "--checkpoint", trained / "last.pt", "--data", kitti,
+                          "--out", tmp_path / "m.json", *args)
     assert rc == 2
-    one_line_error(err, "evaluate", "--height")
+    one_line_error(err, "evaluate", needle)
+    assert "abs_rel" not in out and not (tmp_path / "m.json").exists()
 
 
 def _write_video(path: Path, n: int, h=32, w=48) -> Path:

@@ -382,6 +382,17 @@ def _run_against_sgbm(args: argparse.Namespace, net, height: int, width: int) ->
     return out
 
 
+def _check_cli_values(args: argparse.Namespace) -> None:
+    """An :class:`~vdepth.errors.InputError` naming the option of an impossible value."""
+    from .errors import InputError, check_finite
+
+    lo, hi = check_finite("--min-depth", args.min_depth), check_finite("--max-depth", args.max_depth)
+    if not 0 <= lo < hi:
+        raise InputError(f"--min-depth, --max-depth: expected 0 <= min < max metres, got {lo}, {hi}")
+    if args.max_frames is not None and args.max_frames < 1:
+        raise InputError(f"--max-frames: expected an integer >= 1, got {args.max_frames}")
+
+
 def _pose_net_for(args: argparse.Namespace, config):
     """``--pose``: the checkpoint's pose network, or an :class:`~vdepth.errors.InputError` when it has none
     or no drive under ``--data`` has ground-truth poses (checked before any depth is evaluated)."""
@@ -411,6 +422,7 @@ def run_cli(args: argparse.Namespace) -> int:
     if args.make3d is None and (args.data is None or args.figure):
         print("vdepth evaluate: needs --data ROOT (or --make3d DIR); --figure applies to --make3d", file=sys.stderr)
         return 2
+    _check_cli_values(args)  # before the checkpoint is loaded; an InputError is reported by run_command
     try:
         net, config, height, width = load_for_inference(args.checkpoint, args.device, args.height, args.width)
     except ValueError as exc:
