@@ -551,3 +551,17 @@ def test_an_empty_velodyne_scan_is_skipped_and_named(tmp_path):
                              post_process="none")
     assert result["settings"]["n_frames"] == 1
     assert result["settings"]["skipped"] == [f"{DRIVE} 0000000004"]
+
+
+def test_sigterm_to_the_process_group_leaves_no_temporary_file_from_worker_processes(tmp_path):
+    """``timeout`` and ``docker stop`` signal the whole group: the synthetic world's worker processes
+    unwind too (their atomic writes remove their temporary files) and the command exits 143."""
+    out = tmp_path / "world"
+    proc = subprocess.Popen([sys.executable, "-m", "vdepth.cli", "prepare", "synthetic", str(out), "--drives", "2",
+                             "--frames", "200", "--height", "64", "--width", "128", "--workers", "2"],
+                            env=_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, start_new_session=True)
+    _wait_for(lambda: len(list(out.rglob("*.png"))) >= 6, proc)
+    os.killpg(proc.pid, signal.SIGTERM)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 143, err.decode()
+    assert no_temporary_files(out)

@@ -15,7 +15,7 @@ from typing import Callable
 
 __all__ = ["VdepthError", "ConfigError", "InputError", "DataError", "CheckpointError", "DeviceError",
            "OutputError", "CheckpointNotFound", "check_finite", "check_positive",
-           "writable_folder", "Terminated", "run_command", "EXIT_USER_ERROR", "EXIT_SIGINT", "EXIT_SIGTERM"]
+           "writable_folder", "Terminated", "run_command", "sigterm_as_interrupt", "EXIT_USER_ERROR", "EXIT_SIGINT", "EXIT_SIGTERM"]
 
 EXIT_USER_ERROR = 2
 EXIT_SIGINT = 130   # 128 + SIGINT
@@ -100,6 +100,17 @@ def writable_folder(path, name: str = "--out") -> str:
 class Terminated(KeyboardInterrupt):
     """Raised in the main thread by SIGTERM under :func:`run_command`, so that it unwinds (``finally``
     blocks remove temporary files) exactly as SIGINT does."""
+
+
+def _raise_terminated(signum, frame):
+    raise Terminated("SIGTERM")
+
+
+def sigterm_as_interrupt() -> None:
+    """Make SIGTERM raise :class:`Terminated` in this process: the initializer of worker processes, so
+    that a SIGTERM to the whole process group (``timeout``, ``docker stop``) unwinds them and their
+    ``finally`` blocks remove temporary files, as SIGINT's ``KeyboardInterrupt`` does."""
+    signal.signal(signal.SIGTERM, _raise_terminated)
 
 
 def _one_line(exc: BaseException) -> str:

@@ -80,7 +80,11 @@ def make_world(out_root: str | os.PathLike, n_drives: int = 2, n_frames: int = 1
         import multiprocessing
         from concurrent.futures import ProcessPoolExecutor
 
-        pool = ProcessPoolExecutor(max_workers=min(workers, len(jobs)), mp_context=multiprocessing.get_context("spawn"))
+        from ..errors import sigterm_as_interrupt
+
+        # workers unwind on a SIGTERM to the process group (their atomic writes remove their temporary files)
+        pool = ProcessPoolExecutor(max_workers=min(workers, len(jobs)), mp_context=multiprocessing.get_context("spawn"),
+                                   initializer=sigterm_as_interrupt)
         done = pool.map(_write_one, jobs)
     try:
         for drive_dir in done:
