@@ -10,7 +10,8 @@ different size is assumed to have the same field of view), ``--focal`` (pixels a
 resolution) and ``--baseline`` (metres) override them.
 
 Outputs in ``--out DIR``: for an image ``NAME.ext``: ``NAME_disp.png`` (colourised disparity) and
-``NAME_depth.npy`` (float32 metres, ``H x W``); for a folder, the same for every image in it; for
+``NAME_depth.npy`` (float32 metres, ``H x W``); for a folder, the same for every image in it (images
+whose names differ only in the extension keep it: ``a.jpg_disp.png``, ``a.png_disp.png``); for
 a video ``NAME.mp4``: ``NAME_disp.mp4`` (or ``NAME_disp/<frame>.png`` with ``--frames``) and
 ``NAME_depth/<frame>.npy``. Used in ``06_evaluation`` and by ``make demo``.
 """
