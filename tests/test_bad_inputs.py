@@ -534,7 +534,7 @@ def test_sigterm_during_training_exits_143_with_last_pt(tmp_path, kitti):
     assert (out / "last.pt").is_file() and no_temporary_files(out)
 
 
-def test_an_empty_velodyne_scan_is_skipped_and_named(tmp_path):
+def test_an_empty_velodyne_scan_is_skipped_and_named(capsys, tmp_path, trained):
     from vdepth.evaluate import evaluate_drives
 
     root = make_tiny_kitti(tmp_path / "k", drives=("0001",), height=24, width=40)
@@ -551,6 +551,9 @@ def test_an_empty_velodyne_scan_is_skipped_and_named(tmp_path):
                              post_process="none")
     assert result["settings"]["n_frames"] == 1
     assert result["settings"]["skipped"] == [f"{DRIVE} 0000000004"]
+    rc, out, _ = vdepth(capsys, "evaluate", "--checkpoint", trained / "last.pt", "--data", root, "--crop", "none",
+                        "--device", "cpu")
+    assert rc == 0 and f"skipped 1 frame(s) without ground truth: {DRIVE} 0000000004" in out
 
 
 def test_sigterm_to_the_process_group_leaves_no_temporary_file_from_worker_processes(tmp_path):

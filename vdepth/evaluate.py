@@ -459,6 +459,9 @@ def run_cli(args: argparse.Namespace) -> int:
     s = result["settings"]
     print(f"{s['n_frames']} frames of {', '.join(s['drives'])}; input {s['width']}x{s['height']}; "
           f"post-processing {s['post_process']}; crop {s['crop']}")
+    if s["skipped"]:  # frames without a scan, or with an empty one
+        print(f"skipped {len(s['skipped'])} frame(s) without ground truth: {', '.join(s['skipped'][:5])}"
+              + (" ..." if len(s["skipped"]) > 5 else ""))
     print(format_table(result["mean"]))
     if "median_ratio" in result:
         r = result["median_ratio"]
