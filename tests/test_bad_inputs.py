@@ -121,6 +121,9 @@ def test_train_overwrite_replaces_and_resume_continues(capsys, tmp_path, kitti):
     assert torch.load(out / "last.pt", weights_only=True)["step"] == 2
     assert vdepth(capsys, "train", "--config", cfg, "--out", out, "--overwrite")[0] == 0
     assert torch.load(out / "last.pt", weights_only=True)["step"] == 1
+    rc, _, err = vdepth(capsys, "train", "--config", cfg, "--out", out, "--overwrite", "--resume")
+    assert rc == 2
+    one_line_error(err, "train", "--resume and --overwrite")
 
 
 @pytest.mark.parametrize("out, needle", [

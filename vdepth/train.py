@@ -428,6 +428,8 @@ def add_cli_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run_cli(args: argparse.Namespace) -> int:
     overrides = [o for group in args.overrides for o in group]
+    if args.resume is not None and args.overwrite:
+        raise ConfigError("--resume and --overwrite exclude each other: continue the run, or replace it")
     if args.out is not None:
         overrides.append(f"runtime.out_dir={args.out}")
     cfg = load_config(args.config, overrides)  # a ConfigError is reported by run_command
