@@ -3,12 +3,21 @@
 Each sub-command lives in the module that owns the work; that module exposes
 ``add_cli_arguments(parser)`` and ``run_cli(args) -> int``. This file only dispatches, and imports
 a module only when its command is run (so ``vdepth --help`` stays fast).
+
+One error path (:func:`vdepth.errors.run_command`): an error a user can cause
+(:class:`vdepth.errors.VdepthError` -- a config, input, data, checkpoint, device or output error -- or
+an ``OSError`` of the file system) becomes the line ``vdepth <command>: <message>`` on stderr and exit
+status 2; ``vdepth --debug <command>`` shows its traceback. Any other exception is a bug and keeps its
+traceback. SIGTERM is handled like SIGINT (the same clean-up: ``finally`` blocks remove temporary
+files) and exits 143 (128 + 15); SIGINT exits 130.
 """
 from __future__ import annotations
 
 import argparse
 import importlib
 import sys
+
+from .errors import run_command
 
 COMMANDS = {
     "prepare": ("vdepth.data.prepare", "prepare data: resize KITTI drives into snippets, export LiDAR ground truth, write the synthetic world"),
@@ -23,9 +32,10 @@ COMMANDS = {
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="vdepth", description=__doc__.splitlines()[0])
+    parser.add_argument("--debug", action="store_true", help="show the traceback of an error instead of one line")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     sub.required = True
-    argv = sys.argv[1:]
+    argv = [a for a in sys.argv[1:] if a != "--debug"]
     for name, (module, help_text) in COMMANDS.items():
         p = sub.add_parser(name, help=help_text, description=help_text)
         # Only the module of the command being run is imported to add its arguments.
@@ -39,7 +49,7 @@ def main(argv: list[str] | None = None) -> int:
         sys.argv = [sys.argv[0], *argv]
     args = build_parser().parse_args()
     module = importlib.import_module(COMMANDS[args.command][0])
-    return int(module.run_cli(args) or 0)
+    return run_command(args.command, lambda: module.run_cli(args), debug=args.debug)
 
 
 if __name__ == "__main__":

@@ -29,6 +29,8 @@ from .inference import (DEFAULT_POST_PROCESS, POST_PROCESS_MODES, config_input_s
 from .metrics import (CROPS, METRIC_NAMES, constant_depth_baseline, crop_mask, depth_metrics, image_depth_metrics,
                       mean_metrics, mean_pose_ate, pose_ate, pose_scale_ratio, row_oracle_baseline, row_oracle_depth,
                       summary)
+from .per_drive import format_metrics_table
+from .stereo_reference import run_against_sgbm
 
 __all__ = [
     # re-exported from vdepth.metrics
@@ -202,7 +204,7 @@ def evaluate_drives(depth_net: torch.nn.Module, root, drives: Sequence[str] | No
             calibs[date_dir] = kitti.read_calib(date_dir)
         calib = calibs[date_dir]
         gt = kitti.load_gt_depth(drive, frame, calib, cam=cam)
-        if gt is None:
+        if gt is None or not (np.asarray(gt) > 0).any():  # no scan, or an empty one: skipped, and named
             skipped.append(f"{drive.name} {frame}")
             continue
         gt = np.asarray(gt, dtype=np.float32)
@@ -313,21 +315,9 @@ def pose_line(name: str, p: dict) -> str:
 # Reporting and the command line
 # --------------------------------------------------------------------------------------------
 
-_ROW_LABELS = {"metric": "metric (no scaling)", "median_scaled": "median-scaled", "constant_gt_median": "constant = GT median",
-               "constant_ref_median": "constant = SGBM median"}
-
-
 def format_table(mean: dict, markdown: bool = False) -> str:
     """A table of the 7 metrics, one row per entry of ``mean`` (e.g. ``evaluate_drives(...)["mean"]``)."""
-    heads = ["", "Abs Rel", "Sq Rel", "RMSE", "RMSE log", "d<1.25", "d<1.25^2", "d<1.25^3"]
-    rows = [[_ROW_LABELS.get(k, k)] + [f"{v[m]:.3f}" for m in METRIC_NAMES] for k, v in mean.items()]
-    if markdown:
-        lines = ["| " + " | ".join(heads) + " |", "|" + "---|" * len(heads)]
-        lines += ["| " + " | ".join(r) + " |" for r in rows]
-        return "\n".join(lines)
-    w0 = max(len(r[0]) for r in rows)
-    fmt = f"{{:<{w0}}}" + "  {:>9}" * len(METRIC_NAMES)
-    return "\n".join([fmt.format(*heads)] + [fmt.format(*r) for r in rows])
+    return format_metrics_table(mean, markdown)
 
 
 def add_cli_arguments(parser: argparse.ArgumentParser) -> None:
@@ -367,51 +357,36 @@ def add_cli_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", default=None, help="write the results as JSON here")
 
 
-def _frame_range(text: str | None) -> tuple[int, int] | None:
-    if text is None:
-        return None
-    parts = text.split("-")
-    if len(parts) != 2 or not all(p.strip().isdigit() for p in parts) or int(parts[0]) > int(parts[1]):
-        raise ValueError(f"--frames: expected FIRST-LAST frame numbers, FIRST <= LAST (e.g. 92-107), got {text!r}")
-    return int(parts[0]), int(parts[1])
+def _check_cli_values(args: argparse.Namespace) -> None:
+    """An :class:`~vdepth.errors.InputError` naming the option of an impossible value."""
+    from .errors import InputError, check_finite
+
+    lo, hi = check_finite("--min-depth", args.min_depth), check_finite("--max-depth", args.max_depth)
+    if not 0 <= lo < hi:
+        raise InputError(f"--min-depth, --max-depth: expected 0 <= min < max metres, got {lo}, {hi}")
+    if args.max_frames is not None and args.max_frames < 1:
+        raise InputError(f"--max-frames: expected an integer >= 1, got {args.max_frames}")
 
 
-def _run_against_sgbm(args: argparse.Namespace, net, height: int, width: int) -> dict:
-    """``vdepth evaluate --reference sgbm``: per drive with a right camera, the network's depth against SGBM's."""
+def _pose_net_for(args: argparse.Namespace, config):
+    """``--pose``: the checkpoint's pose network, or an :class:`~vdepth.errors.InputError` when it has none
+    or no drive under ``--data`` has ground-truth poses (checked before any depth is evaluated)."""
+    from .checkpoint import inference_state, load_checkpoint, load_weights
     from .data.kitti import find_drives
-    from .stereo_reference import drive_against_sgbm
+    from .data.poses import pose_source
+    from .errors import InputError
+    from .models import build_models
 
-    if args.split or args.pose or args.median_scaling or args.metric_only or args.crop != "garg" \
-            or (args.min_depth, args.max_depth) != (1e-3, 80.0):
-        raise ValueError("--reference sgbm: scored with the Garg crop in [1e-3, 80] m, metric and median-scaled; "
-                         "--split, --pose, --median-scaling, --metric-only, --crop and the depth range do not apply")
-    span = _frame_range(args.frames)
-    drives = find_drives(args.data)
-    by_name = {d.name: d for d in drives}
-    names = args.drives or [d.name for d in drives if d.has_right]
-    unknown = [n for n in names if n not in by_name]
-    if unknown or not names:
-        raise ValueError(f"{args.data}: drive(s) {unknown or '(none with a right camera)'} not found; "
-                         f"found {sorted(by_name)}")
-    out = {"reference": "sgbm", "drives": {},
-           "settings": {"checkpoint": str(args.checkpoint), "height": height, "width": width,
-                        "post_process": args.post_process, "crop": "garg", "frames": args.frames}}
-    for name in names:
-        drive = by_name[name]
-        frames = [f for f in drive.frames if span is None or span[0] <= int(f) <= span[1]]
-        if not frames:
-            raise ValueError(f"{drive.path}: no frame in --frames {args.frames} ({drive.frames[0]}..{drive.frames[-1]})")
-        if args.max_frames and len(frames) > args.max_frames:
-            frames = [frames[i] for i in np.linspace(0, len(frames) - 1, args.max_frames).round().astype(int)]
-        res = drive_against_sgbm(net, drive, frames, height, width, args.post_process)
-        out["drives"][name] = res
-        print(f"{res['n_frames']} frames {res['frames'][0]}..{res['frames'][-1]} of {name} against SGBM (a classical "
-              f"reference, not ground truth); input {width}x{height}; post-processing {args.post_process}; crop garg")
-        print(format_table({k: res[k] for k in ("metric", "median_scaled", "constant_ref_median")}))
-        ratio = res["median_scaled"].get("ratios")
-        if ratio:
-            print(f"median-scaling ratio: {np.mean(ratio):.3f} +- {np.std(ratio):.3f} (1.0 = metric scale)")
-    return out
+    state = inference_state(load_checkpoint(args.checkpoint), "pose_net")
+    _, pose_net = build_models(config)
+    if state is None or pose_net is None:
+        raise InputError("--pose: the checkpoint has no pose network")
+    if not any(pose_source(d) is not None and (args.drives is None or d.name in args.drives)
+               for d in find_drives(args.data)):
+        raise InputError(f"--pose: no drive under {args.data} has ground-truth poses (poses_02.txt, "
+                         f"odometry_poses.txt or oxts/)")
+    load_weights(pose_net, state, args.checkpoint, "pose_net")
+    return pose_net
 
 
 def run_cli(args: argparse.Namespace) -> int:
@@ -422,6 +397,7 @@ def run_cli(args: argparse.Namespace) -> int:
     if args.make3d is None and (args.data is None or args.figure):
         print("vdepth evaluate: needs --data ROOT (or --make3d DIR); --figure applies to --make3d", file=sys.stderr)
         return 2
+    _check_cli_values(args)  # before the checkpoint is loaded; an InputError is reported by run_command
     try:
         net, config, height, width = load_for_inference(args.checkpoint, args.device, args.height, args.width)
     except ValueError as exc:
@@ -433,7 +409,7 @@ def run_cli(args: argparse.Namespace) -> int:
         return run_make3d_cli(args, net, int(height), int(width))
     if args.reference == "sgbm":
         try:
-            result = _run_against_sgbm(args, net, int(height), int(width))
+            result = run_against_sgbm(args, net, int(height), int(width))
         except (OSError, ValueError) as exc:
             print(f"vdepth evaluate: {exc}", file=sys.stderr)
             return 2
@@ -448,6 +424,7 @@ def run_cli(args: argparse.Namespace) -> int:
         print("vdepth evaluate: --split-present applies to --split", file=sys.stderr)
         return 2
     scaling = True if args.median_scaling else (False if args.metric_only else "both")
+    pose_net = _pose_net_for(args, config) if args.pose else None  # before the depth metrics: fail early
     try:
         result = evaluate_drives(net, args.data, drives=args.drives, split=args.split, height=int(height),
                                  width=int(width), post_process=args.post_process, median_scaling=scaling,
@@ -468,23 +445,14 @@ def run_cli(args: argparse.Namespace) -> int:
     print(f"scoring {len(s['drives'])} drive(s), one table each: {', '.join(s['drives'])}; input {s['width']}x{s['height']}; "
           f"post-processing {s['post_process']}; crop {s['crop']}")
     result["by_drive"] = tables_by_drive(result, row_oracle=True)
+    if s["skipped"]:  # frames without a scan, or with an empty one
+        print(f"skipped {len(s['skipped'])} frame(s) without ground truth: {', '.join(s['skipped'][:5])}"
+              + (" ..." if len(s["skipped"]) > 5 else ""))
     print(format_drive_tables(result["by_drive"], result["mean"]))
-    if args.pose:
-        from .checkpoint import inference_state, load_checkpoint
-        from .models import build_models
-
-        state = inference_state(load_checkpoint(args.checkpoint), "pose_net")
-        _, pose_net = build_models(config)
-        if state is None or pose_net is None:
-            print("vdepth evaluate: --pose: the checkpoint has no pose network", file=sys.stderr)
-            return 2
-        pose_net.load_state_dict(state)
+    if pose_net is not None:
         pose_net = pose_net.to(next(net.parameters()).device)
         result["pose_by_drive"] = evaluate_pose_by_drive(pose_net, args.data, drives=args.drives, height=int(height),
                                                          width=int(width), snippet_length=5, max_snippets=args.max_frames)
-        if not result["pose_by_drive"]:
-            print(f"vdepth evaluate: --pose: no drive under {args.data} has ground-truth poses", file=sys.stderr)
-            return 2
         for name, p in result["pose_by_drive"].items():
             print("pose " + pose_line(name, p))
         if len(result["pose_by_drive"]) > 1:

@@ -24,6 +24,8 @@ import time
 from pathlib import Path
 from typing import Any
 
+from .errors import VdepthError
+
 __all__ = [
     "PRESETS", "JobError", "Interrupted", "configs_dir", "choose_data", "load_job_config", "evaluation_drives",
     "data_root", "config_fingerprint", "train_within_budget", "StageState", "hardware", "peak_rss_mb", "write_text_atomic",
@@ -35,7 +37,7 @@ FIT_RECORD = "fit_record.json"  # written beside last.pt when a run has finished
 MEMORY_LIMIT_MB = 3072.0  # the demo's promise: peak resident memory under 3 GB
 
 
-class JobError(RuntimeError):
+class JobError(VdepthError, RuntimeError):
     """A user-facing error (missing data, a bad config, an output folder made with another config)."""
 
 
@@ -250,8 +252,8 @@ def train_within_budget(cfg) -> dict:
         saved = config_fingerprint(config_from_dict(ckpt["config"], source=f"{last} (config)"))
         if saved != fingerprint:
             diff = _differences(saved, fingerprint)
-            raise JobError(f"{last} was trained with another config ({'; '.join(diff[:6])}); "
-                           f"use another output folder or delete {out}")
+            raise JobError(f"{last} was trained with another config ({'; '.join(diff[:6])}) and holds step "
+                           f"{int(ckpt.get('step', 0))}; use another output folder or delete {out}")
         resumed_from, spent = int(ckpt["step"]), float(ckpt.get("elapsed_s", 0.0))
         prev_status = json.loads(record_path.read_text()).get("status") if record_path.is_file() else None
         del ckpt

@@ -15,7 +15,7 @@ import numpy as np
 
 from .data.sgbm import sgbm_depth, sgbm_disparity  # re-exported: the matcher lives in the data layer
 
-__all__ = ["sgbm_disparity", "sgbm_depth", "depth_against_sgbm", "drive_against_sgbm"]
+__all__ = ["sgbm_disparity", "sgbm_depth", "depth_against_sgbm", "drive_against_sgbm", "run_against_sgbm"]
 
 
 def depth_against_sgbm(depth_net, images_left: Sequence[np.ndarray], images_right: Sequence[np.ndarray],
@@ -67,3 +67,50 @@ def drive_against_sgbm(depth_net, drive, frames: Sequence[str], height: int, wid
     focal = float(calib.K(2)[0, 0]) * lefts[0].shape[1] / float(calib.image_size_hw[1])
     result = depth_against_sgbm(depth_net, lefts, rights, focal, float(calib.baseline_m), height, width, post_process)
     return {"frames": [frames[0], frames[-1]], **result}
+
+
+def _frame_range(text: str | None) -> tuple[int, int] | None:
+    if text is None:
+        return None
+    parts = text.split("-")
+    if len(parts) != 2 or not all(p.strip().isdigit() for p in parts) or int(parts[0]) > int(parts[1]):
+        raise ValueError(f"--frames: expected FIRST-LAST frame numbers, FIRST <= LAST (e.g. 92-107), got {text!r}")
+    return int(parts[0]), int(parts[1])
+
+
+def run_against_sgbm(args, net, height: int, width: int) -> dict:
+    """``vdepth evaluate --reference sgbm``: per drive with a right camera, the network's depth against SGBM's."""
+    from .data.kitti import find_drives
+    from .per_drive import format_metrics_table
+
+    if args.split or args.pose or args.median_scaling or args.metric_only or args.crop != "garg" \
+            or (args.min_depth, args.max_depth) != (1e-3, 80.0):
+        raise ValueError("--reference sgbm: scored with the Garg crop in [1e-3, 80] m, metric and median-scaled; "
+                         "--split, --pose, --median-scaling, --metric-only, --crop and the depth range do not apply")
+    span = _frame_range(args.frames)
+    drives = find_drives(args.data)
+    by_name = {d.name: d for d in drives}
+    names = args.drives or [d.name for d in drives if d.has_right]
+    unknown = [n for n in names if n not in by_name]
+    if unknown or not names:
+        raise ValueError(f"{args.data}: drive(s) {unknown or '(none with a right camera)'} not found; "
+                         f"found {sorted(by_name)}")
+    out = {"reference": "sgbm", "drives": {},
+           "settings": {"checkpoint": str(args.checkpoint), "height": height, "width": width,
+                        "post_process": args.post_process, "crop": "garg", "frames": args.frames}}
+    for name in names:
+        drive = by_name[name]
+        frames = [f for f in drive.frames if span is None or span[0] <= int(f) <= span[1]]
+        if not frames:
+            raise ValueError(f"{drive.path}: no frame in --frames {args.frames} ({drive.frames[0]}..{drive.frames[-1]})")
+        if args.max_frames and len(frames) > args.max_frames:
+            frames = [frames[i] for i in np.linspace(0, len(frames) - 1, args.max_frames).round().astype(int)]
+        res = drive_against_sgbm(net, drive, frames, height, width, args.post_process)
+        out["drives"][name] = res
+        print(f"{res['n_frames']} frames {res['frames'][0]}..{res['frames'][-1]} of {name} against SGBM (a classical "
+              f"reference, not ground truth); input {width}x{height}; post-processing {args.post_process}; crop garg")
+        print(format_metrics_table({k: res[k] for k in ("metric", "median_scaled", "constant_ref_median")}))
+        ratio = res["median_scaled"].get("ratios")
+        if ratio:
+            print(f"median-scaling ratio: {np.mean(ratio):.3f} +- {np.std(ratio):.3f} (1.0 = metric scale)")
+    return out

@@ -33,6 +33,7 @@ from typing import Iterable, Sequence
 import cv2
 import numpy as np
 
+from ..errors import DataError, InputError, run_command
 from ..image import resize_image
 from .kitti import (CAM_TO_CAM, DEFAULT_GT_CONVENTION, GT_CONVENTIONS, VELO_TO_CAM, Drive, atomic_write_bytes,
                     atomic_write_text, check_split, find_drives, frame_id, get_drive, load_gt_depth, parse_calib_file,
@@ -48,7 +49,7 @@ SNIPPETS_FILE = "snippets.txt"
 LEGACY_GT_CONVENTION = "pixel_centre"
 
 
-class PrepareError(RuntimeError):
+class PrepareError(DataError, RuntimeError):
     """Some frames could not be prepared (the message lists every one)."""
 
 
@@ -134,19 +135,23 @@ def prepare_kitti(root: str | os.PathLike, out_root: str | os.PathLike, height: 
     listing every frame that failed, after writing all the others (a rerun retries only those).
     """
     t0 = time.perf_counter()
+    for name, value, low in (("height", height, 1), ("width", width, 1), ("snippet_length", snippet_length, 3),
+                             ("workers", workers, 1), ("limit", limit, 0)):
+        if value is not None and not int(value) >= low:
+            raise InputError(f"{name}: expected an integer >= {low}, got {value}")
     ext = ext if ext.startswith(".") else "." + ext
     if ext not in (".png", ".jpg", ".jpeg"):
-        raise ValueError(f"ext: expected .png or .jpg, got {ext!r}")
+        raise DataError(f"ext: expected .png or .jpg, got {ext!r}")
     root, out_root = Path(root), Path(out_root)
     if root.resolve() == out_root.resolve():
-        raise ValueError(f"out_root: must differ from root ({root})")
+        raise DataError(f"out_root: must differ from root ({root})")
     selected = _select(find_drives(root), drives)
     info_path = out_root / INFO_FILE
     params = {"height": int(height), "width": int(width), "ext": ext, "source": str(root.resolve())}
     if info_path.is_file():
         old = json.loads(info_path.read_text())
         if any(old.get(k) != v for k, v in params.items() if k != "source"):
-            raise ValueError(f"{out_root}: already holds frames prepared with "
+            raise DataError(f"{out_root}: already holds frames prepared with "
                              f"{ {k: old.get(k) for k in params if k != 'source'} }; asked for "
                              f"{ {k: v for k, v in params.items() if k != 'source'} }: use another folder")
     out_root.mkdir(parents=True, exist_ok=True)
@@ -264,25 +269,30 @@ def export_gt_depth(root: str | os.PathLike, entries, out_path: str | os.PathLik
     :func:`load_gt_depths`.
     """
     if convention not in GT_CONVENTIONS:
-        raise ValueError(f"convention: expected one of {GT_CONVENTIONS}, got {convention!r}")
+        raise DataError(f"convention: expected one of {GT_CONVENTIONS}, got {convention!r}")
     root = Path(root)
     if isinstance(entries, (str, os.PathLike)):
         entries = read_split(entries)
     entries = list(entries)
     if not entries:
-        raise ValueError("export_gt_depth: the split has no entries")
+        raise DataError("export_gt_depth: the split has no entries")
     check_split(root, entries, require_gt=True)
     drives = {d.rel: d for d in find_drives(root)}
     calibs = {}
     arrays = {"entries": np.array([f"{r} {frame_id(f)} {s}" for r, f, s in entries]), "convention": np.array(convention)}
-    n_points = 0
+    n_points, empty = 0, []
     for i, (rel, f, side) in enumerate(entries):
         d = drives[rel.strip("/")]
         if d.date not in calibs:
             calibs[d.date] = read_calib(root / d.date)
         depth = load_gt_depth(d, f, calibs[d.date], cam=2 if side == "l" else 3, convention=convention)
+        if not (depth > 0).any():
+            empty.append(f"{rel} {frame_id(f)} {side}")
         arrays[f"depth_{i:05d}"] = depth
         n_points += int((depth > 0).sum())
+    if empty:  # an all-zero map would pass for ground truth and score nothing; nothing is written
+        raise DataError(f"export_gt_depth: {len(empty)} entries have no ground-truth point in the image "
+                        f"(an empty or out-of-view scan): {', '.join(empty[:5])}" + (" ..." if len(empty) > 5 else ""))
     buf = io.BytesIO()
     np.savez_compressed(buf, **arrays)
     atomic_write_bytes(out_path, buf.getvalue())
@@ -298,13 +308,13 @@ def load_gt_depths(path: str | os.PathLike, convention: str = DEFAULT_GT_CONVENT
     never mixed unnoticed.
     """
     if convention not in GT_CONVENTIONS:
-        raise ValueError(f"convention: expected one of {GT_CONVENTIONS}, got {convention!r}")
+        raise DataError(f"convention: expected one of {GT_CONVENTIONS}, got {convention!r}")
     with np.load(path, allow_pickle=False) as z:
         if "entries" not in z:
-            raise ValueError(f"{path}: not a ground-truth file of export_gt_depth (no 'entries' array)")
+            raise DataError(f"{path}: not a ground-truth file of export_gt_depth (no 'entries' array)")
         written = str(z["convention"]) if "convention" in z else LEGACY_GT_CONVENTION
         if written != convention:
-            raise ValueError(f"{path}: ground truth written with the {written!r} LiDAR pixel convention, asked for "
+            raise DataError(f"{path}: ground truth written with the {written!r} LiDAR pixel convention, asked for "
                              f"{convention!r}; re-export it (vdepth prepare gt --convention {convention}) or pass "
                              f"convention={written!r}")
         entries = [tuple(str(e).split()) for e in z["entries"]]
@@ -358,6 +368,10 @@ def run_kitti(args) -> int:
                           snippet_length=args.snippet_length, static_frames=args.static_frames, ext=args.ext,
                           workers=args.workers, progress=not args.no_progress)
     print(json.dumps(stats))
+    if stats["snippets"] == 0:  # the frames are written; but nothing could train on them
+        raise DataError(f"{args.out}: 0 training snippets (a snippet needs {args.snippet_length} consecutive frames "
+                        f"whose target has a right camera, image_03); the frames were written and can be "
+                        f"evaluated, not trained on")
     return 0
 
 
@@ -367,6 +381,8 @@ def run_gt(args) -> int:
 
 
 def run_download(args) -> int:
+    if args.retries < 0:
+        raise InputError(f"--retries: expected an integer >= 0, got {args.retries}")
     from .download import KITTI_BASE_URL, archives_for_split, download_kitti, read_archive_list
     urls = (read_archive_list(args.archives) if args.archives
             else archives_for_split(args.split, args.base_url or KITTI_BASE_URL))
@@ -421,4 +437,4 @@ def main(argv: list[str] | None = None, action: str | None = None) -> int:
         add(parser)
         args = parser.parse_args(argv)
         args.action = action
-    return int(run_cli(args) or 0)
+    return run_command("prepare", lambda: run_cli(args))
