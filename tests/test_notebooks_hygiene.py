@@ -2,7 +2,7 @@
 
 Checks, for each ``notebooks/*.ipynb``: valid nbformat; kernelspec ``python3``; executed top to
 bottom (every non-empty code cell has outputs or an execution count, counts are 1..n in order, no
-error outputs); no ``import *``; the first code cell imports from ``vdepth`` and sets the CI switch;
+error outputs); no ``import *``; the first code cell imports from ``vdepth`` and calls ``vdepth.notebook.setup()`` (or sets the CI switch);
 the last cell is a code cell of ``assert`` statements; the file is under a size cap and no single
 output image is larger than ~300 KB. Execution itself is checked by nbval (``make notebooks``).
 """
@@ -89,7 +89,9 @@ def test_first_code_cell_imports_vdepth_and_sets_ci_switch(notebook):
     modules += [a.name for n in ast.walk(tree) if isinstance(n, ast.Import) for a in n.names]
     assert any(m == "vdepth" or m.startswith("vdepth.") for m in modules), f"{path.name}: the first code cell does not import from vdepth (found {modules})"
     text = source(cells[0])
-    assert "FAST" in text and "VDEPTH_FAST" in text, f"{path.name}: the first code cell does not set FAST from CI / VDEPTH_FAST"
+    calls_setup = "vdepth.notebook" in modules and "setup(" in text  # setup() sets fast from CI / VDEPTH_FAST
+    assert calls_setup or ("FAST" in text and "VDEPTH_FAST" in text), \
+        f"{path.name}: the first code cell neither calls vdepth.notebook.setup() nor sets FAST from CI / VDEPTH_FAST"
 
 
 def test_ends_with_assert_cell(notebook):

@@ -32,6 +32,8 @@ __all__ = [
     "plot_metric_bars",
     "plot_make3d",
     "save_figure",
+    "show_map",
+    "redraw_on_change",
 ]
 
 
@@ -336,6 +338,43 @@ def plot_make3d(examples: Sequence[dict], vmax: float | None = None, panel_width
             ax.set_axis_off()
             ax.set_title(title, fontsize=7)
     return fig
+
+
+def show_map(ax, values, label: str, cmap: str = "magma", vmin: float | None = None, vmax: float | None = None,
+             valid=None, title: str | None = None):
+    """Draw one ``H x W`` map on ``ax`` with a colour bar labelled ``label`` (say the unit: m, px, ...).
+
+    Pixels where ``valid`` is false (or that are NaN) are drawn light grey: "no value". Returns the image.
+    """
+    values = _as_map(values, "values").astype(np.float64)
+    if valid is not None:
+        values = np.where(_as_map(valid, "valid").astype(bool), values, np.nan)
+    shown = ax.imshow(values, cmap=colormaps[cmap].with_extremes(bad="0.8"), vmin=vmin, vmax=vmax,
+                      interpolation="nearest")
+    ax.figure.colorbar(shown, ax=ax, fraction=0.025, pad=0.01, label=label)
+    ax.set_axis_off()
+    if title is not None:
+        ax.set_title(title)
+    return shown
+
+
+def redraw_on_change(draw, **sliders):
+    """Sliders that call ``draw(**values)`` when one moves, nothing before (the notebook draws the default above).
+
+    ``sliders``: ipywidgets value widgets named like ``draw``'s arguments. Returns the widget box to display.
+    """
+    import ipywidgets
+
+    out = ipywidgets.Output()
+
+    def redraw(_change=None):
+        with out:
+            out.clear_output(wait=True)
+            draw(**{name: slider.value for name, slider in sliders.items()})
+
+    for slider in sliders.values():
+        slider.observe(redraw, names="value")
+    return ipywidgets.VBox([*sliders.values(), out])
 
 
 def save_figure(fig: Figure, path, dpi: int | None = None) -> Path:
