@@ -1,4 +1,4 @@
-"""Every committed notebook is a clean, executed, self-checking document (GUIDE section 5).
+"""Every committed notebook is a clean, executed, self-checking document.
 
 Checks, for each ``notebooks/*.ipynb``: valid nbformat; kernelspec ``python3``; executed top to
 bottom (every non-empty code cell has outputs or an execution count, counts are 1..n in order, no
