@@ -1,6 +1,6 @@
 """Camera geometry: eq. 1 (stereo disparity <-> depth) and eq. 4-6 (back-project, move, project).
 
-Conventions used everywhere in vdepth (see GUIDE section 2):
+Conventions used everywhere in vdepth:
 
 * Images are ``B x 3 x H x W`` floats in [0, 1]; depth and disparity are ``B x 1 x H x W``.
 * Depth is in metres. Disparity is in pixels of the image it belongs to: resizing an image by

@@ -7,7 +7,7 @@ fraction of image width; that fraction is resized (bilinear) to the ground truth
 ``H0 x W0`` -- the disparity, not the depth, as sec. IV-B says -- and converted with eq. 1 at that
 resolution: ``z = f0 b / (d W0)``, ``f0`` the focal length in pixels of the ``W0``-wide image.
 
-Flip post-processing (sec. IV-B, GUIDE sec. 4): the network also sees the mirrored image; its
+Flip post-processing (sec. IV-B): the network also sees the mirrored image; its
 disparity, mirrored back, has its disocclusion ramps on the other side. The two are blended with
 monodepth's ramp masks: a pure 5% band at each border, a linear 5% transition, the mean in the
 middle. ``"paper"`` keeps the *original* disparity in the left band (the text's assignment);
@@ -43,8 +43,8 @@ __all__ = [
 ]
 
 POST_PROCESS_MODES = ("none", "paper", "swapped", "mean")
-# GUIDE sec. 4: default to the variant that measures better. Until the measurement of notebook 06
-# says otherwise, the one that by construction removes left-side disocclusion ramps.
+# Both assignments of the 5% bands are implemented ("paper" as the text has it, "swapped"); the default is the
+# one that by construction removes left-side disocclusion ramps, until a measurement (notebook 06) says otherwise.
 DEFAULT_POST_PROCESS = "swapped"
 
 

@@ -6,7 +6,7 @@ disparity drives the stereo warp of eq. 2 and, through ``z = f b / d``, the temp
 ``PoseMaskNet`` predicts the 6-DoF motion target->source for every source frame and, from a decoder
 sharing its first 5 layers, the explainability masks of eq. 9.
 
-Output activation (GUIDE sec. 4): the paper writes "1/sigmoid(x)" for a positive depth, but the
+Output activation: the paper writes "1/sigmoid(x)" for a positive depth, but the
 losses warp with disparities, so the network outputs a *bounded disparity*
 ``d = max_disp * sigmoid(x)`` as a fraction of the image width (scale free: multiply by the width of
 a scale to get pixels there). Depth in metres is then ``f b / (d W)`` (:func:`disparity_to_depth_m`).

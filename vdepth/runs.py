@@ -168,7 +168,7 @@ def load_job_config(config_path: str | os.PathLike, kind: str, overrides: list[s
         root = Path(os.path.expandvars(os.path.expanduser(cfg.data.root)))
         if "$" in str(root):
             raise JobError(f"data.root {cfg.data.root!r} names an environment variable that is not set: point "
-                           f"VDEPTH_KITTI_ROOT at the KITTI subset (e.g. VDEPTH_KITTI_ROOT=../shared/kitti_raw) "
+                           f"VDEPTH_KITTI_ROOT at the KITTI subset (e.g. VDEPTH_KITTI_ROOT=/path/to/kitti_raw) "
                            f"or use --data synthetic")
         if not root.is_dir():
             raise JobError(f"data.root {cfg.data.root!r} = {root}: not a folder (set VDEPTH_KITTI_ROOT to the KITTI subset)")
