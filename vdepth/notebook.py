@@ -42,9 +42,11 @@ class NotebookSetup:
     scratch: Path              # a temporary folder, removed when the kernel exits
 
     def describe(self) -> str:
-        """One line: the budget and the data folders in use."""
-        data = ", ".join(f"{k} {v}" for k, v in (("KITTI", self.kitti_root), ("splits", self.splits_dir),
-                                                  ("Make3D", self.make3d_dir)) if v is not None)
+        """One line: the budget and which data folders are in use (by variable: a notebook's output shows no path)."""
+        data = ", ".join(f"{k} from ${var}" for k, var, v in (("KITTI", "VDEPTH_KITTI_ROOT", self.kitti_root),
+                                                               ("splits", "VDEPTH_SPLITS_DIR", self.splits_dir),
+                                                               ("Make3D", "VDEPTH_MAKE3D_DIR", self.make3d_dir))
+                         if v is not None)
         return f"{'short (CI) budget' if self.fast else 'full budget'}, seed {self.seed}; data: {data or 'none'}"
 
 
