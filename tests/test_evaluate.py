@@ -582,3 +582,38 @@ def test_eigen_split_needs_the_full_dataset():
             E.evaluate_drives(OracleNet(), root, split="eigen", height=16, width=48)
     else:
         pytest.skip("the full Eigen test split is present: evaluated by vdepth evaluate --split eigen, not by a unit test")
+
+
+@pytest.mark.kitti
+@pytest.mark.skipif(not os.environ.get("VDEPTH_KITTI_ROOT"), reason="VDEPTH_KITTI_ROOT is not set (real KITTI subset)")
+def test_a_2011_09_26_checkpoint_on_the_2011_09_30_drive_uses_that_drives_calibration(tmp_path):
+    """A checkpoint trained on 2011_09_26 data (focal 721.54 px, baseline 0.533 m, 1242 wide) scored on
+    2011_09_30_drive_0016: metres come from 0016's own camera, 707.09 px and 0.538 m at 1226 px."""
+    import dataclasses
+
+    from vdepth.data import kitti
+    from vdepth.inference import disparity_to_gt_depth, load_for_inference
+    from vdepth.train import build_models, load_config
+
+    root = os.environ["VDEPTH_KITTI_ROOT"]
+    cfg = load_config(None, [f"data.root={root}", "data.train_drives=['2011_09_26_drive_0001_sync']",
+                             "data.height=64", "data.width=192", "model.base_channels=4", "model.n_levels=4",
+                             f"runtime.out_dir={tmp_path / 'run'}"])
+    torch.manual_seed(0)
+    net, _ = build_models(cfg)
+    ckpt = tmp_path / "model.pt"
+    torch.save({"config": dataclasses.asdict(cfg), "depth_net": net.state_dict(),
+                "camera": {"focal_over_width": 721.5377 / 1242, "baseline_m": 0.5327}}, ckpt)
+    net, _, height, width = load_for_inference(ckpt)
+    drive = "2011_09_30_drive_0016_sync"
+    res = E.evaluate_drives(net, root, drives=[drive], height=height, width=width, post_process="none",
+                            median_scaling=False, max_frames=1, keep_examples=1)
+    (ex,) = res["examples"]
+    assert ex["gt"].shape == (370, 1226) and ex["depth"].shape == (370, 1226)
+    cam = kitti.drive_camera(kitti.get_drive(kitti.find_drives(root), drive))
+    assert cam.focal_px == pytest.approx(707.09, abs=0.01) and cam.baseline_m == pytest.approx(0.5379, abs=1e-3)
+    disp = torch.from_numpy(ex["disp"])[None, None]
+    own = disparity_to_gt_depth(disp, (370, 1226), 707.0912, 0.5379)[0, 0].numpy()
+    theirs = disparity_to_gt_depth(disp, (370, 1226), 721.5377 * 1226 / 1242, 0.5327)[0, 0].numpy()
+    np.testing.assert_allclose(ex["depth"], own, rtol=1e-4)
+    assert np.abs(ex["depth"] / theirs - 1).min() > 0.002  # the training date's f b / W would be 0.25% off
