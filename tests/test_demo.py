@@ -67,8 +67,9 @@ def test_report_has_every_section_and_figure(finished):
     for name in linked:
         img = cv2.imread(str(out / name))
         assert img is not None and img.shape[0] > 20 and img.shape[1] > 20, name
-    # the depth figure: 3 rows of input / prediction / ground truth / error; disparity: 3 rows of 64 px
-    assert cv2.imread(str(out / "disparity.png")).shape == (3 * 64, 2 * 128, 3)
+    # the disparity figure: 3 rows of the input beside its disparity (with a colour bar), readable width
+    h, w = cv2.imread(str(out / "disparity.png")).shape[:2]
+    assert w >= 800 and h > 3 * (w / 2) * 64 / 128 * 0.8
     assert not list(out.glob(".*tmp*"))  # atomic writes leave no temporary file
     assert json.loads((out / "results.json").read_text())["train"]["step"] == 2 == results["train"]["step"]
 

@@ -111,3 +111,14 @@ def test_loss_curves_from_a_train_log(tmp_path):
     log.write_text('{"step": 1}\nnot json\n')
     with pytest.raises(ValueError, match=r"train_log.jsonl:2"):
         viz.read_train_log(log)
+
+
+def test_disparity_pairs_have_a_colour_bar_in_fractions_of_width():
+    rng = np.random.default_rng(1)
+    rows = [dict(image=rng.random((30, 90, 3)).astype(np.float32), disp=rng.uniform(0.0, 0.2, (16, 48)))] * 2
+    fig = viz.plot_disparity_pairs(rows, titles=["a", "b"])
+    assert len(fig.axes) == 4 + 2 and fig.get_figwidth() * fig.dpi >= 800
+    assert [ax.get_ylabel() for ax in fig.axes[4:]] == ["disparity (fraction of width)"] * 2
+    assert fig.axes[0].get_title() == "a: input"
+    with pytest.raises(ValueError, match="no rows"):
+        viz.plot_disparity_pairs([])

@@ -136,17 +136,6 @@ def _loss_terms(records: list[dict]) -> list[str]:
     return [k for k in keys if any(abs(float(r.get(k, 0.0))) > 0 for r in records)]
 
 
-def _write_png(path: Path, rgb: np.ndarray) -> None:
-    import cv2
-
-    ok, buf = cv2.imencode(".png", np.ascontiguousarray(rgb[..., ::-1]))
-    if not ok:
-        raise JobError(f"{path}: PNG encoding failed")
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    tmp.write_bytes(buf.tobytes())
-    os.replace(tmp, path)
-
-
 def make_figures(cfg, evaluation: dict, train_rec: dict, out: Path, n_examples: int = 3) -> dict:
     """PNG files in ``out``: ``depth_panels.png`` (input / prediction / ground truth / Abs Rel error of
     ``n_examples`` frames spread over the evaluation drive, at the ground truth's resolution),
@@ -156,7 +145,6 @@ def make_figures(cfg, evaluation: dict, train_rec: dict, out: Path, n_examples: 
     from . import viz
     from .checkpoint import load_depth_net
     from .evaluate import evaluate_drives
-    from .image import resize_image
 
     model = evaluation["model"]
     figures: dict[str, str] = {}
@@ -174,12 +162,8 @@ def make_figures(cfg, evaluation: dict, train_rec: dict, out: Path, n_examples: 
     viz.save_figure(viz.plot_depth_panels(rows, titles), out / "depth_panels.png")
     figures["depth_panels"] = "depth_panels.png"
 
-    pairs = []
-    for e in examples:
-        disp_rgb = viz.colorize_disparity(e["disp"])
-        img = resize_image((np.clip(e["image"], 0, 1) * 255).astype(np.uint8), *disp_rgb.shape[:2])
-        pairs.append(np.concatenate([img, disp_rgb], axis=1))
-    _write_png(out / "disparity.png", np.concatenate(pairs, axis=0))
+    viz.save_figure(viz.plot_disparity_pairs([dict(image=e["image"], disp=e["disp"]) for e in examples], titles),
+                    out / "disparity.png")
     figures["disparity"] = "disparity.png"
 
     log_path = Path(train_rec["log_path"])

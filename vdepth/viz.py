@@ -28,6 +28,7 @@ __all__ = [
     "depth_panels",
     "plot_depth_panels",
     "add_depth_colorbar",
+    "plot_disparity_pairs",
     "add_error_colorbar",
     "read_train_log",
     "plot_loss_curves",
@@ -256,6 +257,36 @@ def plot_depth_panels(rows: Sequence[dict], titles: Sequence[str] | None = None,
                     add_depth_colorbar(fig, ax, vmin, vmax)
                 elif name == "abs rel error":
                     add_error_colorbar(fig, ax, row.get("error_vmax", 0.5), label="Abs Rel")
+    return fig
+
+
+def plot_disparity_pairs(rows: Sequence[dict], titles: Sequence[str] | None = None, panel_width: float = 5.0,
+                         dpi: int = 80, percentile: float = 95.0) -> Figure:
+    """One row per example: the input beside its network disparity (a fraction of the image width, eq. 1),
+    coloured as :func:`colorize_disparity` does, with a colour bar in that unit.
+
+    ``rows``: dicts of ``image`` (any size; resized to the disparity's) and ``disp`` (``h x w``).
+    """
+    from matplotlib.cm import ScalarMappable
+    from matplotlib.colors import Normalize
+
+    if not rows:
+        raise ValueError("plot_disparity_pairs: no rows given")
+    h, w = _as_map(rows[0]["disp"], "disp").shape
+    fig = Figure(figsize=(2 * panel_width, (panel_width * h / w + 0.5) * len(rows)), dpi=dpi, layout="constrained")
+    axes = fig.subplots(len(rows), 2, squeeze=False)
+    for i, row in enumerate(rows):
+        d = _as_map(row["disp"], "disp")
+        finite = d[np.isfinite(d)]
+        vmax = float(np.percentile(finite, percentile)) if finite.size else 1.0
+        vmax = vmax if vmax > 0 else 1.0
+        axes[i, 0].imshow(_resize_rgb(_as_rgb_image(row["image"]), d.shape))
+        axes[i, 1].imshow(colorize_disparity(d, vmax))
+        for j, name in enumerate(("input", "disparity")):
+            axes[i, j].set_axis_off()
+            axes[i, j].set_title(name if titles is None or j else f"{titles[i]}: {name}", fontsize=9)
+        bar = fig.colorbar(ScalarMappable(Normalize(0.0, vmax), "magma"), ax=axes[i, 1], fraction=0.046, pad=0.02)
+        bar.set_label("disparity (fraction of width)")
     return fig
 
 
