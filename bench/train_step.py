@@ -58,6 +58,55 @@ def peak_memory_mb(device) -> tuple[str, float]:
     return "peak_rss_mb", resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 
 
+def build_step(cfg, batch_size: int, height: int, width: int, device, bf16: bool = False,
+               channels_last: bool = False):
+    """``(step, phases)``: ``step(timed)`` runs one training step of ``cfg`` (both networks, eq. 11, backward,
+    Adam) on a fixed random batch; with ``timed`` it appends each phase's ms to ``phases``."""
+    torch.manual_seed(0)
+    depth_net, pose_net = train.build_models(cfg)
+    depth_net.to(device).train()
+    if pose_net is not None:
+        pose_net.to(device).train()
+    if channels_last:
+        depth_net.to(memory_format=torch.channels_last)
+        if pose_net is not None:
+            pose_net.to(memory_format=torch.channels_last)
+    params = list(depth_net.parameters()) + (list(pose_net.parameters()) if pose_net is not None else [])
+    opt = torch.optim.Adam(params, lr=cfg.optim.lr)
+    batch = random_batch(batch_size, height, width, cfg.data.snippet_length - 1, device)
+    phases = {"depth_forward": [], "pose_forward": [], "loss": [], "backward": [], "optimizer": []}
+
+    def step(timed: bool):
+        marks = [time.perf_counter()]
+
+        def mark():
+            if timed:
+                _sync(device)
+                marks.append(time.perf_counter())
+
+        opt.zero_grad(set_to_none=True)
+        depth, _ = train._forward_nets(depth_net, None, batch, bf16, channels_last)
+        mark()
+        pose = None
+        if pose_net is not None:
+            with torch.autocast(device_type=device.type, dtype=torch.bfloat16, enabled=bf16):
+                pose = pose_net(batch["tgt"], batch["srcs"])
+            if bf16:
+                pose = train.PoseMaskOutput(pose.pose.float(), None if pose.masks is None else [m.float() for m in pose.masks])
+        mark()
+        loss = total(batch, depth, pose, cfg.loss)["total"]
+        mark()
+        loss.backward()
+        mark()
+        opt.step()
+        mark()
+        if timed:
+            for name, a, b in zip(phases, marks[:-1], marks[1:]):
+                phases[name].append(1000 * (b - a))
+
+    return step, phases
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--height", type=int, default=128)
@@ -84,48 +133,8 @@ def main(argv=None) -> int:
     if args.threads:
         torch.set_num_threads(args.threads)
     device = train._select_device(args.device)
-    torch.manual_seed(0)
-    depth_net, pose_net = train.build_models(cfg)
-    depth_net.to(device).train()
-    if pose_net is not None:
-        pose_net.to(device).train()
-    if args.channels_last:
-        depth_net.to(memory_format=torch.channels_last)
-        if pose_net is not None:
-            pose_net.to(memory_format=torch.channels_last)
-    params = list(depth_net.parameters()) + (list(pose_net.parameters()) if pose_net is not None else [])
-    opt = torch.optim.Adam(params, lr=cfg.optim.lr)
-    batch = random_batch(args.batch, args.height, args.width, cfg.data.snippet_length - 1, device)
     bf16 = args.bf16 and device.type == "cuda"
-    phases = {"depth_forward": [], "pose_forward": [], "loss": [], "backward": [], "optimizer": []}
-
-    def step(timed: bool):
-        marks = [time.perf_counter()]
-
-        def mark():
-            if timed:
-                _sync(device)
-                marks.append(time.perf_counter())
-
-        opt.zero_grad(set_to_none=True)
-        depth, _ = train._forward_nets(depth_net, None, batch, bf16, args.channels_last)
-        mark()
-        pose = None
-        if pose_net is not None:
-            with torch.autocast(device_type=device.type, dtype=torch.bfloat16, enabled=bf16):
-                pose = pose_net(batch["tgt"], batch["srcs"])
-            if bf16:
-                pose = train.PoseMaskOutput(pose.pose.float(), None if pose.masks is None else [m.float() for m in pose.masks])
-        mark()
-        loss = total(batch, depth, pose, cfg.loss)["total"]
-        mark()
-        loss.backward()
-        mark()
-        opt.step()
-        mark()
-        if timed:
-            for name, a, b in zip(phases, marks[:-1], marks[1:]):
-                phases[name].append(1000 * (b - a))
+    step, phases = build_step(cfg, args.batch, args.height, args.width, device, bf16, args.channels_last)
 
     for _ in range(args.warmup):
         step(False)
