@@ -1,4 +1,4 @@
-"""The ``vdepth`` command: ``vdepth prepare | train | evaluate | predict | ablate | demo``.
+"""The ``vdepth`` command: ``vdepth prepare | train | evaluate | predict | export | ablate | demo``.
 
 Each sub-command lives in the module that owns the work; that module exposes
 ``add_cli_arguments(parser)`` and ``run_cli(args) -> int``. This file only dispatches, and imports
@@ -15,6 +15,7 @@ COMMANDS = {
     "train": ("vdepth.train", "train depth + pose networks from a TOML config"),
     "evaluate": ("vdepth.evaluate", "evaluate a checkpoint against LiDAR or exact ground truth"),
     "predict": ("vdepth.predict", "image, folder or video -> disparity images and metric depth"),
+    "export": ("vdepth.export", "a checkpoint's depth network -> ONNX (for predict --backend onnxruntime)"),
     "ablate": ("vdepth.ablate", "train and evaluate the ablations with one budget and seed"),
     "demo": ("vdepth.demo", "the main job: prepare, train, evaluate, write a report"),
 }

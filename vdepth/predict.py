@@ -321,6 +321,10 @@ def add_cli_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--max-frames", type=int, default=None, help="for a video: stop after this many frames")
     parser.add_argument("--vmax", type=float, default=None, help="top of the disparity colour scale (fraction of width)")
     parser.add_argument("--device", default=None, help="torch device (default: cuda if available, else cpu)")
+    parser.add_argument("--backend", choices=("torch", "onnxruntime"), default="torch",
+                        help="torch (default) or onnxruntime (CPU; pip install -e '.[deploy]'; vdepth.onnx_backend)")
+    parser.add_argument("--onnx", default=None, help="with --backend onnxruntime: a file from vdepth export "
+                        "(default: export the checkpoint now, into a temporary folder)")
 
 
 def run_cli(args: argparse.Namespace) -> int:
@@ -329,7 +333,11 @@ def run_cli(args: argparse.Namespace) -> int:
     try:
         list_inputs(args.input)
         net, config, height, width = load_for_inference(ckpt, args.device, args.height, args.width)
-    except (InputError, ValueError) as exc:
+        if args.backend == "onnxruntime":
+            from .onnx_backend import onnx_depth_net
+
+            net = onnx_depth_net(net, height, width, args.onnx)
+    except (InputError, ValueError, ImportError) as exc:
         print(f"vdepth predict: {exc}", file=sys.stderr)
         return 2
     camera = None
