@@ -608,3 +608,103 @@ def test_total_lr_units_width_divides_each_scale_by_its_width(scale_mode):
     assert px > 10 * frac  # in pixels the same disagreement weighs w times more
     with pytest.raises(ValueError, match="lr_units"):
         LossConfig(lr_units="metres")
+
+
+# ================================================================================================
+# total() computes each term in fewer, larger calls: it must equal the term-by-term composition
+
+def reference_total(batch, depth, pose, cfg):
+    """eq. 11 written the straightforward way: one public function per term, one call per source and
+    direction, images resized where they are used (what total() computed before its batched calls)."""
+    from vdepth.losses import _resize, hint_loss, stereo_errors
+    from vdepth.nets import disparity_to_depth_m
+
+    tgt, right, K, srcs = batch["tgt"], batch["right"], batch["K"], batch["srcs"]
+    baseline, tw = batch["baseline"].reshape(-1), batch.get("temporal_weight")
+    B, _, H, W = tgt.shape
+    z = tgt.new_zeros(())
+    t = {k: z for k in ("vs", "ap", "lr", "smooth", "reg")}
+    hint = batch.get("hint_disp") if cfg.use_stereo and cfg.hint_weight > 0 else None
+    if hint is not None:
+        t["hint"] = z
+    wsm = z
+    T = [geometry.pose_vec2mat(pose.pose[:, s]) for s in range(srcs.shape[1])] if cfg.use_temporal else None
+    for r, (dl, dr) in enumerate(zip(depth.disp_left, depth.disp_right)):
+        if cfg.scale_mode == "upsample":
+            dl, dr, h, w, K_r, img_l, img_r, img_s = _resize(dl, (H, W)), _resize(dr, (H, W)), H, W, K, tgt, right, srcs
+        else:
+            h, w = dl.shape[-2:]
+            K_r = geometry.scale_intrinsics(K, w / W, h / H)
+            img_l, img_r = _resize(tgt, (h, w)), _resize(right, (h, w))
+            img_s = _resize(srcs.flatten(0, 1), (h, w)).view(B, -1, 3, h, w)
+        dl_px, dr_px = dl * w, dr * w
+        if cfg.use_stereo:
+            el, er = stereo_errors(img_l, img_r, dl_px, dr_px, cfg.ssim_weight, cfg.padding_mode)
+            t["ap"] = t["ap"] + el.mean() + er.mean()
+            lr = lr_consistency(dl_px, dr_px, cfg.padding_mode)
+            t["lr"] = t["lr"] + (lr / w if cfg.lr_units == "width" else lr)
+            if hint is not None:
+                hr = hint if (h, w) == (H, W) else F.interpolate(hint, size=(h, w), mode="nearest")
+                ex = batch.get("hint_exact")
+                ex = ex if ex is None or (h, w) == (H, W) else F.interpolate(ex, size=(h, w), mode="nearest")
+                t["hint"] = t["hint"] + hint_loss(img_l, img_r, dl_px, hr * w, K_r[:, 0, 0], baseline,
+                                                  cfg.ssim_weight, cfg.padding_mode, ex)
+        if cfg.use_temporal:
+            depth_m = disparity_to_depth_m(dl, K_r[:, 0, 0], baseline)
+            warped = [inverse_warp(img_s[:, s], depth_m, Ts, K_r, cfg.padding_mode)[0] for s, Ts in enumerate(T)]
+            mask = None
+            if cfg.use_mask and pose.masks is not None:
+                mask = _resize(pose.masks[r], (h, w))
+                t["reg"] = t["reg"] + mask_regularization(pose.masks[r])
+            valid = None if tw is None else [_resize(tw, (h, w))] * len(warped)
+            t["vs"] = t["vs"] + temporal_photometric(img_l, warped, mask, valid, cfg.ssim_weight)
+        dl_r, dr_r = depth.disp_left[r], depth.disp_right[r]
+        hw = tuple(dl_r.shape[-2:])
+        sm = smoothness(dl_r, _resize(tgt, hw), cfg.smooth_order, cfg.smooth_edge_aware, cfg.smooth_normalize)
+        if cfg.use_stereo:
+            sm = sm + smoothness(dr_r, _resize(right, hw), cfg.smooth_order, cfg.smooth_edge_aware, cfg.smooth_normalize)
+        t["smooth"] = t["smooth"] + sm
+        wsm = wsm + (cfg.lambda_s if cfg.smooth_scale_rule == "constant" else cfg.lambda_s / 2 ** r) * sm
+    t["syth"] = synthesis(t["vs"], t["ap"], t["lr"], cfg.lambda_a, cfg.lambda_c)
+    t["total"] = t["syth"] + wsm + cfg.lambda_e * t["reg"]
+    if hint is not None:
+        t["total"] = t["total"] + cfg.hint_weight * t["hint"]
+    return t
+
+
+def _as_dtype(batch, depth, pose, dtype):
+    b = {k: v.to(dtype) if v.is_floating_point() else v for k, v in batch.items()}
+    leaf = lambda x: x.detach().to(dtype).requires_grad_()  # noqa: E731
+    d = DepthOutput([leaf(x) for x in depth.disp_left], [leaf(x) for x in depth.disp_right])
+    p = PoseMaskOutput(leaf(pose.pose), None if pose.masks is None else [leaf(m) for m in pose.masks])
+    return b, d, p
+
+
+@pytest.mark.parametrize("overrides", [
+    {}, {"scale_mode": "downscale"}, {"ssim_weight": 0.85, "hint_weight": 1.0},
+    {"scale_mode": "downscale", "ssim_weight": 0.85, "hint_weight": 1.0, "padding_mode": "zeros", "lr_units": "pixels"},
+    {"use_stereo": False}, {"use_temporal": False, "ssim_weight": 0.85}, {"use_mask": False, "smooth_order": 1},
+])
+def test_total_equals_the_term_by_term_composition(overrides):
+    batch, depth, pose = make_inputs(B=2, H=24, W=40)
+    gen = torch.Generator().manual_seed(7)
+    batch["temporal_weight"] = (torch.rand(2, 1, 24, 40, generator=gen) > 0.2).float()
+    batch["hint_disp"] = (0.02 + 0.05 * torch.rand(2, 1, 24, 40, generator=gen)) * (torch.rand(2, 1, 24, 40, generator=gen) > 0.3)
+    batch["hint_exact"] = (torch.rand(2, 1, 24, 40, generator=gen) > 0.9).float()
+    cfg = LossConfig(**overrides)
+    for dtype, tol in ((torch.float64, 1e-12), (torch.float32, 1e-5)):
+        values, grads = [], []
+        for fn in (total, reference_total):
+            b, d, p = _as_dtype(batch, depth, pose, dtype)
+            terms = fn(b, d, p, cfg)
+            leaves = [*d.disp_left, *d.disp_right, p.pose, *(p.masks or [])]
+            values.append({k: v.item() for k, v in terms.items()})
+            grads.append(torch.autograd.grad(terms["total"], leaves, allow_unused=True))
+        assert values[0].keys() == values[1].keys()
+        for k in values[1]:
+            assert values[0][k] == pytest.approx(values[1][k], rel=tol, abs=tol), (dtype, k)
+        for g_fast, g_ref in zip(*grads):
+            if g_ref is None:
+                assert g_fast is None or not g_fast.any()
+                continue
+            assert torch.allclose(g_fast, g_ref, rtol=0, atol=tol * max(1.0, g_ref.abs().max().item())), dtype

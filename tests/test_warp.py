@@ -387,3 +387,45 @@ def test_shift_and_sample_shape_errors_name_the_argument():
         sample_pixels(src, torch.zeros(B, 3, H, W, dtype=torch.float64))
     with pytest.raises(ValueError, match="uv: expected shape 2 x 2 x h x w"):
         sample_pixels(src, torch.zeros(3, 2, H, W, dtype=torch.float64))
+
+
+# ----------------------------------------------------------------------------------------------
+# the batched fast paths used by vdepth.losses.total equal the per-call warps
+
+
+@pytest.mark.parametrize("dtype", DTYPES)
+@pytest.mark.parametrize("padding_mode", ["zeros", "border"])
+def test_inverse_warp_sources_equals_one_inverse_warp_per_source(dtype, padding_mode):
+    from vdepth.warp import inverse_warp_sources
+
+    B, S, H, W = 2, 3, 11, 16
+    srcs = torch.stack([rand_image(B, H, W, dtype, seed=s) for s in range(S)], dim=1)
+    depth = (2.0 + 8.0 * rand_image(B, H, W, dtype, channels=1, seed=9)).requires_grad_()
+    vec = (0.05 * (torch.rand(B * S, 6, generator=torch.Generator().manual_seed(3), dtype=torch.float64) - 0.5)).to(dtype)
+    vec.requires_grad_()
+    T = pose_vec2mat(vec).view(B, S, 4, 4)
+    K = make_K(B, H, W, dtype)
+    fast = inverse_warp_sources(srcs, depth, T, K, padding_mode)
+    ref = torch.stack([inverse_warp(srcs[:, s], depth, T[:, s], K, padding_mode)[0] for s in range(S)], dim=1)
+    assert torch.equal(fast, ref)  # same operations in the same order: the same bits
+    g = torch.rand_like(ref)
+    g_fast = torch.autograd.grad(fast, (depth, vec), g, retain_graph=True)  # T is shared by both graphs
+    g_ref = torch.autograd.grad(ref, (depth, vec), g)
+    tol = 1e-12 if dtype == torch.float64 else 1e-5
+    for a, b in zip(g_fast, g_ref):
+        assert torch.allclose(a, b, rtol=tol, atol=tol)
+    with pytest.raises(ValueError, match="T_src_tgt"):
+        inverse_warp_sources(srcs, depth, T[:, :2], K)
+
+
+@pytest.mark.parametrize("dtype", DTYPES)
+def test_shift_horizontal_grid_equals_shift_horizontal(dtype):
+    from vdepth.warp import sample_grid, shift_horizontal_grid
+
+    src = rand_image(3, 7, 9, dtype, channels=4)
+    shift = 3.0 * (rand_image(3, 7, 9, dtype, channels=1, seed=2) - 0.5)
+    for padding_mode in ("zeros", "border"):
+        assert torch.equal(sample_grid(src, shift_horizontal_grid(shift), padding_mode),
+                           shift_horizontal(src, shift, padding_mode)[0])
+    with pytest.raises(ValueError, match="shift"):
+        shift_horizontal_grid(shift[:, 0])

@@ -30,7 +30,7 @@ import torch.nn.functional as F
 
 from .geometry import check_shape, pose_vec2mat, scale_intrinsics
 from .nets import DepthOutput, PoseMaskOutput, disparity_to_depth_m
-from .warp import inverse_warp, shift_horizontal
+from .warp import inverse_warp, inverse_warp_sources, sample_grid, shift_horizontal, shift_horizontal_grid
 
 __all__ = [
     "photometric_error", "ssim", "stereo_errors", "stereo_appearance", "lr_consistency", "temporal_photometric",
@@ -234,6 +234,28 @@ def _resize(x: torch.Tensor, hw: tuple[int, int]) -> torch.Tensor:
     return F.interpolate(x, size=hw, mode="bilinear", align_corners=False, antialias=shrink)
 
 
+def _stereo_terms(img_l: torch.Tensor, img_r: torch.Tensor, dl_px: torch.Tensor, dr_px: torch.Tensor,
+                  ssim_weight: float, padding_mode: str) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """``(err_left, err_right, L_lr)``: :func:`stereo_errors` and :func:`lr_consistency` (pixels) in two
+    ``grid_sample`` calls: both directions share one batch, images and disparities one grid."""
+    B = img_l.shape[0]
+    grid = torch.cat([shift_horizontal_grid(-dl_px), shift_horizontal_grid(dr_px)])  # left from right, right from left
+    imgs = sample_grid(torch.cat([img_r, img_l]), grid, padding_mode)
+    disps = sample_grid(torch.cat([dr_px, dl_px]), grid, padding_mode)
+    err = photometric_error(torch.cat([img_l, img_r]), imgs, ssim_weight)
+    lr = (torch.cat([dl_px, dr_px]) - disps).abs()
+    return err[:B], err[B:], lr[:B].mean() + lr[B:].mean()
+
+
+def _temporal_errors(tgt: torch.Tensor, warped: torch.Tensor, ssim_weight: float) -> torch.Tensor:
+    """``B x S x H x W``: :func:`photometric_error` of ``tgt`` against each of ``warped`` (``B x S x 3 x H x W``)."""
+    B, S, C, H, W = warped.shape
+    if ssim_weight <= 0:
+        return (tgt.unsqueeze(1) - warped).abs().mean(dim=2)
+    flat_tgt = tgt.unsqueeze(1).expand(B, S, C, H, W).reshape(B * S, C, H, W)
+    return photometric_error(flat_tgt, warped.reshape(B * S, C, H, W), ssim_weight).view(B, S, H, W)
+
+
 def total(batch: dict, depth: DepthOutput, pose: PoseMaskOutput | None, cfg: LossConfig) -> dict[str, torch.Tensor]:
     """Eq. 11, ``L_final = L_syth + sum lambda_s L_smooth + lambda_e sum L_reg``, summed over 4 scales.
 
@@ -244,6 +266,13 @@ def total(batch: dict, depth: DepthOutput, pose: PoseMaskOutput | None, cfg: Los
     :func:`hint_loss`, weighted by ``cfg.hint_weight``). Disparity consensus: the
     left disparity drives the stereo warp and, as depth ``f b / d``, the temporal warp.
     Returns every term by name (each summed over scales, unweighted) and ``"total"`` (weighted).
+
+    Each term is the function of this module named in the table of the guide (``stereo_errors``,
+    ``lr_consistency``, ``temporal_photometric`` over ``inverse_warp``, ``smoothness``, ...), computed
+    in fewer, larger calls: both stereo directions and the disparity warps of eq. 3 share one grid
+    (:func:`vdepth.warp.shift_horizontal_grid`), all sources are warped at once
+    (:func:`vdepth.warp.inverse_warp_sources`), and each resized image is made once per call. The
+    result equals the term-by-term composition up to round-off (``tests/test_losses.py``).
     """
     tgt, right, K = batch["tgt"], batch["right"], batch["K"]
     srcs = batch["srcs"]
@@ -256,27 +285,37 @@ def total(batch: dict, depth: DepthOutput, pose: PoseMaskOutput | None, cfg: Los
     if hint is not None:
         terms["hint"] = zero
     weighted_smooth = zero
+    resized: dict[tuple[str, tuple[int, int]], torch.Tensor] = {}
+
+    def image_at(name: str, hw: tuple[int, int]) -> torch.Tensor:  # each image is resized once per size
+        key = (name, tuple(hw))
+        if key not in resized:
+            img = {"tgt": tgt, "right": right}.get(name)
+            resized[key] = _resize(img, hw) if img is not None else \
+                _resize(srcs.flatten(0, 1), hw).view(B, -1, 3, *hw)
+        return resized[key]
+
     T_src_tgt = None
     if cfg.use_temporal:
         if pose is None:
             raise ValueError("total: use_temporal needs the pose network's output")
-        T_src_tgt = [pose_vec2mat(pose.pose[:, s]) for s in range(srcs.shape[1])]
+        S = srcs.shape[1]
+        check_shape("pose.pose", pose.pose, (B, S, 6))
+        T_src_tgt = pose_vec2mat(pose.pose.reshape(B * S, 6)).view(B, S, 4, 4)
     for r, (dl, dr) in enumerate(zip(depth.disp_left, depth.disp_right)):
         if cfg.scale_mode == "upsample":
-            dl, dr = _resize(dl, (H, W)), _resize(dr, (H, W))
+            if tuple(dl.shape[-2:]) != (H, W):  # both disparities in one resize (bilinear is per channel)
+                dl, dr = _resize(torch.cat([dl, dr], dim=1), (H, W)).split(1, dim=1)
             h, w, K_r = H, W, K
-            img_l, img_r, img_s = tgt, right, srcs
         else:
             h, w = dl.shape[-2:]
             K_r = scale_intrinsics(K, w / W, h / H)
-            img_l, img_r = _resize(tgt, (h, w)), _resize(right, (h, w))
-            img_s = _resize(srcs.flatten(0, 1), (h, w)).view(B, -1, 3, h, w)
+        img_l, img_r = image_at("tgt", (h, w)), image_at("right", (h, w))
         dl_px, dr_px = dl * w, dr * w
         if cfg.use_stereo:
-            err_l, err_r = stereo_errors(img_l, img_r, dl_px, dr_px, cfg.ssim_weight, cfg.padding_mode)
+            err_l, err_r, l_lr = _stereo_terms(img_l, img_r, dl_px, dr_px, cfg.ssim_weight, cfg.padding_mode)
             terms["ap"] = terms["ap"] + err_l.mean() + err_r.mean()
             # L1 is homogeneous: dividing by w gives eq. 3 on width fractions (lr_units "width")
-            l_lr = lr_consistency(dl_px, dr_px, cfg.padding_mode)
             terms["lr"] = terms["lr"] + (l_lr / w if cfg.lr_units == "width" else l_lr)
             if hint is not None:  # nearest: a hint is never blended with the holes beside it
                 hint_r, exact_r = hint, batch.get("hint_exact")
@@ -287,22 +326,23 @@ def total(batch: dict, depth: DepthOutput, pose: PoseMaskOutput | None, cfg: Los
                                                           cfg.ssim_weight, cfg.padding_mode, exact_r, err_l.detach())
         if cfg.use_temporal:
             depth_m = disparity_to_depth_m(dl, K_r[:, 0, 0], baseline)
-            warped = [inverse_warp(img_s[:, s], depth_m, T, K_r, cfg.padding_mode)[0] for s, T in enumerate(T_src_tgt)]
-            mask = None
-            if cfg.use_mask and pose.masks is not None:
-                mask = _resize(pose.masks[r], (h, w))
+            warped = inverse_warp_sources(image_at("srcs", (h, w)), depth_m, T_src_tgt, K_r, cfg.padding_mode)
+            err = _temporal_errors(img_l, warped, cfg.ssim_weight)  # B x S x h x w, eq. 7
+            if cfg.use_mask and pose.masks is not None:  # eq. 9
+                check_shape(f"pose.masks[{r}]", pose.masks[r], (B, warped.shape[1], "h", "w"))
+                err = err * _resize(pose.masks[r], (h, w))
                 terms["reg"] = terms["reg"] + mask_regularization(pose.masks[r])
-            valid = None
             if temporal_weight is not None:
-                valid = [_resize(temporal_weight, (h, w))] * len(warped)
-            terms["vs"] = terms["vs"] + temporal_photometric(img_l, warped, mask, valid, ssim_weight=cfg.ssim_weight)
+                err = err * _resize(temporal_weight, (h, w))
+            terms["vs"] = terms["vs"] + err.mean(dim=(0, 2, 3)).sum()
         # Smoothness at the scale's own resolution (image resized to it), on the left disparity and
         # on the right one when the stereo branch trains it.
         dl_r, dr_r = depth.disp_left[r], depth.disp_right[r]
         hw_r = tuple(dl_r.shape[-2:])
-        sm = smoothness(dl_r, _resize(tgt, hw_r), cfg.smooth_order, cfg.smooth_edge_aware, cfg.smooth_normalize)
+        sm = smoothness(dl_r, image_at("tgt", hw_r), cfg.smooth_order, cfg.smooth_edge_aware, cfg.smooth_normalize)
         if cfg.use_stereo:
-            sm = sm + smoothness(dr_r, _resize(right, hw_r), cfg.smooth_order, cfg.smooth_edge_aware, cfg.smooth_normalize)
+            sm = sm + smoothness(dr_r, image_at("right", hw_r), cfg.smooth_order, cfg.smooth_edge_aware,
+                                 cfg.smooth_normalize)
         terms["smooth"] = terms["smooth"] + sm
         weighted_smooth = weighted_smooth + (cfg.lambda_s if cfg.smooth_scale_rule == "constant" else cfg.lambda_s / 2 ** r) * sm
     terms["syth"] = synthesis(terms["vs"], terms["ap"], terms["lr"], cfg.lambda_a, cfg.lambda_c)
