@@ -157,7 +157,7 @@ def main(argv=None) -> int:
         if pose_net is not None:
             pose_net.to(memory_format=torch.channels_last)
     params = list(depth_net.parameters()) + (list(pose_net.parameters()) if pose_net is not None else [])
-    opt = train.make_optimizer(params, cfg.optim) if hasattr(train, "make_optimizer") else \
+    opt = train.make_optimizer(params, cfg.optim, device) if hasattr(train, "make_optimizer") else \
         torch.optim.Adam(params, lr=cfg.optim.lr)
     batch = random_batch(args.batch, args.height, args.width, cfg.data.snippet_length - 1, device)
 

@@ -61,7 +61,9 @@ def peak_memory_mb(device) -> tuple[str, float]:
 def build_step(cfg, batch_size: int, height: int, width: int, device, bf16: bool = False,
                channels_last: bool = False):
     """``(step, phases)``: ``step(timed)`` runs one training step of ``cfg`` (both networks, eq. 11, backward,
-    Adam) on a fixed random batch; with ``timed`` it appends each phase's ms to ``phases``."""
+    Adam) on a fixed random batch; with ``timed`` it appends each phase's ms to ``phases``. As ``train.fit``:
+    its optimizer (``train.make_optimizer``) and memory format (``runtime.channels_last``, or ``channels_last``)."""
+    channels_last = channels_last or cfg.runtime.channels_last
     torch.manual_seed(0)
     depth_net, pose_net = train.build_models(cfg)
     depth_net.to(device).train()
@@ -72,7 +74,8 @@ def build_step(cfg, batch_size: int, height: int, width: int, device, bf16: bool
         if pose_net is not None:
             pose_net.to(memory_format=torch.channels_last)
     params = list(depth_net.parameters()) + (list(pose_net.parameters()) if pose_net is not None else [])
-    opt = torch.optim.Adam(params, lr=cfg.optim.lr)
+    opt = train.make_optimizer(params, cfg.optim, device) if hasattr(train, "make_optimizer") else \
+        torch.optim.Adam(params, lr=cfg.optim.lr)
     batch = random_batch(batch_size, height, width, cfg.data.snippet_length - 1, device)
     phases = {"depth_forward": [], "pose_forward": [], "loss": [], "backward": [], "optimizer": []}
 
@@ -89,8 +92,9 @@ def build_step(cfg, batch_size: int, height: int, width: int, device, bf16: bool
         mark()
         pose = None
         if pose_net is not None:
-            with torch.autocast(device_type=device.type, dtype=torch.bfloat16, enabled=bf16):
-                pose = pose_net(batch["tgt"], batch["srcs"])
+            tgt = batch["tgt"].contiguous(memory_format=torch.channels_last) if channels_last else batch["tgt"]
+            with torch.autocast(device_type=device.type, dtype=torch.bfloat16, enabled=bf16):  # as train._forward_nets
+                pose = pose_net(tgt, batch["srcs"])
             if bf16:
                 pose = train.PoseMaskOutput(pose.pose.float(), None if pose.masks is None else [m.float() for m in pose.masks])
         mark()
@@ -119,7 +123,7 @@ def main(argv=None) -> int:
     p.add_argument("--base-channels", type=int, default=None, help="model.base_channels (default: the config's)")
     p.add_argument("--threads", type=int, default=0, help="torch.set_num_threads (0: PyTorch's default)")
     p.add_argument("--bf16", action="store_true", help="networks under bf16 autocast (CUDA)")
-    p.add_argument("--channels-last", action="store_true")
+    p.add_argument("--channels-last", action="store_true", help="force channels_last (default: runtime.channels_last)")
     p.add_argument("--warmup", type=int, default=2)
     p.add_argument("--steps", type=int, default=5)
     p.add_argument("--breakdown", action="store_true", help="also time each phase (synchronised, slightly slower)")
@@ -149,7 +153,7 @@ def main(argv=None) -> int:
     mem_key, mem = peak_memory_mb(device)
     record = {"bench": "train_step", "device": str(device), "height": args.height, "width": args.width,
               "batch": args.batch, "loss": args.loss, "scale_mode": cfg.loss.scale_mode,
-              "base_channels": cfg.model.base_channels, "bf16": bf16, "channels_last": args.channels_last,
+              "base_channels": cfg.model.base_channels, "bf16": bf16, "channels_last": args.channels_last or cfg.runtime.channels_last,
               "threads": torch.get_num_threads(), "steps": args.steps,
               "ms_per_step": round(statistics.median(times), 1), "ms_min": round(min(times), 1),
               "ms_mean": round(statistics.mean(times), 1),

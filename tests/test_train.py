@@ -373,14 +373,19 @@ def _reference_step(cfg, ds, micro_batches):
     torch.manual_seed(cfg.runtime.seed)
     depth_net, pose_net = train.build_models(cfg)
     params = list(depth_net.parameters()) + list(pose_net.parameters())
-    opt = torch.optim.Adam(params, lr=cfg.optim.lr)
+    cl = cfg.runtime.channels_last  # as fit: the memory format, and fused Adam on CPU (train.make_optimizer)
+    if cl:
+        depth_net.to(memory_format=torch.channels_last)
+        pose_net.to(memory_format=torch.channels_last)
+    opt = torch.optim.Adam(params, lr=cfg.optim.lr, fused=True)
     sampler = DistributedSampler(range(len(ds)), num_replicas=1, rank=0, shuffle=True, seed=cfg.runtime.seed,
                                  drop_last=True)
     sampler.set_epoch(0)
     batch = default_collate([ds[i] for i in list(sampler)[: cfg.optim.batch_size]])
     for c in range(micro_batches):
         chunk = {k: v[c::micro_batches] for k, v in batch.items()}
-        loss = total(chunk, depth_net(chunk["tgt"]), pose_net(chunk["tgt"], chunk["srcs"]), cfg.loss)["total"]
+        tgt = chunk["tgt"].contiguous(memory_format=torch.channels_last) if cl else chunk["tgt"]
+        loss = total(chunk, depth_net(tgt), pose_net(tgt, chunk["srcs"]), cfg.loss)["total"]
         (loss / micro_batches).backward()
     opt.step()
     return {**{f"d.{k}": v for k, v in depth_net.state_dict().items()},
@@ -408,7 +413,8 @@ def test_channels_last_trains_like_contiguous(tmp_path):
     """A memory-format setting: the same maths, so the first step's loss terms agree to round-off.
 
     (Weights are not compared: Adam turns round-off in near-zero gradients into whole lr-sized steps.)"""
-    a = train.fit(tiny_config(tmp_path / "a", **{"optim.max_steps": 1}), train_dataset=FakeSnippets(4))
+    a = train.fit(tiny_config(tmp_path / "a", **{"optim.max_steps": 1, "runtime.channels_last": "false"}),
+                  train_dataset=FakeSnippets(4))
     b = train.fit(tiny_config(tmp_path / "b", **{"optim.max_steps": 1, "runtime.channels_last": "true"}),
                   train_dataset=FakeSnippets(4))
     la, lb = (next(r for r in read_log(x["log_path"]) if r["kind"] == "train") for x in (a, b))

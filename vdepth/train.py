@@ -203,7 +203,7 @@ class RuntimeConfig:
 
     device: str = "auto"             # "auto" (CUDA, then CPU), "cpu" or "cuda"
     bf16_autocast: bool = False      # run the networks under bf16 autocast on CUDA (losses stay float32); ignored on CPU
-    channels_last: bool = False      # channels_last memory format for networks and images
+    channels_last: bool = True       # channels_last memory format for networks and images (CPU: 0.84x the step time, bench/README.md)
     sync_batchnorm: bool = False     # share batch-norm statistics across DDP processes (CUDA only)
     num_workers: int = 0             # DataLoader worker processes (persistent across epochs)
     num_threads: int = 0             # torch intra-op and OpenCV threads (0 = their defaults)
@@ -781,6 +781,13 @@ def _barrier() -> None:
         dist.barrier()
 
 
+def make_optimizer(params, opt_cfg: OptimConfig, device: torch.device) -> torch.optim.Adam:
+    """Adam of sec. IV-A; the fused kernel on CPU and CUDA (one pass over each tensor: a third of the
+    for-loop's time on CPU; the same update up to round-off)."""
+    return torch.optim.Adam(params, lr=opt_cfg.lr, betas=(opt_cfg.beta1, opt_cfg.beta2),
+                            weight_decay=opt_cfg.weight_decay, fused=device.type in ("cpu", "cuda"))
+
+
 def _select_device(name: str) -> torch.device:
     if name not in ("auto", "cpu", "cuda"):
         raise ConfigError(f"runtime.device: expected 'auto', 'cpu' or 'cuda', got {name!r}")
@@ -1276,8 +1283,7 @@ def fit(config: Config, *, resume: str | bool | None = None, train_dataset: Data
         module.to(device)
         if rt.channels_last:
             module.to(memory_format=torch.channels_last)
-        optimizer = torch.optim.Adam(params, lr=opt_cfg.lr, betas=(opt_cfg.beta1, opt_cfg.beta2),
-                                     weight_decay=opt_cfg.weight_decay)
+        optimizer = make_optimizer(params, opt_cfg, device)
         scheduler = torch.optim.lr_scheduler.StepLR(optimizer, step_size=max(1, opt_cfg.lr_decay_every_epochs),
                                                     gamma=opt_cfg.lr_decay_factor)
 
