@@ -5,7 +5,6 @@
     python bench/train_step.py --height 256 --width 512 --config configs/paper_kitti.toml --device cuda --bf16
     python bench/train_step.py ... --breakdown      # + ms of depth fwd / pose fwd / loss / backward / Adam
     python bench/train_step.py ... --profile        # + the 15 most expensive ops (torch.profiler), one line each
-    python bench/train_step.py --height 64 --width 192 --threads 1 --encoder resnet18   # DepthNet on a ResNet encoder
 
 The networks and loss are the ones ``vdepth.train.fit`` runs (``build_models``, ``losses.total``),
 configured from ``--config`` and ``--set section.key=value``. Peak memory: ``torch.cuda.max_memory_allocated``
@@ -62,6 +61,60 @@ def peak_memory_mb(device) -> tuple[str, float]:
     return "peak_rss_mb", resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 
 
+def build_step(cfg, batch_size: int, height: int, width: int, device, bf16: bool = False,
+               channels_last: bool = False):
+    """``(step, phases)``: ``step(timed)`` runs one training step of ``cfg`` (both networks, eq. 11, backward,
+    Adam) on a fixed random batch; with ``timed`` it appends each phase's ms to ``phases``. As ``train.fit``:
+    its optimizer (``train.make_optimizer``) and memory format (``runtime.channels_last``, or ``channels_last``)."""
+    channels_last = channels_last or cfg.runtime.channels_last
+    torch.manual_seed(0)
+    depth_net, pose_net = train.build_models(cfg)
+    depth_net.to(device).train()
+    if pose_net is not None:
+        pose_net.to(device).train()
+    if channels_last:
+        depth_net.to(memory_format=torch.channels_last)
+        if pose_net is not None:
+            pose_net.to(memory_format=torch.channels_last)
+    params = list(depth_net.parameters()) + (list(pose_net.parameters()) if pose_net is not None else [])
+    opt = train.make_optimizer(params, cfg.optim, device)
+    batch = random_batch(batch_size, height, width, cfg.data.snippet_length - 1, device)
+    phases = {"depth_forward": [], "pose_forward": [], "loss": [], "backward": [], "optimizer": []}
+
+    def step(timed: bool):
+        marks = [time.perf_counter()]
+
+        def mark():
+            if timed:
+                _sync(device)
+                marks.append(time.perf_counter())
+
+        opt.zero_grad(set_to_none=True)
+        depth, _ = forward_nets(depth_net, None, batch, bf16, channels_last)
+        mark()
+        pose = None
+        if pose_net is not None:
+            tgt = batch["tgt"].contiguous(memory_format=torch.channels_last) if channels_last else batch["tgt"]
+            with torch.autocast(device_type=device.type, dtype=torch.bfloat16, enabled=bf16):  # as vdepth.training.step.forward_nets
+                pose = pose_net(tgt, batch["srcs"])
+            if bf16:
+                pose = PoseMaskOutput(pose.pose.float(), None if pose.masks is None else [m.float() for m in pose.masks])
+        mark()
+        loss = total(batch, depth, pose, cfg.loss)["total"]
+        mark()
+        loss.backward()
+        mark()
+        opt.step()
+        mark()
+        if timed:
+            for name, a, b in zip(phases, marks[:-1], marks[1:]):
+                phases[name].append(1000 * (b - a))
+
+    step.params = {"depth_params": sum(p.numel() for p in depth_net.parameters()),
+                   "pose_params": sum(p.numel() for p in pose_net.parameters()) if pose_net is not None else 0}
+    return step, phases
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--height", type=int, default=128)
@@ -72,11 +125,11 @@ def main(argv=None) -> int:
     p.add_argument("--config", default=None, help="TOML preset for model/loss settings (default: Config())")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
     p.add_argument("--base-channels", type=int, default=None, help="model.base_channels (default: the config's)")
+    p.add_argument("--threads", type=int, default=0, help="torch.set_num_threads (0: PyTorch's default)")
     p.add_argument("--encoder", choices=["dispnet", "resnet18", "resnet50"], default=None,
                    help="model.encoder (default: the config's)")
-    p.add_argument("--threads", type=int, default=0, help="torch.set_num_threads (0: PyTorch's default)")
     p.add_argument("--bf16", action="store_true", help="networks under bf16 autocast (CUDA)")
-    p.add_argument("--channels-last", action="store_true")
+    p.add_argument("--channels-last", action="store_true", help="force channels_last (default: runtime.channels_last)")
     p.add_argument("--warmup", type=int, default=2)
     p.add_argument("--steps", type=int, default=5)
     p.add_argument("--breakdown", action="store_true", help="also time each phase (synchronised, slightly slower)")
@@ -92,48 +145,8 @@ def main(argv=None) -> int:
     if args.threads:
         torch.set_num_threads(args.threads)
     device = select_device(args.device)
-    torch.manual_seed(0)
-    depth_net, pose_net = train.build_models(cfg)
-    depth_net.to(device).train()
-    if pose_net is not None:
-        pose_net.to(device).train()
-    if args.channels_last:
-        depth_net.to(memory_format=torch.channels_last)
-        if pose_net is not None:
-            pose_net.to(memory_format=torch.channels_last)
-    params = list(depth_net.parameters()) + (list(pose_net.parameters()) if pose_net is not None else [])
-    opt = torch.optim.Adam(params, lr=cfg.optim.lr)
-    batch = random_batch(args.batch, args.height, args.width, cfg.data.snippet_length - 1, device)
     bf16 = args.bf16 and device.type == "cuda"
-    phases = {"depth_forward": [], "pose_forward": [], "loss": [], "backward": [], "optimizer": []}
-
-    def step(timed: bool):
-        marks = [time.perf_counter()]
-
-        def mark():
-            if timed:
-                _sync(device)
-                marks.append(time.perf_counter())
-
-        opt.zero_grad(set_to_none=True)
-        depth, _ = forward_nets(depth_net, None, batch, bf16, args.channels_last)
-        mark()
-        pose = None
-        if pose_net is not None:
-            with torch.autocast(device_type=device.type, dtype=torch.bfloat16, enabled=bf16):
-                pose = pose_net(batch["tgt"], batch["srcs"])
-            if bf16:
-                pose = PoseMaskOutput(pose.pose.float(), None if pose.masks is None else [m.float() for m in pose.masks])
-        mark()
-        loss = total(batch, depth, pose, cfg.loss)["total"]
-        mark()
-        loss.backward()
-        mark()
-        opt.step()
-        mark()
-        if timed:
-            for name, a, b in zip(phases, marks[:-1], marks[1:]):
-                phases[name].append(1000 * (b - a))
+    step, phases = build_step(cfg, args.batch, args.height, args.width, device, bf16, args.channels_last)
 
     for _ in range(args.warmup):
         step(False)
@@ -148,9 +161,7 @@ def main(argv=None) -> int:
     mem_key, mem = peak_memory_mb(device)
     record = {"bench": "train_step", "device": str(device), "height": args.height, "width": args.width,
               "batch": args.batch, "loss": args.loss, "scale_mode": cfg.loss.scale_mode,
-              "base_channels": cfg.model.base_channels, "encoder": cfg.model.encoder,
-              "depth_params": sum(p.numel() for p in depth_net.parameters()),
-              "pose_params": sum(p.numel() for p in pose_net.parameters()) if pose_net is not None else 0, "bf16": bf16, "channels_last": args.channels_last,
+              "base_channels": cfg.model.base_channels, "encoder": cfg.model.encoder, **step.params, "bf16": bf16, "channels_last": args.channels_last or cfg.runtime.channels_last,
               "threads": torch.get_num_threads(), "steps": args.steps,
               "ms_per_step": round(statistics.median(times), 1), "ms_min": round(min(times), 1),
               "ms_mean": round(statistics.mean(times), 1),
