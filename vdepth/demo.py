@@ -32,7 +32,6 @@ import dataclasses
 import datetime
 import json
 import os
-import shutil
 import sys
 import time
 from pathlib import Path
@@ -141,7 +140,8 @@ def make_figures(cfg, evaluation: dict, train_rec: dict, out: Path, n_examples: 
     ``n_examples`` frames spread over the evaluation drive, at the ground truth's resolution),
     ``disparity.png`` (input beside its network disparity, at the network's resolution),
     ``loss_curves.png`` (every non-zero term of eq. 11 per logged step), ``val_curves.png``
-    (held-out metrics per validation) and ``training_sample.png`` (fit's last disparity sample)."""
+    (held-out metrics per validation). Training's own samples stay in ``train/samples/``: they carry no
+    colour bar, so the report shows the final disparity of ``disparity.png`` instead."""
     from . import viz
     from .checkpoint import load_depth_net
     from .evaluate import evaluate_drives
@@ -185,12 +185,6 @@ def make_figures(cfg, evaluation: dict, train_rec: dict, out: Path, n_examples: 
                 fig.axes[0].set_title(title, fontsize=8)
                 viz.save_figure(fig, out / f"{name}.png")
                 figures[name] = f"{name}.png"
-    samples = sorted((Path(train_rec["log_path"]).parent / "samples").glob("disp_step*.png"))
-    if samples:
-        tmp = out / f".training_sample.png.tmp{os.getpid()}"
-        shutil.copyfile(samples[-1], tmp)
-        os.replace(tmp, out / "training_sample.png")
-        figures["training_sample"] = "training_sample.png"
     return {"figures": figures, "examples": [{"drive": e["drive"], "frame": e["frame"],
                                               "abs_rel_metric": f["metric"]["abs_rel"]}
                                              for e, f in zip(examples, res["frames"])]}

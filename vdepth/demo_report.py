@@ -209,8 +209,7 @@ def write_report(out: Path, results: dict) -> str:
                 "loss_curves": "Training loss per term of eq. 11 from train_log.jsonl (unweighted, summed over scales).",
                 "val_curves": "Validation metrics at each validation (holdout_*: the held-out end of the training "
                               "drives, data.holdout_frames, the only frames validation and best.pt use; abs_rel "
-                              "there is against drive 0009's LiDAR).",
-                "training_sample": "fit()'s last disparity sample of a fixed validation frame."}
+                              "there is against drive 0009's LiDAR)."}
     L += ["## Figures", ""]
     for name, file in figs.items():
         L += [f"![{name}]({file})", "", captions.get(name, ""), ""]
