@@ -24,10 +24,11 @@ import pytest
 
 REPO = Path(__file__).resolve().parent.parent
 NOTEBOOK = "01_stereo_geometry.ipynb"
-SERVER_START_S = 60     # JupyterLab answering /api/status
-PAGE_LOAD_S = 60        # the notebook panel and its kernel ready
-RUN_ALL_S = 120         # every cell executed
-REDRAW_S = 20           # the figure redrawn after the slider moved
+# upper bounds, generous for a busy 2-core machine (a quiet one needs a fraction of each)
+SERVER_START_S = 120    # JupyterLab answering /api/status
+PAGE_LOAD_S = 120       # the notebook panel and its kernel ready
+RUN_ALL_S = 480         # every cell executed
+REDRAW_S = 60           # the figure redrawn after the slider moved
 
 
 def _missing() -> str | None:
