@@ -37,12 +37,16 @@ from train_step import LOSSES, random_batch  # noqa: E402
 PREFIX = "part:"
 # vdepth.losses helpers -> part name (missing names are skipped: the list outlives refactors)
 LOSS_PARTS = {
-    "total": "loss: other (lr, reg, hints, sums)",
-    "shift_horizontal": "loss: stereo warps (eq. 2-3)",
-    "shift_horizontal_pairs": "loss: stereo warps (eq. 2-3)",
-    "inverse_warp": "loss: temporal warps (eq. 4-7)",
-    "inverse_warp_sources": "loss: temporal warps (eq. 4-7)",
-    "photometric_error": "loss: photometric L1 (+SSIM mix)",
+    "total": "loss: other (mask reg, hints, sums)",
+    "stereo_errors": "loss: stereo (eq. 2-3: warps, L_ap, L_lr)",
+    "lr_consistency": "loss: stereo (eq. 2-3: warps, L_ap, L_lr)",
+    "shift_horizontal": "loss: stereo (eq. 2-3: warps, L_ap, L_lr)",
+    "_stereo_terms": "loss: stereo (eq. 2-3: warps, L_ap, L_lr)",
+    "inverse_warp": "loss: temporal (eq. 4-7, 9: warps, L_vs)",
+    "inverse_warp_sources": "loss: temporal (eq. 4-7, 9: warps, L_vs)",
+    "temporal_photometric": "loss: temporal (eq. 4-7, 9: warps, L_vs)",
+    "_temporal_errors": "loss: temporal (eq. 4-7, 9: warps, L_vs)",
+    "photometric_error": "loss: photometric error (L1 / SSIM mix)",
     "ssim": "loss: SSIM",
     "smoothness": "loss: smoothness (eq. 10)",
     "_resize": "loss: interpolation (resize)",

@@ -5,6 +5,7 @@
     python bench/train_step.py --height 256 --width 512 --config configs/paper_kitti.toml --device cuda --bf16
     python bench/train_step.py ... --breakdown      # + ms of depth fwd / pose fwd / loss / backward / Adam
     python bench/train_step.py ... --profile        # + the 15 most expensive ops (torch.profiler), one line each
+    python bench/train_step.py ... --loss-only      # eq. 11 forward + backward alone, on fixed network outputs
 
 The networks and loss are the ones ``vdepth.train.fit`` runs (``build_models``, ``losses.total``),
 configured from ``--config`` and ``--set section.key=value``. Peak memory: ``torch.cuda.max_memory_allocated``
@@ -111,6 +112,40 @@ def build_step(cfg, batch_size: int, height: int, width: int, device, bf16: bool
     return step, phases
 
 
+def loss_only(cfg, args, device) -> int:
+    """``--loss-only``: CPU and wall ms of ``total`` forward + backward on fixed network outputs (leaves)."""
+    torch.manual_seed(0)
+    depth_net, pose_net = train.build_models(cfg)
+    batch = random_batch(args.batch, args.height, args.width, cfg.data.snippet_length - 1, device)
+    with torch.no_grad():
+        d0 = depth_net.to(device)(batch["tgt"])
+        p0 = pose_net.to(device)(batch["tgt"], batch["srcs"]) if pose_net is not None else None
+
+    def leaf(x):
+        return x.detach().clone().requires_grad_()
+
+    def step():
+        depth = train.DepthOutput([leaf(x) for x in d0.disp_left], [leaf(x) for x in d0.disp_right])
+        pose = None if p0 is None else train.PoseMaskOutput(leaf(p0.pose), None if p0.masks is None else [leaf(m) for m in p0.masks])
+        total(batch, depth, pose, cfg.loss)["total"].backward()
+        _sync(device)
+
+    for _ in range(args.warmup):
+        step()
+    wall, cpu = [], []
+    for _ in range(args.steps):
+        t, c = time.perf_counter(), time.process_time()
+        step()
+        wall.append(1000 * (time.perf_counter() - t))
+        cpu.append(1000 * (time.process_time() - c))
+    print(json.dumps({"bench": "loss_step", "device": str(device), "height": args.height, "width": args.width,
+                      "batch": args.batch, "loss": args.loss, "scale_mode": cfg.loss.scale_mode,
+                      "ssim_weight": cfg.loss.ssim_weight, "threads": torch.get_num_threads(), "steps": args.steps,
+                      "ms_per_step": round(statistics.median(wall), 1), "cpu_ms_per_step": round(statistics.median(cpu), 1),
+                      "load_avg_1m": round(os.getloadavg()[0], 2), "torch": torch.__version__}), flush=True)
+    return 0
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--height", type=int, default=128)
@@ -128,6 +163,8 @@ def main(argv=None) -> int:
     p.add_argument("--steps", type=int, default=5)
     p.add_argument("--breakdown", action="store_true", help="also time each phase (synchronised, slightly slower)")
     p.add_argument("--profile", action="store_true", help="also print the top ops of one step (torch.profiler)")
+    p.add_argument("--loss-only", action="store_true",
+                   help="time losses.total forward + backward alone, on outputs of the untrained networks")
     args = p.parse_args(argv)
 
     overrides = [*LOSSES[args.loss], *args.overrides]
@@ -138,6 +175,8 @@ def main(argv=None) -> int:
         torch.set_num_threads(args.threads)
     device = train._select_device(args.device)
     bf16 = args.bf16 and device.type == "cuda"
+    if args.loss_only:
+        return loss_only(cfg, args, device)
     step, phases = build_step(cfg, args.batch, args.height, args.width, device, bf16, args.channels_last)
 
     for _ in range(args.warmup):

@@ -94,7 +94,7 @@ def test_profile_step_attributes_the_step_to_parts():
                          capture_output=True, text=True, timeout=300, check=True)
     records = {r["part"]: r for r in map(json.loads, (line for line in out.stdout.splitlines() if line.startswith("{")))}
     for part in ("DepthNet: encoder", "DepthNet: decoder, heads, padding", "PoseMaskNet: mask decoder",
-                 "loss: temporal warps (eq. 4-7)", "loss: stereo warps (eq. 2-3)", "optimizer (Adam)"):
+                 "loss: temporal (eq. 4-7, 9: warps, L_vs)", "loss: stereo (eq. 2-3: warps, L_ap, L_lr)", "optimizer (Adam)"):
         assert records[part]["total_ms"] > 0, part
     assert records["DepthNet: encoder"]["backward_ms"] > 0  # backward ops are charged to their forward's part
     assert sum(r["share"] for r in records.values()) == pytest.approx(1.0, abs=0.01)
