@@ -7,18 +7,20 @@ Three rewrites, each exact up to floating-point round-off (the order of the sums
 * :class:`SubpixelConvTranspose2d`: the decoder's 4x4, stride-2, padding-1 transposed convolution
   is four 2x2 convolutions, one per output phase ``(y mod 2, x mod 2)``, interleaved (a pixel
   shuffle). Output row ``2m`` sums input rows ``m-1, m`` with kernel rows ``3, 1``; row ``2m+1``
-  sums rows ``m, m+1`` with kernel rows ``2, 0`` (the same for columns). Same multiply-adds, but
-  plain convolutions, which CPU libraries run 2-3x faster than transposed ones at these sizes.
+  sums rows ``m, m+1`` with kernel rows ``2, 0`` (the same for columns). The same multiply-adds as
+  plain convolutions: ONNX Runtime ran the transposed ones at about 30 G multiply-adds/s against
+  55-75 for plain ones here, though the interleaving takes most of that back (1 % net).
 * :class:`ChannelSplitConv2d`: a convolution whose input channel count is not a multiple of 16
   (the decoder's ``features + skip + 2 disparities``) is the sum of a convolution over the first
   multiple of 16 channels and a small one over the rest (a convolution is linear in its input
   channels), so blocked-layout CPU kernels (ONNX Runtime's NCHWc) take their fast path for the
   bulk. (Zero-padding the input to 16k channels instead measured about 5 % slower.)
 
-:func:`inference_copy` applies all three. It is what ``vdepth export`` writes to ONNX (ONNX Runtime, 1 thread, 416 x 128:
-fold only 91 ms, + split 83 ms, + sub-pixel 78 ms per image, measured alternately) and what
-``bench/inference.py --optimize`` times with the torch backend (where the sub-pixel form is slower:
-eager PyTorch pays for the pads and the stack). The original network is left untouched.
+:func:`inference_copy` applies all three. It is what ``vdepth export`` writes to ONNX (ONNX Runtime,
+1 thread, 416 x 128, batch 1, measured alternately: batch norm folded 91 ms per image, + split
+convolutions 79, + sub-pixel 78; ``bench/README.md``). ``bench/inference.py --optimize`` runs it with the
+torch backend, where it measured slower than the plain network in channels_last (122 against 99 ms):
+eager PyTorch pays for the extra pads, slices and the stack.
 """
 from __future__ import annotations
 
