@@ -9,7 +9,7 @@ STAMP  := $(VENV)/.installed
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install -q --upgrade pip
-	$(PY) -m pip install -q -e '.[dev]'
+	$(PY) -m pip install -q -e '.[dev,deploy]'
 	$(PY) -m ipykernel install --sys-prefix --name python3 --display-name "Python 3 (vdepth)" >/dev/null
 	touch $(STAMP)
 
