@@ -203,7 +203,7 @@ class RuntimeConfig:
 
     device: str = "auto"             # "auto" (CUDA, then CPU), "cpu" or "cuda"
     bf16_autocast: bool = False      # run the networks under bf16 autocast on CUDA (losses stay float32); ignored on CPU
-    channels_last: bool = True       # channels_last memory format for networks and images (CPU: 0.84x the step time, bench/README.md)
+    channels_last: bool = True       # channels_last memory format for networks and images (CPU: 0.84-0.97x the step time, bench/README.md)
     sync_batchnorm: bool = False     # share batch-norm statistics across DDP processes (CUDA only)
     num_workers: int = 0             # DataLoader worker processes (persistent across epochs)
     num_threads: int = 0             # torch intra-op and OpenCV threads (0 = their defaults)
