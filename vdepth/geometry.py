@@ -19,6 +19,7 @@ from __future__ import annotations
 
 from typing import Sequence, Union
 
+import numpy as np
 import torch
 
 Number = Union[float, int]
@@ -37,6 +38,9 @@ __all__ = [
     "backproject",
     "transform",
     "project",
+    "rot_x",
+    "rot_y",
+    "rot_z",
 ]
 
 
@@ -250,3 +254,21 @@ def project(points: torch.Tensor, K: torch.Tensor, eps: float = 1e-3) -> tuple[t
     z = cam[:, 2:3]
     uv = cam[:, :2] / z.clamp(min=eps)
     return uv.view(B, 2, H, W), z.view(B, 1, H, W)
+
+
+def rot_x(angle_rad: float) -> np.ndarray:
+    """3 x 3 rotation (numpy, float64) by ``angle_rad`` about the x axis (right-handed)."""
+    c, s = np.cos(angle_rad), np.sin(angle_rad)
+    return np.array([[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]])
+
+
+def rot_y(angle_rad: float) -> np.ndarray:
+    """3 x 3 rotation (numpy, float64) by ``angle_rad`` about the y axis (right-handed)."""
+    c, s = np.cos(angle_rad), np.sin(angle_rad)
+    return np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
+
+
+def rot_z(angle_rad: float) -> np.ndarray:
+    """3 x 3 rotation (numpy, float64) by ``angle_rad`` about the z axis (right-handed)."""
+    c, s = np.cos(angle_rad), np.sin(angle_rad)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])

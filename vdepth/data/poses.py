@@ -40,6 +40,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import DataError
+from ..geometry import rot_x, rot_y, rot_z
 from ..synthetic import read_poses as read_pose_file
 from .kitti import CalibError, Drive, KittiCalib, _calib_matrix, frame_id, parse_calib_file, read_calib
 
@@ -160,21 +161,6 @@ def read_timestamps(path: str | os.PathLike) -> np.ndarray:
     return s - s[0]
 
 
-def _rot_x(a: float) -> np.ndarray:
-    c, s = np.cos(a), np.sin(a)
-    return np.array([[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]])
-
-
-def _rot_y(a: float) -> np.ndarray:
-    c, s = np.cos(a), np.sin(a)
-    return np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
-
-
-def _rot_z(a: float) -> np.ndarray:
-    c, s = np.cos(a), np.sin(a)
-    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
-
-
 def oxts_to_imu_poses(oxts: np.ndarray) -> np.ndarray:
     """``N x 4 x 4`` ``T_imu0_imui`` (IMU of frame i -> IMU of frame 0) from oxts records (``N x >= 6``).
 
@@ -191,7 +177,7 @@ def oxts_to_imu_poses(oxts: np.ndarray) -> np.ndarray:
     ty = scale * EARTH_RADIUS_M * np.log(np.tan((90.0 + lat) * np.pi / 360.0))
     T_earth_imu = np.tile(np.eye(4), (len(oxts), 1, 1))
     for i in range(len(oxts)):
-        T_earth_imu[i, :3, :3] = _rot_z(yaw[i]) @ _rot_y(pitch[i]) @ _rot_x(roll[i])
+        T_earth_imu[i, :3, :3] = rot_z(yaw[i]) @ rot_y(pitch[i]) @ rot_x(roll[i])
         T_earth_imu[i, :3, 3] = (tx[i], ty[i], alt[i])
     return np.linalg.inv(T_earth_imu[0]) @ T_earth_imu
 

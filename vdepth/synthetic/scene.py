@@ -19,6 +19,7 @@ from typing import Sequence
 
 import numpy as np
 
+from ..geometry import rot_x, rot_y, rot_z
 from .road import CURB_W, EGO_LATERAL, HALF_ROAD, LANE_W, SIDEWALK_END, START_S, Centerline, make_centerline
 from .textures import noise_table
 
@@ -46,21 +47,6 @@ def intrinsics_for_size(height: int, width: int) -> np.ndarray:
     return np.array([[_KITTI_FX * sx, 0.0, (_KITTI_CX + 0.5) * sx - 0.5],
                      [0.0, _KITTI_FY * sy, (_KITTI_CY + 0.5) * sy - 0.5],
                      [0.0, 0.0, 1.0]])
-
-
-def _rot_x(a: float) -> np.ndarray:
-    c, s = np.cos(a), np.sin(a)
-    return np.array([[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]])
-
-
-def _rot_y(a: float) -> np.ndarray:
-    c, s = np.cos(a), np.sin(a)
-    return np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
-
-
-def _rot_z(a: float) -> np.ndarray:
-    c, s = np.cos(a), np.sin(a)
-    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
 
 
 @dataclass
@@ -215,7 +201,7 @@ def build_drive(seed: int = 0, drive_index: int = 0, n_frames: int = 100, n_movi
     T = np.zeros((n_frames, 4, 4))
     for f in range(n_frames):
         yaw_w, pitch, roll, bounce = wob * np.sin(freq * f)  # zero at frame 0: pose 0 is the identity
-        R = _rot_y(psi[f] + yaw_w) @ _rot_x(pitch) @ _rot_z(roll)
+        R = rot_y(psi[f] + yaw_w) @ rot_x(pitch) @ rot_z(roll)
         c = np.array([x[f] + EGO_LATERAL * np.cos(psi[f]), bounce, z[f] - EGO_LATERAL * np.sin(psi[f])])
         T[f, :3, :3], T[f, :3, 3], T[f, 3, 3] = R, c, 1.0
     T[0] = np.eye(4)  # exact (the formula gives it up to round-off)
