@@ -291,3 +291,19 @@ def test_validation_scores_each_item_of_a_mixed_size_batch_at_its_own_size(tree)
     alone = [validate(net, pose, DataLoader(Subset(ds, [i]), batch_size=1), cfg.loss, dev) for i in (0, first16)]
     for k in ("abs_rel", "rmse", "a1", "abs_rel_med"):
         assert both[k] == pytest.approx(np.mean([a[k] for a in alone]), rel=1e-5), k
+
+
+@pytest.mark.parametrize("message, status", [("SIGTERM", 143), ("SIGINT", 130)])
+def test_crossval_exit_status_on_a_signal(monkeypatch, message, status):
+    import argparse
+
+    from vdepth import crossval
+    from vdepth.runs import Interrupted
+
+    def interrupted(*args, **kwargs):
+        raise Interrupted(message)
+
+    monkeypatch.setattr(crossval, "run_crossval", interrupted)
+    args = argparse.Namespace(out="x", data="auto", config=None, overrides=[], budget_minutes=None, drives=None,
+                              extra=None, post_process="none")
+    assert crossval.run_cli(args) == status  # 128 + the signal's number, as vdepth demo and ablate

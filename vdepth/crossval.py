@@ -206,7 +206,7 @@ def add_cli_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run_cli(args: argparse.Namespace) -> int:
-    """``vdepth crossval``: 0 when the table is written, 2 on bad input, 130 when interrupted (rerun to resume)."""
+    """``vdepth crossval``: 0 when the table is written, 2 on bad input, 130 on SIGINT and 143 on SIGTERM (rerun to resume)."""
     overrides = [o for group in args.overrides for o in group]
     try:
         results = run_crossval(args.out, data=args.data, config=args.config, overrides=overrides,
@@ -218,7 +218,7 @@ def run_cli(args: argparse.Namespace) -> int:
     except (Interrupted, KeyboardInterrupt) as e:
         print(f"vdepth crossval: interrupted ({e or 'KeyboardInterrupt'}); run the same command again to resume",
               file=sys.stderr)
-        return 130
+        return 143 if "SIGTERM" in str(e) else 130  # 128 + the signal's number, as demo and ablate
     print(json.dumps({t: {n: {"reference": s["reference"], "abs_rel_metric": s["mean"]["metric"]["abs_rel"]}
                           for n, s in r["scores"].items()} for t, r in results.items()}))
     return 0
