@@ -1,6 +1,7 @@
-"""``vdepth ablate``: the paper's ablations, each trained and evaluated with one budget and one seed.
+"""``vdepth ablate``: the paper's ablations, each trained and evaluated with one budget and one seed,
+compared at equal wall clock and at equal steps.
 
-Variants (``--variants``, default all four, in this order):
+Variants (``--variants``, default the paper's four, in this order):
 
 * ``temporal_only``: SfMLearner-style, eq. 7/9 with the explainability mask and no stereo term
   (``loss.use_stereo=false``). Nothing fixes its scale, so it is scored median-scaled; its metric
@@ -8,12 +9,23 @@ Variants (``--variants``, default all four, in this order):
 * ``stereo_only``: monodepth-style, eq. 2-3 and smoothness, no temporal term (``loss.use_temporal=false``).
 * ``full``: eq. 11, the disparity-consensus method.
 * ``full_3of5``: eq. 11 on a seeded 3/5 of the training snippets (``data.train_fraction=0.6``).
+* ``resnet18``, ``resnet50`` (on request): eq. 11 with the paper's ResNet encoders (``model.encoder``),
+  compared with ``full`` (DispNetS).
 
-The paper claims the full method beats both baselines and stays competitive with 3/5 of the data;
-``ablation.md`` states what the runs show, whichever way it comes out. Each variant trains in
-``<out>/<variant>/`` and, once evaluated, records ``ablation_result.json`` there: a rerun skips
-finished variants and resumes an interrupted one from its ``last.pt`` (:func:`vdepth.runs.train_within_budget`).
-On the synthetic world all variants share ``<out>/synthetic_world``. Taught in ``06_evaluation``.
+The paper claims the full method beats both baselines and stays competitive with 3/5 of the data, and
+finds "no significant improvement" from the ResNet encoders; ``ablation.md`` states what the runs show,
+whichever way it comes out, for each evaluation drive on its own (beside the drive's constant and row
+oracle), pooled only as an extra line.
+
+**Equal wall clock and equal steps.** Every variant trains for the same budget (``--budget-minutes``),
+so cheaper variants take more steps; each keeps a weights-only snapshot every ``--snapshot-every``
+steps (``runtime.snapshot_every``). Each comparison (the paper's four; DispNetS against the ResNets) is
+then scored again at the largest snapshot step every one of its variants reached: equal steps.
+
+Each variant trains in ``<out>/<variant>/`` and, once evaluated, records ``ablation_result.json`` there:
+a rerun skips finished variants and resumes an interrupted one from its ``last.pt``
+(:func:`vdepth.runs.train_within_budget`). On the synthetic world all variants share
+``<out>/synthetic_world``. Taught in ``06_evaluation``.
 """
 from __future__ import annotations
 
@@ -29,9 +41,11 @@ from .runs import (Interrupted, JobError, beats, verdict, choose_data, command_l
                    peak_rss_mb, eval_device, evaluation_drives, load_job_config, train_within_budget,
                    write_json_atomic, write_text_atomic)
 
-__all__ = ["Variant", "VARIANTS", "run_ablation", "write_ablation", "add_cli_arguments", "run_cli"]
+__all__ = ["Variant", "VARIANTS", "DEFAULT_VARIANTS", "COMPARISONS", "run_ablation", "write_ablation",
+           "add_cli_arguments", "run_cli"]
 
 RESULT_FILE = "ablation_result.json"
+DEFAULT_SNAPSHOT_EVERY = 25  # steps between the snapshots the equal-step comparison picks from
 
 
 @dataclasses.dataclass(frozen=True)
@@ -48,34 +62,57 @@ VARIANTS: dict[str, Variant] = {
     "stereo_only": Variant(("loss.use_temporal=false",), "stereo only (monodepth-style)", "metric"),
     "full": Variant((), "full method (eq. 11)", "metric"),
     "full_3of5": Variant(("data.train_fraction=0.6",), "full method, 3/5 of the training snippets", "metric"),
+    "resnet18": Variant(("model.encoder=resnet18",), "full method, ResNet-18 encoder", "metric"),
+    "resnet50": Variant(("model.encoder=resnet50",), "full method, ResNet-50 encoder", "metric"),
 }
+DEFAULT_VARIANTS = ("temporal_only", "stereo_only", "full", "full_3of5")
+# the comparisons scored at equal steps: each at the largest snapshot step all its variants reached
+COMPARISONS = {"the paper's ablations": DEFAULT_VARIANTS, "encoders": ("full", "resnet18", "resnet50")}
 
 
 def _log(msg: str) -> None:
     print(f"[vdepth ablate] {msg}", flush=True)
 
 
-def _run_variant(name: str, cfg, post_process: str) -> dict:
-    t0 = time.time()
-    rec = train_within_budget(cfg)
-    ev = evaluate_checkpoint(cfg, rec["checkpoints"]["last"], post_process)
+def _scores(name: str, cfg, checkpoint, post_process: str) -> dict:
+    """The evaluation of one variant's ``checkpoint``: pooled numbers and ``by_drive`` (each drive's own)."""
+    ev = evaluate_checkpoint(cfg, checkpoint, post_process)
     v = VARIANTS[name]
-    scored = ev["mean"][v.scored_as]
+    by_drive = {d: {"n_frames": t["n_frames"], "frames": t["frames"], "median_ratio": t.get("median_ratio"),
+                    **{k: t["mean"].get(k) for k in ("metric", "median_scaled", "constant_gt_median", "row_oracle")}}
+                for d, t in ev["by_drive"].items()}
     return {
         "variant": name, "description": v.description, "overrides": list(v.overrides), "scored_as": v.scored_as,
         "abs_rel_metric": ev["mean"]["metric"]["abs_rel"], "abs_rel_median_scaled": ev["mean"]["median_scaled"]["abs_rel"],
-        "scored": scored, "metric": ev["mean"]["metric"], "median_scaled": ev["mean"]["median_scaled"],
+        "scored": ev["mean"][v.scored_as], "metric": ev["mean"]["metric"], "median_scaled": ev["mean"]["median_scaled"],
         "constant_gt_median": ev["mean"]["constant_gt_median"], "median_ratio": ev["median_ratio"],
-        "pose_ate": (ev["pose"] or {}).get("mean"), "n_eval_frames": ev["n_frames"], "eval_drives": ev["drives"],
-        "status": rec["status"], "steps": rec["step"], "epochs": rec["epoch"], "train_seconds": rec["train_seconds"],
-        "eval_seconds": ev["seconds"], "wall_seconds": rec["train_seconds"] + ev["seconds"],
-        "train_fraction": cfg.data.train_fraction, "checkpoint": rec["checkpoints"]["last"],
-        "this_call_seconds": time.time() - t0,
+        "by_drive": by_drive, "pose_ate": (ev["pose"] or {}).get("mean"), "n_eval_frames": ev["n_frames"],
+        "eval_drives": ev["drives"], "eval_seconds": ev["seconds"], "checkpoint": str(checkpoint),
     }
 
 
+def _run_variant(name: str, cfg, post_process: str) -> dict:
+    t0 = time.time()
+    rec = train_within_budget(cfg)
+    res = _scores(name, cfg, rec["checkpoints"]["last"], post_process)
+    res.update({"status": rec["status"], "steps": rec["step"], "epochs": rec["epoch"],
+                "train_seconds": rec["train_seconds"], "wall_seconds": rec["train_seconds"] + res["eval_seconds"],
+                "train_fraction": cfg.data.train_fraction, "this_call_seconds": time.time() - t0})
+    return res
+
+
+def _on_drive(r: dict, drive: str) -> dict:
+    """``r`` (a variant's result) with the pooled numbers replaced by those of ``drive`` alone."""
+    d = r["by_drive"][drive]
+    return {**r, "abs_rel_metric": d["metric"]["abs_rel"], "abs_rel_median_scaled": d["median_scaled"]["abs_rel"],
+            "metric": d["metric"], "median_scaled": d["median_scaled"], "scored": d[r["scored_as"]],
+            "constant_gt_median": d["constant_gt_median"], "row_oracle": d.get("row_oracle"),
+            "median_ratio": d.get("median_ratio"), "n_eval_frames": d["n_frames"]}
+
+
 def _claims(results: dict) -> list[str]:
-    """The paper's three claims against what the runs measured (each only when both variants ran)."""
+    """The paper's claims against what the runs measured (each only when both variants ran), for one
+    evaluation (one drive, or all pooled): ``{variant: result}``."""
     lines = []
     full = results.get("full")
     if full is None:
@@ -96,49 +133,95 @@ def _claims(results: dict) -> list[str]:
         rel = (b - a) / a * 100 if a > 0 else float("nan")
         lines.append(f"- Full on 3/5 of the snippets vs all of them (metric): Abs Rel {b:.3f} vs {a:.3f} "
                      f"({rel:+.1f}% relative).")
+    for enc in ("resnet18", "resnet50"):
+        if results.get(enc) is not None:
+            a, b = results[enc]["abs_rel_metric"], full["abs_rel_metric"]
+            lines.append(f"- {VARIANTS[enc].description.split(', ')[1]} vs DispNetS (metric): Abs Rel {a:.3f} vs "
+                         f"{b:.3f}: the ResNet {verdict(a, b)} DispNetS.")
     const = full["constant_gt_median"]["abs_rel"]
     beaten = [n for n, r in results.items() if beats(r["scored"]["abs_rel"], const)]
     lines.append(f"- Constant-depth predictor handed the GT median: Abs Rel {const:.3f}; beaten by "
                  f"{', '.join(beaten) if beaten else 'no variant'} (each on its own scale).")
+    if full.get("row_oracle") is not None:
+        oracle = full["row_oracle"]["abs_rel"]
+        below = [n for n, r in results.items() if beats(r["scored"]["abs_rel"], oracle)]
+        lines.append(f"- Row oracle of the drive (each row's median ground truth): Abs Rel {oracle:.3f}; beaten by "
+                     f"{', '.join(below) if below else 'no variant'}.")
     return lines
 
 
-def write_ablation(out: Path, results: dict, settings: dict) -> str:
-    """``ablation.md`` (table, claims, settings), ``ablation.png`` (bar chart) and ``ablation.json``, atomically."""
-    from . import viz
+HEADS = ["variant", "scored as", "Abs Rel metric", "Abs Rel median-scaled", "Sq Rel", "RMSE", "a1",
+         "steps done", "wall time (min)"]
 
-    names = [n for n in VARIANTS if n in results]
-    heads = ["variant", "scored as", "Abs Rel metric", "Abs Rel median-scaled", "Sq Rel", "RMSE", "a1",
-             "steps done", "wall time (min)"]
-    has_pose = any(results[n].get("pose_ate") is not None for n in names)
-    if has_pose:
-        heads.append("pose ATE (m)")
-    L = [f"# Ablation on {settings['data_label']}", "",
-         f"Each variant trained with the same budget ({settings['budget_label']}) and seed ({settings['seed']}), then "
-         f"evaluated on {settings['eval_label']} with flip post-processing `{settings['post_process']}` "
-         f"(Garg crop, depth in [1e-3, 80] m).", "", "```", settings["command"], "```", "",
-         "| " + " | ".join(heads) + " |", "|" + "---|" * len(heads)]
+
+def _table(results: dict, names: list[str], with_pose: bool) -> list[str]:
+    """One markdown table: a row per variant, then the constant (and the row oracle, when known)."""
+    heads = HEADS + (["pose ATE (m)"] if with_pose else [])
+    L = ["| " + " | ".join(heads) + " |", "|" + "---|" * len(heads)]
     for n in names:
         r = results[n]
         sc = r["scored"]
         row = [f"{n}: {r['description']}", "median-scaled" if r["scored_as"] == "median_scaled" else "metric",
                fmt(r["abs_rel_metric"]), fmt(r["abs_rel_median_scaled"]), fmt(sc["sq_rel"]), fmt(sc["rmse"]),
                fmt(sc["a1"]), str(r["steps"]), fmt(r["wall_seconds"] / 60, 1)]
-        if has_pose:
-            row.append(fmt(r.get("pose_ate"), 4))
-        L.append("| " + " | ".join(row) + " |")
+        L.append("| " + " | ".join(row + ([fmt(r.get("pose_ate"), 4)] if with_pose else [])) + " |")
+    first = results[names[0]]
+    for label, base in (("constant depth = GT median", first["constant_gt_median"]),
+                        ("row oracle (each row's median GT)", first.get("row_oracle"))):
+        if base is not None:
+            row = [label, "(GT)", "-", fmt(base["abs_rel"]), fmt(base["sq_rel"]), fmt(base["rmse"]), fmt(base["a1"]),
+                   "-", "-"]
+            L.append("| " + " | ".join(row + (["-"] if with_pose else [])) + " |")
+    return L
+
+
+def _by_drive(results: dict, names: list[str]) -> dict[str, dict]:
+    drives = list(results[names[0]].get("by_drive", {})) if names else []
+    return {d: {n: _on_drive(results[n], d) for n in names} for d in drives}
+
+
+def write_ablation(out: Path, results: dict, settings: dict, at_steps: dict | None = None) -> str:
+    """``ablation.md`` (per-drive tables at equal wall clock and at equal steps, the claims, the pooled
+    table, settings), ``ablation.png`` (bar chart) and ``ablation.json``, atomically."""
+    from . import viz
+
+    at_steps = at_steps or {}
+    names = [n for n in VARIANTS if n in results]
+    has_pose = any(results[n].get("pose_ate") is not None for n in names)
+    L = [f"# Ablation on {settings['data_label']}", "",
+         f"Each variant trained with the same budget ({settings['budget_label']}) and seed ({settings['seed']}), then "
+         f"evaluated on {settings['eval_label']} with flip post-processing `{settings['post_process']}` "
+         f"(Garg crop, depth in [1e-3, 80] m), each drive on its own. The `scored as` column says which "
+         f"Abs Rel is the variant's own (the temporal-only baseline has no metric scale); Sq Rel, RMSE and a1 "
+         f"are those of that evaluation. Wall time: training (all invocations) plus evaluation.", "",
+         "```", settings["command"], "```", ""]
+    per_drive = _by_drive(results, names)
     if names:
-        c = results[names[0]]["constant_gt_median"]
-        row = ["constant depth = GT median", "(GT median)", "-", fmt(c["abs_rel"]), fmt(c["sq_rel"]), fmt(c["rmse"]),
-               fmt(c["a1"]), "-", "-"] + (["-"] if has_pose else [])
-        L.append("| " + " | ".join(row) + " |")
-    L += ["", "Sq Rel, RMSE and a1 are those of the `scored as` evaluation. Wall time: training (all invocations) "
-              "plus evaluation.", "", "## The paper's claims, as measured here", "", *_claims(results), ""]
+        L += [f"## At equal wall clock: {settings['budget_label']} each", ""]
+        for d, view in per_drive.items():
+            L += [f"### {d} ({view[names[0]]['n_eval_frames']} frames)", "", *_table(view, names, has_pose), ""]
+    for label, group in at_steps.items():
+        members = [n for n in VARIANTS if n in group["results"]]
+        L += [f"## At equal steps: {label}, {group['steps']} steps each", "",
+              "The snapshot of that step of every variant (wall time: the training seconds it took to get there).", ""]
+        for d, view in _by_drive(group["results"], members).items():
+            L += [f"### {d}", "", *_table(view, members, False), ""]
+    L += ["## The paper's claims, as measured here", ""]
+    for d, view in per_drive.items():
+        L += [f"### {d}", "", f"At equal wall clock ({settings['budget_label']}):", "", *_claims(view), ""]
+        for label, group in at_steps.items():
+            sub = _by_drive(group["results"], [n for n in VARIANTS if n in group["results"]]).get(d)
+            if sub:
+                L += [f"At equal steps ({label}, {group['steps']} steps):", "", *_claims(sub), ""]
+    if not names:
+        L += [*_claims({}), ""]
     missing = [n for n in settings["variants"] if n not in results]
     if missing:
         L += [f"Not run yet: {', '.join(missing)}.", ""]
     if names:
-        L += ["![ablation](ablation.png)", ""]
+        L += ["## All evaluation frames pooled", "",
+              "An extra line, not the headline: it weighs the drives by their frame counts.", "",
+              *_table(results, names, has_pose), "", "![ablation](ablation.png)", ""]
     hw, mem = settings["hardware"], peak_rss_mb()
     L += ["## Run", "", f"- Hardware: {hw['cpu_model']}; {hw['cpu_cores_usable']} usable of {hw['cpu_cores']} cores; "
           f"torch {hw['torch']}; device {hw['device']}" + (f" ({hw['gpu']})" if hw.get("gpu") else "") + ".",
@@ -148,40 +231,82 @@ def write_ablation(out: Path, results: dict, settings: dict) -> str:
           f"(largest child {fmt(mem['children'], 0)} MiB).", ""]
     text = "\n".join(L)
     if names:
-        fig = viz.plot_metric_bars(
-            names, {"Abs Rel metric (no scaling)": [results[n]["abs_rel_metric"] for n in names],
-                    "Abs Rel median-scaled": [results[n]["abs_rel_median_scaled"] for n in names]},
-            references={"constant = GT median": results[names[0]]["constant_gt_median"]["abs_rel"]},
-            title=f"ablation on {settings['data_label']} ({settings['budget_label']} each)")
+        series = {f"{d}: Abs Rel (scored)": [view[n]["scored"]["abs_rel"] for n in names] for d, view in per_drive.items()}
+        refs = {f"{d}: row oracle": view[names[0]]["row_oracle"]["abs_rel"] for d, view in per_drive.items()
+                if view[names[0]].get("row_oracle") is not None}
+        fig = viz.plot_metric_bars(names, series or {"Abs Rel (scored)": [results[n]["scored"]["abs_rel"] for n in names]},
+                                   references=refs, title=f"ablation on {settings['data_label']} "
+                                   f"({settings['budget_label']} each)", figsize=(7.0, 3.4))
         viz.save_figure(fig, out / "ablation.png")
-    write_json_atomic({"settings": settings, "variants": results, "peak_rss_mb": mem}, out / "ablation.json")
+    write_json_atomic({"settings": settings, "variants": results, "at_equal_steps": at_steps, "peak_rss_mb": mem},
+                      out / "ablation.json")
     write_text_atomic(out / "ablation.md", text)
     return text
+
+
+def _at_equal_steps(out: Path, configs: dict, results: dict, post_process: str) -> dict:
+    """``{comparison: {"steps", "results": {variant: scores}}}``: each comparison of :data:`COMPARISONS`
+    with two or more finished variants, scored on the snapshots of the largest step all of them reached
+    (a multiple of ``runtime.snapshot_every``; none when it is 0). Cached in ``<variant>/at_step_N.json``."""
+    from .checkpoint import load_checkpoint, snapshot_path
+
+    found = {}
+    for label, members in COMPARISONS.items():
+        ran = [n for n in members if n in results]
+        every = configs[ran[0]].runtime.snapshot_every if ran else 0
+        if len(ran) < 2 or not every:
+            continue
+        steps = min(int(results[n]["steps"]) for n in ran) // every * every
+        if steps == 0:
+            continue
+        group = {}
+        for n in ran:
+            cache, key = out / n / f"at_step_{steps:07d}.json", _key(configs[n], post_process)
+            if cache.is_file() and json.loads(cache.read_text()).get("key") == key:
+                group[n] = json.loads(cache.read_text())["result"]
+                continue
+            path = snapshot_path(out / n, steps)
+            if not path.is_file():
+                raise JobError(f"{path}: no snapshot of step {steps} (runtime.snapshot_every={every}); "
+                               f"rerun the variant in a fresh --out to score it at equal steps")
+            _log(f"{n}: scoring its step-{steps} snapshot ({label} at equal steps) ...")
+            seconds = float(load_checkpoint(path).get("elapsed_s", 0.0))
+            r = _scores(n, configs[n], path, post_process)
+            r.update({"steps": steps, "train_seconds": seconds, "wall_seconds": seconds})
+            group[n] = json.loads(json.dumps(r, default=str))
+            write_json_atomic({"key": key, "result": group[n]}, cache)
+        found[label] = {"steps": steps, "results": group}
+    return found
 
 
 def run_ablation(out_dir: str | None = None, data: str = "auto", config: str | None = None,
                  overrides: list[str] | None = None, budget_minutes: float | None = None,
                  variants: list[str] | None = None, post_process: str = DEFAULT_POST_PROCESS,
-                 command: str | None = None) -> dict:
-    """Train and evaluate ``variants`` (default all) in ``out_dir`` (default ``runs/ablate_<kind>``);
-    returns ``{variant: result}`` and writes ``ablation.md``/``.png``/``.json`` after every variant."""
-    variants = list(variants or VARIANTS)
+                 command: str | None = None, snapshot_every: int = DEFAULT_SNAPSHOT_EVERY) -> dict:
+    """Train and evaluate ``variants`` (default :data:`DEFAULT_VARIANTS`) in ``out_dir`` (default
+    ``runs/ablate_<kind>``), then score each comparison at equal steps (``snapshot_every`` > 0); returns
+    ``{variant: result}`` and writes ``ablation.md``/``.png``/``.json`` after every variant."""
+    variants = list(variants or DEFAULT_VARIANTS)
     unknown = [v for v in variants if v not in VARIANTS]
     if unknown:
         raise JobError(f"--variants: unknown {unknown}; expected some of {list(VARIANTS)}")
     if post_process not in POST_PROCESS_MODES:
         raise JobError(f"--post-process: expected one of {POST_PROCESS_MODES}, got {post_process!r}")
+    if not isinstance(snapshot_every, int) or snapshot_every < 0:
+        raise JobError(f"--snapshot-every: expected a step count >= 0 (0 = no equal-step comparison), got {snapshot_every!r}")
     overrides = list(overrides or [])
     kind, config_path = choose_data(data, config)
     out = Path(out_dir or f"runs/ablate_{kind}")
-    configs = {n: load_job_config(config_path, kind, overrides + list(VARIANTS[n].overrides), out / n, budget_minutes,
-                                  synthetic_dir=out / "synthetic_world") for n in variants}
+    snap = [f"runtime.snapshot_every={snapshot_every}"] if snapshot_every else []
+    configs = {n: load_job_config(config_path, kind, snap + overrides + list(VARIANTS[n].overrides), out / n,
+                                  budget_minutes, synthetic_dir=out / "synthetic_world") for n in variants}
     first = configs[variants[0]]
     root, eval_names = evaluation_drives(first)
     budget = first.optim.time_budget_s
     settings = {
         "command": command or "vdepth ablate", "kind": kind, "config_path": str(config_path), "overrides": overrides,
         "variants": variants, "post_process": post_process, "seed": first.runtime.seed, "budget_s": budget,
+        "snapshot_every": snapshot_every,
         "budget_label": "no time limit" if budget is None else f"{budget / 60:.1f} min of training",
         "data_label": "the synthetic world" if kind == "synthetic" else "the real KITTI subset",
         "eval_label": f"{', '.join(eval_names)} ({'exact depth' if kind == 'synthetic' else 'Velodyne ground truth'})",
@@ -193,7 +318,7 @@ def run_ablation(out_dir: str | None = None, data: str = "auto", config: str | N
         path = out / n / RESULT_FILE
         if path.is_file():
             saved = json.loads(path.read_text())
-            if saved.get("key") == _key(configs[n], post_process):
+            if saved.get("key") == _key(configs[n], post_process) and "by_drive" in saved["result"]:
                 results[n] = saved["result"]
     for n in variants:
         if n in results:
@@ -205,7 +330,8 @@ def run_ablation(out_dir: str | None = None, data: str = "auto", config: str | N
         _log(f"{n}: Abs Rel metric {results[n]['abs_rel_metric']:.3f}, median-scaled "
              f"{results[n]['abs_rel_median_scaled']:.3f} after {results[n]['steps']} steps")
         write_ablation(out, {k: results[k] for k in variants if k in results}, settings)
-    write_ablation(out, {k: results[k] for k in variants if k in results}, settings)
+    done = {k: results[k] for k in variants if k in results}
+    write_ablation(out, done, settings, _at_equal_steps(out, configs, done, post_process))
     _log(f"wrote {out / 'ablation.md'}, {out / 'ablation.png'} and {out / 'ablation.json'}")
     return results
 
@@ -229,7 +355,10 @@ def add_cli_arguments(parser: argparse.ArgumentParser) -> None:
                         help="training budget of EACH variant in minutes (default: the config's optim.time_budget_s)")
     parser.add_argument("--out", default=None, help="output folder (default runs/ablate_<kind>); rerun to resume")
     parser.add_argument("--variants", nargs="+", choices=list(VARIANTS), default=None,
-                        help=f"variants to run (default all: {' '.join(VARIANTS)})")
+                        help=f"variants to run (default: {' '.join(DEFAULT_VARIANTS)}; the encoders: full resnet18 resnet50)")
+    parser.add_argument("--snapshot-every", type=int, default=DEFAULT_SNAPSHOT_EVERY,
+                        help=f"steps between the weights-only snapshots the equal-step comparison uses (default "
+                             f"{DEFAULT_SNAPSHOT_EVERY}; 0: compare at equal wall clock only)")
     parser.add_argument("--set", dest="overrides", action="append", nargs="+", default=[], metavar="KEY=VALUE",
                         help="override a config field of every variant, e.g. optim.lr=2e-4")
     parser.add_argument("--post-process", choices=POST_PROCESS_MODES, default=DEFAULT_POST_PROCESS,
@@ -242,7 +371,8 @@ def run_cli(args: argparse.Namespace) -> int:
     try:
         results = run_ablation(args.out, data=args.data, config=args.config, overrides=overrides,
                                budget_minutes=args.budget_minutes, variants=args.variants,
-                               post_process=args.post_process, command=command_line())
+                               post_process=args.post_process, command=command_line(),
+                               snapshot_every=args.snapshot_every)
     except JobError as e:
         print(f"vdepth ablate: {e}", file=sys.stderr)
         return 2

@@ -31,7 +31,7 @@ from .nets import DepthNet, PoseMaskNet
 __all__ = [
     "CHECKPOINT_VERSION", "RunCounters", "TrainingState", "atomic_save", "rng_state", "set_rng_state",
     "load_checkpoint", "inference_state", "load_depth_net", "init_from_checkpoint", "resolve_resume",
-    "training_checkpoint", "restore_training", "load_weights",
+    "training_checkpoint", "restore_training", "load_weights", "snapshot_checkpoint", "snapshot_path",
 ]
 
 CHECKPOINT_VERSION = 1
@@ -219,6 +219,20 @@ def training_checkpoint(cfg: Config, state: TrainingState, counters: RunCounters
                                                 "world": world, "local_batch": local_batch}},
             "best_metric": c.best_metric, "best_metric_name": c.best_name, "nonfinite_steps": c.nonfinite_steps,
             "elapsed_s": elapsed_s, "camera": camera, "vdepth_checkpoint": CHECKPOINT_VERSION}
+
+
+def snapshot_path(out_dir: str | os.PathLike, step: int) -> Path:
+    """Where ``runtime.snapshot_every`` keeps the weights of ``step``: ``<out_dir>/snapshots/step_NNNNNNN.pt``."""
+    return Path(out_dir) / "snapshots" / f"step_{int(step):07d}.pt"
+
+
+def snapshot_checkpoint(ckpt: dict) -> dict:
+    """The weights-only copy of a training checkpoint that ``runtime.snapshot_every`` keeps: the config,
+    counters and camera, and each network's evaluated weights (:func:`inference_state`) as ``depth_net`` /
+    ``pose_net``; no optimiser, schedule or RNG state, so it evaluates like ``last.pt`` but cannot resume."""
+    keep = ("config", "epoch", "step", "elapsed_s", "camera", "vdepth_checkpoint", "nonfinite_steps")
+    return {**{k: ckpt[k] for k in keep if k in ckpt}, "depth_net": inference_state(ckpt, "depth_net"),
+            "pose_net": inference_state(ckpt, "pose_net"), "snapshot": True}
 
 
 def restore_training(path: str | os.PathLike, state: TrainingState, optim: OptimConfig, world: int) -> RunCounters:

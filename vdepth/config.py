@@ -180,6 +180,7 @@ class RuntimeConfig:
     val_at_start: bool = True        # validate the untrained networks first (the baseline a run is compared with)
     sample_every: int = 0            # steps between saved disparity samples (0 = at every validation)
     checkpoint_every: int = 0        # steps between last.pt saves (0 = at epoch ends and at the end)
+    snapshot_every: int = 0          # steps between kept weights-only copies, snapshots/step_NNNNNNN.pt (0 = none; vdepth ablate's equal-step comparison)
     progress: bool = True            # tqdm progress bar (rank 0)
 
     def __post_init__(self):
@@ -189,7 +190,8 @@ class RuntimeConfig:
                              "current folder)")
         _check("runtime", num_workers=(self.num_workers, 0), num_threads=(self.num_threads, 0),
                log_every=(self.log_every, 1), val_every_epochs=(self.val_every_epochs, 0),
-               sample_every=(self.sample_every, 0), checkpoint_every=(self.checkpoint_every, 0))
+               sample_every=(self.sample_every, 0), checkpoint_every=(self.checkpoint_every, 0),
+               snapshot_every=(self.snapshot_every, 0))
 
 
 @dataclass

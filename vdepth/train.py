@@ -55,7 +55,8 @@ from torch.utils.data import Dataset
 
 from .atomic import atomic_write_text
 from .checkpoint import (RunCounters, TrainingState, atomic_save, inference_state, init_from_checkpoint,
-                         load_checkpoint, load_depth_net, resolve_resume, restore_training, training_checkpoint)
+                         load_checkpoint, load_depth_net, resolve_resume, restore_training, snapshot_checkpoint,
+                         snapshot_path, training_checkpoint)
 from .config import (Config, ConfigError, DataConfig, ModelConfig, OptimConfig, RuntimeConfig, apply_overrides,
                      config_from_dict, config_to_toml, expand_path, load_config)
 from .errors import OutputError, run_command, writable_folder
@@ -177,6 +178,11 @@ class _Run:
         if self.is_main:
             atomic_save(self.checkpoint(), self.out_dir / "last.pt")
         barrier()
+
+    def save_snapshot(self) -> None:
+        """``snapshots/step_NNNNNNN.pt``: the weights of this step, kept (:func:`snapshot_checkpoint`)."""
+        if self.is_main:
+            atomic_save(snapshot_checkpoint(self.checkpoint()), snapshot_path(self.out_dir, self.counters.step))
 
     def save_sample(self) -> None:
         save_sample(self.state.eval_depth_net, self.sample_img.to(self.device),
@@ -370,6 +376,8 @@ def _train_epoch(run: _Run, stop: StopFlag) -> str:
             run.save_sample()
         if rt.checkpoint_every and c.step % rt.checkpoint_every == 0:
             run.save_last()
+        if rt.snapshot_every and c.step % rt.snapshot_every == 0:
+            run.save_snapshot()
         if outcome.stop:
             return f"signal:{stop.signal_name or 'SIGTERM'}"
         if outcome.out_of_time:
