@@ -236,7 +236,7 @@ def write_ablation(out: Path, results: dict, settings: dict, at_steps: dict | No
                 if view[names[0]].get("row_oracle") is not None}
         fig = viz.plot_metric_bars(names, series or {"Abs Rel (scored)": [results[n]["scored"]["abs_rel"] for n in names]},
                                    references=refs, title=f"ablation on {settings['data_label']} "
-                                   f"({settings['budget_label']} each)", figsize=(7.0, 3.4))
+                                   f"({settings['budget_label']} each)", figsize=(10.0, 4.0))
         viz.save_figure(fig, out / "ablation.png")
     write_json_atomic({"settings": settings, "variants": results, "at_equal_steps": at_steps, "peak_rss_mb": mem},
                       out / "ablation.json")

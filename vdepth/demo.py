@@ -182,7 +182,7 @@ def make_figures(cfg, evaluation: dict, train_rec: dict, out: Path, n_examples: 
                  "validation (abs_rel: metric; _med: median-scaled; holdout_: end of the training drive)")):
             if recs and keys:
                 fig = viz.plot_loss_curves(recs, keys=keys)
-                fig.axes[0].set_title(title, fontsize=8)
+                fig.axes[0].set_title(title, fontsize=9)
                 viz.save_figure(fig, out / f"{name}.png")
                 figures[name] = f"{name}.png"
     return {"figures": figures, "examples": [{"drive": e["drive"], "frame": e["frame"],

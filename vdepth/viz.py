@@ -345,14 +345,14 @@ def plot_loss_curves(log, keys: Sequence[str] | None = None, x_key: str | None =
     ax.set_xlabel(x_key or "record")
     ax.set_ylabel("value")
     ax.grid(True, alpha=0.3)
-    ax.legend(fontsize=6, ncol=2)
+    ax.legend(fontsize=9, ncol=2)
     fig.tight_layout()
     return fig
 
 
 def plot_metric_bars(labels: Sequence[str], values: dict[str, Sequence[float | None]],
                      references: dict[str, float] | None = None, ylabel: str = "Abs Rel (lower is better)",
-                     title: str | None = None, dpi: int = 80, figsize=(6.0, 3.2)) -> Figure:
+                     title: str | None = None, dpi: int = 80, figsize=(8.0, 4.0)) -> Figure:
     """Grouped bar chart: one group per label (e.g. an ablation variant), one bar per series of ``values``.
 
     ``values[name][i]`` is series ``name``'s value for ``labels[i]`` (None or NaN: no bar). Each bar
@@ -374,20 +374,21 @@ def plot_metric_bars(labels: Sequence[str], values: dict[str, Sequence[float | N
         ys = np.array([np.nan if v is None else float(v) for v in vals])
         pos = x - 0.4 + width * (k + 0.5)
         bars = ax.bar(pos[np.isfinite(ys)], ys[np.isfinite(ys)], width, label=name)
-        ax.bar_label(bars, fmt="%.3f", fontsize=6, padding=1)
+        ax.bar_label(bars, fmt="%.3f", fontsize=9, padding=1, rotation=90)
     for j, (name, v) in enumerate((references or {}).items()):
         ax.axhline(float(v), color=f"C{n + j}", linestyle=":", linewidth=1.2, label=f"{name} ({float(v):.3f})")
-    ax.set_xticks(x, labels, fontsize=7)
-    ax.set_ylabel(ylabel)
+    ax.set_xticks(x, labels, fontsize=9)
+    ax.set_ylabel(ylabel, fontsize=9)
+    ax.margins(y=0.25)
     if title:
         ax.set_title(title, fontsize=9)
     ax.grid(True, axis="y", alpha=0.3)
-    ax.legend(fontsize=6)
+    ax.legend(fontsize=9, loc="upper left", bbox_to_anchor=(1.01, 1.0), borderaxespad=0.0)
     fig.tight_layout()
     return fig
 
 
-def plot_make3d(examples: Sequence[dict], vmax: float | None = None, panel_width: float = 2.6, dpi: int = 80,
+def plot_make3d(examples: Sequence[dict], vmax: float | None = None, panel_width: float = 3.2, dpi: int = 80,
                 cmap: str = "magma_r") -> Figure:
     """The paper's Fig. 7 layout: one row per Make3D image -- photograph, predicted depth, laser depth --
     the two depths on one colour scale with a colour bar in metres (near bright, far dark).
@@ -400,7 +401,7 @@ def plot_make3d(examples: Sequence[dict], vmax: float | None = None, panel_width
     if not examples:
         raise ValueError("plot_make3d: no examples given")
     h, w = np.asarray(examples[0]["image"]).shape[:2]
-    fig = Figure(figsize=(3 * panel_width + 0.8, len(examples) * (panel_width * h / w + 0.35)), dpi=dpi)
+    fig = Figure(figsize=(3 * panel_width + 1.0, len(examples) * (panel_width * h / w + 0.45)), dpi=dpi)
     axes = fig.subplots(len(examples), 3, squeeze=False)
     for row, ex in zip(axes, examples):
         image = _as_rgb_image(ex["image"])
@@ -410,10 +411,10 @@ def plot_make3d(examples: Sequence[dict], vmax: float | None = None, panel_width
         row[0].imshow(image, extent=extent)
         for ax, depth in ((row[1], pred), (row[2], gt)):
             shown = ax.imshow(depth, cmap=cmap, vmin=0.0, vmax=hi, extent=extent, interpolation="nearest")
-        fig.colorbar(shown, ax=list(row[1:]), fraction=0.04, pad=0.02).set_label("depth (m)", fontsize=7)
+        fig.colorbar(shown, ax=list(row[1:]), fraction=0.04, pad=0.02).set_label("depth (m)", fontsize=9)
         for ax, title in zip(row, (ex.get("name", "photograph"), "predicted (median-scaled)", "laser")):
             ax.set_axis_off()
-            ax.set_title(title, fontsize=7)
+            ax.set_title(title, fontsize=9)
     return fig
 
 
