@@ -46,6 +46,14 @@ def one_line_error(err: str, command: str, *needles: str) -> None:
         assert n in last, (n, last)
 
 
+def messages(err: str) -> list[str]:
+    """stderr's lines without tqdm's progress bars (``predict:  0%|...``, redrawn after ``\\r``)."""
+    import re
+
+    parts = [p.strip() for line in err.splitlines() for p in line.split("\r")]
+    return [p for p in parts if p and not re.match(r"^[\w ]+:\s+\d+%\|", p)]
+
+
 def digest(folder: Path) -> dict[str, str]:
     """``{relative path: sha1}`` of every file under ``folder``."""
     return {str(p.relative_to(folder)): hashlib.sha1(p.read_bytes()).hexdigest()
@@ -571,3 +579,119 @@ def test_sigterm_to_the_process_group_leaves_no_temporary_file_from_worker_proce
     _, err = proc.communicate(timeout=120)
     assert proc.returncode == 143, err.decode()
     assert no_temporary_files(out)
+
+
+# ----------------------------------------------------------------------------- --debug for predict and evaluate
+
+@pytest.mark.parametrize("command, args, needle", [
+    ("predict", ["IMG", "--checkpoint", "CKPT", "--out", "OUT", "--focal", "0"], "--focal"),
+    ("predict", ["IMG", "--checkpoint", "NONE", "--out", "OUT"], "none.pt"),
+    ("evaluate", ["--checkpoint", "NONE", "--data", "KITTI"], "none.pt"),
+    ("evaluate", ["--checkpoint", "CKPT", "--data", "KITTI", "--drives", "nope"], "'nope' not found"),
+])
+def test_debug_shows_the_traceback_of_predict_and_evaluate(capsys, tmp_path, old_checkpoint, kitti, command, args,
+                                                          needle):
+    args = [{"IMG": str(write_image(tmp_path / "f.png")), "CKPT": str(old_checkpoint), "NONE": str(tmp_path / "none.pt"),
+             "OUT": str(tmp_path / "o"), "KITTI": str(kitti)}.get(a, a) for a in args]
+    rc, _, err = vdepth(capsys, command, *args)
+    assert rc == 2
+    one_line_error(err, command, needle)
+    assert len(messages(err)) == 1, err
+    rc, _, err = vdepth(capsys, "--debug", command, *args)
+    assert rc == 2 and "Traceback" in err
+    assert err.strip().splitlines()[-1].startswith(f"vdepth {command}: ") and needle in err.strip().splitlines()[-1]
+    assert not (tmp_path / "o").exists()
+
+
+@pytest.mark.parametrize("command, target", [("predict", "predict_path"), ("evaluate", "evaluate_drives")])
+def test_a_bug_in_predict_or_evaluate_keeps_its_traceback(capsys, tmp_path, trained, kitti, monkeypatch, command,
+                                                          target):
+    """A plain ValueError from inside (not one of the project's errors) is a bug: not turned into one line."""
+    import importlib
+
+    def broken(*a, **k):
+        raise ValueError("a bug")
+
+    monkeypatch.setattr(importlib.import_module(f"vdepth.{command}"), target, broken)
+    args = ([str(write_image(tmp_path / "f.png")), "--out", str(tmp_path / "o")] if command == "predict"
+            else ["--data", str(kitti)])
+    with pytest.raises(ValueError, match="a bug"):
+        cli.main([command, "--checkpoint", str(trained / "last.pt"), "--device", "cpu", *args])
+
+
+# ----------------------------------------------------------------------------- more bad inputs, every command
+
+@pytest.mark.parametrize("args, needle", [
+    (["export", "--checkpoint", "CKPT", "--out", "T/e.onnx", "--opset", "3"], "--opset"),
+    (["export", "--checkpoint", "CKPT", "--out", "T/e.onnx", "--opset", "99"], "--opset"),
+    (["export", "--checkpoint", "CKPT", "--out", "T"], "is a folder"),
+    (["export", "--checkpoint", "CKPT", "--out", "T/FILE/e.onnx"], "FILE is a file"),
+    (["export", "--checkpoint", "T", "--out", "T/e.onnx"], "is a folder; name the .pt file"),
+    (["predict", "IMG", "--checkpoint", "CKPT", "--out", "T/o", "--backend", "onnxruntime", "--onnx", "T/none.onnx"],
+     "none.onnx: ONNX file not found"),
+    (["predict", "IMG", "--checkpoint", "CKPT", "--out", "T/o", "--backend", "onnxruntime", "--onnx", "T/FILE"],
+     "FILE: not a loadable ONNX model"),
+    (["predict", "IMG", "--checkpoint", "CKPT", "--out", "T/o", "--onnx", "T/none.onnx"], "--onnx: applies to"),
+    (["predict", "T/empty.png", "--checkpoint", "CKPT", "--out", "T/o", "--no-depth"], "empty.png: empty file"),
+    (["predict", "IMG", "--checkpoint", "CKPT", "--out", "T/o", "--vmax", "inf"], "--vmax"),
+    (["evaluate", "--checkpoint", "CKPT", "--data", "KITTI", "--out", "T/FILE/m.json"], "FILE is a file"),
+    (["evaluate", "--checkpoint", "CKPT", "--data", "KITTI", "--out", "T"], "--out: "),
+    (["evaluate", "--checkpoint", "CKPT", "--data", "T/FILE"], "FILE: KITTI root folder not found"),
+    (["prepare", "synthetic", "T/o", "--drives", "0"], "--drives"),
+    (["prepare", "synthetic", "T/o", "--frames", "0"], "--frames"),
+    (["prepare", "synthetic", "T/o", "--height", "1"], "--height"),
+    (["prepare", "synthetic", "T/o", "--blur-px", "nan"], "--blur-px"),
+])
+def test_more_bad_inputs_are_one_line_and_write_nothing(capsys, tmp_path, monkeypatch, old_checkpoint, kitti, args,
+                                                        needle):
+    monkeypatch.delenv("VDEPTH_KITTI_ROOT", raising=False)
+    (tmp_path / "FILE").write_text("not a folder, not a model")
+    (tmp_path / "empty.png").write_bytes(b"")
+    img = write_image(tmp_path / "in" / "f.png")
+    before = sorted(os.listdir(tmp_path))
+
+    def place(a: str) -> str:
+        a = {"CKPT": str(old_checkpoint), "IMG": str(img), "KITTI": str(kitti)}.get(a, a)
+        return str(tmp_path) + a[1:] if a == "T" or a.startswith("T/") else a
+
+    args = [place(a) for a in args]
+    rc, _, err = vdepth(capsys, *args)
+    assert rc == 2
+    one_line_error(err, args[0], place(needle) if needle.startswith("T/") else needle)
+    assert len(messages(err)) == 1, err
+    assert sorted(os.listdir(tmp_path)) == before and (tmp_path / "FILE").read_text() == "not a folder, not a model"
+
+
+def test_evaluate_names_the_frame_of_a_non_finite_disparity(tmp_path):
+    from tiny_kitti import add_velodyne
+
+    from vdepth.errors import CheckpointError
+    from vdepth.evaluate import evaluate_drives
+    from vdepth.nets import DepthOutput
+
+    class NanNet(torch.nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.w = torch.nn.Parameter(torch.zeros(1))
+
+        def forward(self, img):
+            d = torch.full((img.shape[0], 1, *img.shape[-2:]), float("nan"))
+            return DepthOutput([d], [d])
+
+    root = make_tiny_kitti(tmp_path / "k", drives=("0001",), height=24, width=40)
+    add_velodyne(root / DATE / DRIVE, [2])
+    with pytest.raises(CheckpointError, match=rf"{DRIVE} frame 0000000002: the network's disparity is not finite"):
+        evaluate_drives(NanNet(), root, height=16, width=32, crop=None, post_process="none")
+
+
+def test_pose_on_a_drive_shorter_than_a_snippet_is_a_data_error(tmp_path):
+    from tiny_kitti import add_odometry_poses
+
+    from vdepth.errors import DataError
+    from vdepth.evaluate import evaluate_pose
+    from vdepth.nets import PoseMaskNet
+
+    root = make_tiny_kitti(tmp_path / "k", drives=("0001",), n_frames=3, height=24, width=40)
+    add_odometry_poses(root / DATE / DRIVE, 3)
+    with pytest.raises(DataError, match=r"no 5-frame snippet in \['2011_09_26_drive_0001_sync'\] \(3 frames\)"):
+        evaluate_pose(PoseMaskNet(n_frames=5), root, height=16, width=32, snippet_length=5)

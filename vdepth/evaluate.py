@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import argparse
 import os
-import sys
 from pathlib import Path
 from typing import Iterable, Sequence
 
@@ -22,6 +21,7 @@ import numpy as np
 import torch
 
 from .atomic import write_json_atomic
+from .errors import CheckpointError, DataError
 from .image import resize_image
 from .inference import (DEFAULT_POST_PROCESS, POST_PROCESS_MODES, config_input_size, disparity_to_gt_depth,
                         flip_blend_masks, image_tensor, load_for_inference, net_device_dtype, predict_disparity,
@@ -93,7 +93,7 @@ def _evaluation_entries(root, drives, split, max_frames, split_present: bool = F
         missing = []
         for drive_rel, frame, side in split_entries:
             if side not in ("l", "r"):
-                raise ValueError(f"split {split}: side must be 'l' or 'r', got {side!r} for {drive_rel} {frame}")
+                raise DataError(f"split {split}: side must be 'l' or 'r', got {side!r} for {drive_rel} {frame}")
             cam = 2 if side == "l" else 3
             d = by_rel.get(str(drive_rel).strip("/")) or by_name.get(Path(str(drive_rel)).name)
             frame = f"{int(frame):010d}"
@@ -126,7 +126,7 @@ def _evaluation_entries(root, drives, split, max_frames, split_present: bool = F
                 chosen.append(d)
         entries = [(d, f, 2) for d in chosen for f in _gt_frames(d)]
     if not entries:
-        raise ValueError("evaluate: nothing to evaluate (empty selection of frames)")
+        raise DataError("evaluate: nothing to evaluate (empty selection of frames)")
     if max_frames is not None and max_frames < len(entries):
         idx = np.unique(np.linspace(0, len(entries) - 1, int(max_frames)).round().astype(int))
         entries = [entries[i] for i in idx]
@@ -180,6 +180,9 @@ def evaluate_drives(depth_net: torch.nn.Module, root, drives: Sequence[str] | No
                              device, dtype)
         disp = predict_disparity(depth_net, imgs, post_process)
         for b, d in zip(batch, disp):
+            if not torch.isfinite(d).all():  # a diverged network: name the frame, not a metric's internals
+                raise CheckpointError(f"{b['drive']} frame {b['frame']}: the network's disparity is not finite at "
+                                      f"{int((~torch.isfinite(d)).sum())} pixels")
             gt = b["gt"]
             depth = disparity_to_gt_depth(d[None].float(), gt.shape, b["focal"], b["baseline"])[0, 0].cpu().numpy()
             rec = {"drive": b["drive"], "frame": b["frame"], "cam": b["cam"]}
@@ -220,7 +223,7 @@ def evaluate_drives(depth_net: torch.nn.Module, root, drives: Sequence[str] | No
     if batch:
         flush(batch)
     if not frames_out:
-        raise ValueError(f"evaluate: none of the {len(entries)} selected frames has ground truth")
+        raise DataError(f"evaluate: none of the {len(entries)} selected frames has ground truth")
 
     mean = {m: mean_metrics([f[m] for f in frames_out]) for m in (*modes, "constant_gt_median")}
     result = {
@@ -248,9 +251,9 @@ def read_poses(path) -> np.ndarray:
     try:
         rows = np.loadtxt(path, dtype=np.float64, ndmin=2)
     except (OSError, ValueError) as exc:
-        raise ValueError(f"{path}: cannot read poses ({exc}); expected lines of 12 floats (row-major 3 x 4 T_world_cam)") from exc
+        raise DataError(f"{path}: cannot read poses ({exc}); expected lines of 12 floats (row-major 3 x 4 T_world_cam)") from exc
     if rows.shape[1] != 12:
-        raise ValueError(f"{path}: expected 12 floats per line (row-major 3 x 4 T_world_cam), got {rows.shape[1]}")
+        raise DataError(f"{path}: expected 12 floats per line (row-major 3 x 4 T_world_cam), got {rows.shape[1]}")
     T = np.tile(np.eye(4), (rows.shape[0], 1, 1))
     T[:, :3, :4] = rows.reshape(-1, 3, 4)
     return T
@@ -287,6 +290,9 @@ def evaluate_pose(pose_net: torch.nn.Module, root, drives: Sequence[str] | None 
                 break
         if max_snippets is not None and len(preds) >= max_snippets:
             break
+    if not preds:
+        raise DataError(f"evaluate_pose: no {snippet_length}-frame snippet in {[d.name for d in chosen]} "
+                        f"({', '.join(str(len(d.frames)) for d in chosen)} frames)")
     out = mean_pose_ate(preds, gts)
     out["drives"] = [d.name for d in chosen]
     out["pose_sources"] = {d.name: pose_source(d) for d in chosen}
@@ -359,13 +365,20 @@ def add_cli_arguments(parser: argparse.ArgumentParser) -> None:
 
 def _check_cli_values(args: argparse.Namespace) -> None:
     """An :class:`~vdepth.errors.InputError` naming the option of an impossible value."""
-    from .errors import InputError, check_finite
+    from .errors import InputError, OutputError, check_finite, writable_folder
 
     lo, hi = check_finite("--min-depth", args.min_depth), check_finite("--max-depth", args.max_depth)
     if not 0 <= lo < hi:
         raise InputError(f"--min-depth, --max-depth: expected 0 <= min < max metres, got {lo}, {hi}")
     if args.max_frames is not None and args.max_frames < 1:
         raise InputError(f"--max-frames: expected an integer >= 1, got {args.max_frames}")
+    for option, path in (("--out", args.out), ("--figure", args.figure)):  # checked before minutes of evaluation
+        if path is None:
+            continue
+        if Path(path).is_dir():
+            raise OutputError(f"{option}: {path} is a folder; name the file to write")
+        if problem := writable_folder(Path(path).parent, option):
+            raise OutputError(problem)
 
 
 def _pose_net_for(args: argparse.Namespace, config):
@@ -389,51 +402,44 @@ def _pose_net_for(args: argparse.Namespace, config):
     return pose_net
 
 
-def run_cli(args: argparse.Namespace) -> int:
-    """``vdepth evaluate``: print a table of the metrics and optionally write them as JSON."""
+def _check_cli_combination(args: argparse.Namespace) -> None:
+    """An :class:`~vdepth.errors.InputError` naming the options that do not go together."""
+    from .errors import InputError
+
     if args.median_scaling and args.metric_only:
-        print("vdepth evaluate: --median-scaling and --metric-only exclude each other", file=sys.stderr)
-        return 2
+        raise InputError("--median-scaling and --metric-only exclude each other")
     if args.make3d is None and (args.data is None or args.figure):
-        print("vdepth evaluate: needs --data ROOT (or --make3d DIR); --figure applies to --make3d", file=sys.stderr)
-        return 2
-    _check_cli_values(args)  # before the checkpoint is loaded; an InputError is reported by run_command
-    try:
-        net, config, height, width = load_for_inference(args.checkpoint, args.device, args.height, args.width)
-    except ValueError as exc:
-        print(f"vdepth evaluate: {exc}", file=sys.stderr)
-        return 2
+        raise InputError("needs --data ROOT (or --make3d DIR); --figure applies to --make3d")
+    if args.make3d is None and args.reference != "sgbm":
+        if args.frames is not None:
+            raise InputError("--frames applies to --reference sgbm only")
+        if args.split_present and not args.split:
+            raise InputError("--split-present applies to --split")
+
+
+def run_cli(args: argparse.Namespace) -> int:
+    """``vdepth evaluate``: print a table of the metrics and optionally write them as JSON. A bad input
+    raises one of the project's errors (:mod:`vdepth.errors`): ``vdepth`` reports it as one line, exit 2."""
+    _check_cli_combination(args)
+    _check_cli_values(args)  # before the checkpoint is loaded
+    net, config, height, width = load_for_inference(args.checkpoint, args.device, args.height, args.width)
     if args.make3d is not None:
         from .make3d_eval import run_make3d_cli
 
         return run_make3d_cli(args, net, int(height), int(width))
     if args.reference == "sgbm":
-        try:
-            result = run_against_sgbm(args, net, int(height), int(width))
-        except (OSError, ValueError) as exc:
-            print(f"vdepth evaluate: {exc}", file=sys.stderr)
-            return 2
+        result = run_against_sgbm(args, net, int(height), int(width))
         if args.out:
             write_json_atomic(result, args.out)
             print(f"wrote {args.out}")
         return 0
-    if args.frames is not None:
-        print("vdepth evaluate: --frames applies to --reference sgbm only", file=sys.stderr)
-        return 2
-    if args.split_present and not args.split:
-        print("vdepth evaluate: --split-present applies to --split", file=sys.stderr)
-        return 2
     scaling = True if args.median_scaling else (False if args.metric_only else "both")
     pose_net = _pose_net_for(args, config) if args.pose else None  # before the depth metrics: fail early
-    try:
-        result = evaluate_drives(net, args.data, drives=args.drives, split=args.split, height=int(height),
-                                 width=int(width), post_process=args.post_process, median_scaling=scaling,
-                                 max_frames=args.max_frames, crop=None if args.crop == "none" else args.crop,
-                                 min_depth=args.min_depth, max_depth=args.max_depth, progress=True,
-                                 split_present=args.split_present)
-    except (OSError, ValueError) as exc:  # missing data, drives or split frames; no ground truth
-        print(f"vdepth evaluate: {exc}", file=sys.stderr)
-        return 2
+    result = evaluate_drives(net, args.data, drives=args.drives, split=args.split, height=int(height),
+                             width=int(width), post_process=args.post_process, median_scaling=scaling,
+                             max_frames=args.max_frames, crop=None if args.crop == "none" else args.crop,
+                             min_depth=args.min_depth, max_depth=args.max_depth, progress=True,
+                             split_present=args.split_present)
     result["settings"]["checkpoint"] = str(args.checkpoint)
     s = result["settings"]
     from .per_drive import format_drive_tables, tables_by_drive

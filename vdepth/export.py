@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import argparse
 import io
-import sys
 import warnings
 from pathlib import Path
 
@@ -28,12 +27,14 @@ import torch
 import torch.nn as nn
 
 from .atomic import atomic_write_bytes
+from .errors import OutputError
 from .inference_net import inference_copy
 from .nets import DepthNet
 
 __all__ = ["OPSET", "DepthExport", "export_onnx", "add_cli_arguments", "run_cli"]
 
 OPSET = 17
+MIN_OPSET = 9  # opset 8 has no bilinear up-sampling (upsample_bilinear2d) for the decoder
 
 
 class DepthExport(nn.Module):
@@ -67,8 +68,11 @@ def export_onnx(depth_net: DepthNet, path, height: int, width: int, opset: int =
                           dynamic_axes={"image": {0: "batch"}, "disp_left": {0: "batch"}, "disp_right": {0: "batch"}})
     data = buf.getvalue()
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    atomic_write_bytes(path, data)
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        atomic_write_bytes(path, data)
+    except OSError as exc:  # the message names the file asked for, not the temporary one
+        raise OutputError(f"{path}: cannot be written ({exc.strerror or exc})") from exc
     return {"path": str(path), "opset": opset, "height": int(height), "width": int(width), "bytes": len(data)}
 
 
@@ -81,15 +85,39 @@ def add_cli_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--opset", type=int, default=OPSET, help=f"ONNX opset (default {OPSET})")
 
 
+def _max_opset() -> int:
+    """The newest opset torch's (TorchScript) ONNX exporter writes."""
+    try:
+        from torch.onnx._constants import ONNX_TORCHSCRIPT_EXPORTER_MAX_OPSET
+    except ImportError:  # a torch that moved the constant: the one the version tested with had
+        return 20
+    return int(ONNX_TORCHSCRIPT_EXPORTER_MAX_OPSET)
+
+
+def check_cli_values(args: argparse.Namespace) -> None:
+    """An :class:`~vdepth.errors.InputError` or :class:`~vdepth.errors.OutputError` naming the option of an
+    impossible value, before the checkpoint is loaded: ``--opset`` outside what the graph and torch export
+    (the bilinear up-sampling needs opset >= 9), ``--out`` that is a folder or cannot be written."""
+    from .errors import InputError, writable_folder
+
+    top = _max_opset()
+    if not MIN_OPSET <= args.opset <= top:
+        raise InputError(f"--opset: expected an ONNX opset from {MIN_OPSET} to {top}, got {args.opset}")
+    out = Path(args.out)
+    if out.is_dir():
+        raise OutputError(f"--out: {out} is a folder; name the .onnx file to write")
+    problem = writable_folder(out.parent, "--out")
+    if problem:
+        raise OutputError(problem)
+
+
 def run_cli(args: argparse.Namespace) -> int:
-    """``vdepth export``: 0 on success, 2 on a bad checkpoint (message on stderr)."""
+    """``vdepth export``: 0 on success. A bad checkpoint or option raises one of the project's errors
+    (:mod:`vdepth.errors`): ``vdepth`` reports it as one line and exit status 2."""
     from .inference import load_for_inference
 
-    try:
-        net, _, height, width = load_for_inference(args.checkpoint, "cpu", args.height, args.width)
-    except ValueError as exc:
-        print(f"vdepth export: {exc}", file=sys.stderr)
-        return 2
+    check_cli_values(args)
+    net, _, height, width = load_for_inference(args.checkpoint, "cpu", args.height, args.width)
     info = export_onnx(net, args.out, height, width, args.opset)
     print(f"vdepth export: {args.checkpoint} -> {info['path']} (opset {info['opset']}, input B x 3 x {height} x {width}, "
           f"batch dynamic, batch norm folded, {info['bytes'] / 2 ** 20:.1f} MiB)")

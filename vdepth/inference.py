@@ -205,6 +205,8 @@ def load_for_inference(checkpoint, device=None, height=None, width=None):
     ``ValueError`` with a message naming the file. Shared by ``vdepth evaluate`` and ``vdepth predict``.
     """
     ckpt = Path(checkpoint)
+    if ckpt.is_dir():
+        raise CheckpointError(f"checkpoint {ckpt} is a folder; name the .pt file (e.g. {ckpt / 'last.pt'})")
     if not ckpt.is_file():
         raise CheckpointError(f"checkpoint {ckpt} not found")
     for name, value in (("--height", height), ("--width", width)):

@@ -34,6 +34,7 @@ import torch.nn.functional as F
 
 from .data.make3d import find_make3d_pairs, read_make3d_depth, read_make3d_image
 from .atomic import write_json_atomic
+from .errors import DataError, InputError
 from .image import resize_image
 from .inference import DEFAULT_POST_PROCESS, predict_disparity
 
@@ -71,7 +72,7 @@ def make3d_metrics(gt, pred, max_depth: float = MAKE3D_MAX_DEPTH, median_scaling
         raise ValueError(f"make3d_metrics: gt and pred must be H x W maps of one shape, got {gt.shape} and {pred.shape}")
     valid = np.isfinite(gt) & (gt > 0) & (gt < max_depth)
     if not valid.any():
-        raise ValueError(f"make3d_metrics: no ground-truth pixel in (0, {max_depth}) m")
+        raise DataError(f"make3d_metrics: no ground-truth pixel in (0, {max_depth}) m")
     g, p = gt[valid], pred[valid]
     if not np.all(np.isfinite(p)) or not np.all(p > 0):
         raise ValueError("make3d_metrics: the prediction has non-finite or non-positive depths at valid pixels")
@@ -105,7 +106,7 @@ def evaluate_make3d(depth_net: torch.nn.Module, root, height: int, width: int, *
         by_name = {p.name: p for p in pairs}
         unknown = [n for n in names if n not in by_name]
         if unknown:
-            raise ValueError(f"{root}: Make3D images {unknown} not found; found {sorted(by_name)}")
+            raise InputError(f"{root}: Make3D images {unknown} not found; found {sorted(by_name)}")
         pairs = [by_name[n] for n in names]
     band_aspect = float(width) / float(height) if aspect is None else float(aspect)
     device = next(iter(depth_net.parameters())).device
@@ -162,14 +163,9 @@ def run_make3d_cli(args: argparse.Namespace, depth_net: torch.nn.Module, height:
                                         ("--frames", args.frames), ("--metric-only", args.metric_only))
                   if on]
     if kitti_only:
-        print(f"vdepth evaluate: --make3d: {', '.join(kitti_only)} apply to KITTI evaluation only "
-              f"(Make3D is scored median-scaled on its central crop below {MAKE3D_MAX_DEPTH:g} m)", file=sys.stderr)
-        return 2
-    try:
-        result = evaluate_make3d(depth_net, args.make3d, height, width, post_process=args.post_process, progress=True)
-    except (OSError, ValueError) as exc:
-        print(f"vdepth evaluate: {exc}", file=sys.stderr)
-        return 2
+        raise InputError(f"--make3d: {', '.join(kitti_only)} apply to KITTI evaluation only "
+                         f"(Make3D is scored median-scaled on its central crop below {MAKE3D_MAX_DEPTH:g} m)")
+    result = evaluate_make3d(depth_net, args.make3d, height, width, post_process=args.post_process, progress=True)
     examples = result.pop("examples")
     result["settings"]["checkpoint"] = str(args.checkpoint)
     s = result["settings"]

@@ -18,6 +18,7 @@ import numpy as np
 import torch
 import torch.nn as nn
 
+from .errors import InputError
 from .nets import DepthOutput
 
 __all__ = ["OnnxDepthNet", "onnx_depth_net"]
@@ -37,7 +38,7 @@ class OnnxDepthNet(nn.Module):
     """An ONNX Runtime session of an exported DepthNet (``image -> disp_left, disp_right``).
 
     ``height`` and ``width`` are the size the graph was exported at (read from the file); inputs of
-    another size raise ``ValueError`` naming the file. Any batch size.
+    another size raise :class:`~vdepth.errors.InputError` (a ``ValueError``) naming the file. Any batch size.
     """
 
     def __init__(self, path, threads: int | None = None):
@@ -45,7 +46,7 @@ class OnnxDepthNet(nn.Module):
         ort = _ort()
         self.path = str(path)
         if not Path(self.path).is_file():
-            raise ValueError(f"{self.path}: ONNX file not found")
+            raise InputError(f"{self.path}: ONNX file not found")
         opts = ort.SessionOptions()
         opts.intra_op_num_threads = int(threads or torch.get_num_threads())
         opts.inter_op_num_threads = 1
@@ -53,20 +54,20 @@ class OnnxDepthNet(nn.Module):
         try:
             self.session = ort.InferenceSession(self.path, opts, providers=["CPUExecutionProvider"])
         except Exception as exc:  # noqa: BLE001 - onnxruntime raises its own exception types
-            raise ValueError(f"{self.path}: not a loadable ONNX model ({type(exc).__name__}: {exc})") from None
+            raise InputError(f"{self.path}: not a loadable ONNX model ({type(exc).__name__}: {exc})") from None
         inputs, outputs = self.session.get_inputs(), [o.name for o in self.session.get_outputs()]
         if [i.name for i in inputs] != ["image"] or outputs != ["disp_left", "disp_right"]:
-            raise ValueError(f"{self.path}: expected a vdepth export (input 'image', outputs 'disp_left', 'disp_right'), "
+            raise InputError(f"{self.path}: expected a vdepth export (input 'image', outputs 'disp_left', 'disp_right'), "
                              f"got inputs {[i.name for i in inputs]} and outputs {outputs}")
         shape = inputs[0].shape
         if len(shape) != 4 or not all(isinstance(s, int) for s in shape[1:]) or shape[1] != 3:
-            raise ValueError(f"{self.path}: expected an input of B x 3 x H x W with a fixed H and W, got {shape}")
+            raise InputError(f"{self.path}: expected an input of B x 3 x H x W with a fixed H and W, got {shape}")
         self.height, self.width = int(shape[2]), int(shape[3])
 
     def disparity(self, images: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """``(disp_left, disp_right)``, each ``B x 1 x H x W`` float32, of ``B x 3 x H x W`` float32 images."""
         if images.ndim != 4 or images.shape[1] != 3 or tuple(images.shape[2:]) != (self.height, self.width):
-            raise ValueError(f"{self.path}: expected images of B x 3 x {self.height} x {self.width}, got "
+            raise InputError(f"{self.path}: expected images of B x 3 x {self.height} x {self.width}, got "
                              f"{tuple(images.shape)} (the size is fixed at export: vdepth export --height --width)")
         left, right = self.session.run(None, {"image": np.ascontiguousarray(images, dtype=np.float32)})
         return left, right
@@ -89,6 +90,6 @@ def onnx_depth_net(depth_net: nn.Module, height: int, width: int, onnx_path=None
         export_onnx(depth_net.cpu(), onnx_path, height, width)
     net = OnnxDepthNet(onnx_path, threads)
     if (net.height, net.width) != (int(height), int(width)):
-        raise ValueError(f"{onnx_path}: exported for {net.height} x {net.width} input, but the run uses {height} x {width} "
+        raise InputError(f"{onnx_path}: exported for {net.height} x {net.width} input, but the run uses {height} x {width} "
                          "(export again with --height/--width, or pass the same size to predict)")
     return net

@@ -20,6 +20,7 @@ from typing import Sequence
 
 import numpy as np
 
+from .errors import DataError
 from .metrics import METRIC_NAMES, mean_metrics, row_oracle_baseline, summary
 
 __all__ = ["ROW_LABELS", "drive_ground_truth", "drive_row_oracle", "tables_by_drive", "format_metrics_table",
@@ -46,7 +47,7 @@ def drive_ground_truth(root, drive_name: str, frames: Sequence[str], cam: int = 
     for f in frames:
         gt = kitti.load_gt_depth(drive, f, calib, cam=cam)
         if gt is None:
-            raise ValueError(f"{drive.path}: frame {f} has no ground truth (no Velodyne scan, no exact depth)")
+            raise DataError(f"{drive.path}: frame {f} has no ground truth (no Velodyne scan, no exact depth)")
         maps.append(np.asarray(gt, dtype=np.float32))
     return maps
 

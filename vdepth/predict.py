@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import argparse
 import os
-import sys
 import tempfile
 from dataclasses import dataclass
 from pathlib import Path
@@ -31,7 +30,7 @@ import torch
 import torch.nn.functional as F
 
 from .atomic import atomic_write_bytes
-from .errors import DeviceError, InputError, check_positive
+from .errors import InputError, OutputError, check_positive, writable_folder
 from .image import resize_image, truncation_problem
 from .inference import DEFAULT_POST_PROCESS, POST_PROCESS_MODES, load_for_inference, predict_disparity
 
@@ -262,14 +261,13 @@ def predict_path(depth_net: torch.nn.Module, input_path, out_dir, *, height: int
         check_positive("vmax", vmax, unit=" (fraction of width)")
     has_cam = (focal_px is not None or camera is not None) and (baseline_m is not None or camera is not None)
     if save_depth and not has_cam:
-        raise ValueError("predict: metric depth needs the focal length and baseline: the checkpoint has no calibration, "
+        raise InputError("predict: metric depth needs the focal length and baseline: the checkpoint has no calibration, "
                          "pass focal_px (pixels at the input resolution) and baseline_m (metres), or save_depth=False")
     out_dir = Path(out_dir)
     if kind == "folder" and out_dir.resolve() == Path(input_path).resolve():
         raise InputError(f"{out_dir}: the output folder is the input folder; its outputs would be read as inputs "
                          f"by the next run: choose another --out")
-    out_dir.mkdir(parents=True, exist_ok=True)
-    written: list[str] = []
+    written: list[str] = []  # images: the folder is made by the first write (a bad first image leaves none)
     kw = dict(height=height, width=width, camera=camera, focal_px=focal_px, baseline_m=baseline_m, post_process=post_process)
 
     if kind in ("image", "folder"):
@@ -290,6 +288,7 @@ def predict_path(depth_net: torch.nn.Module, input_path, out_dir, *, height: int
 
     video = paths[0]
     frames, total, fps = _video_frames(video, max_frames)
+    out_dir.mkdir(parents=True, exist_ok=True)
     depth_dir = out_dir / f"{video.stem}_depth"
     writer, tmp_video, n_done = None, None, 0
     final_video = out_dir / f"{video.stem}_disp.mp4"
@@ -373,38 +372,43 @@ def check_cli_values(args: argparse.Namespace) -> None:
             raise InputError(f"--{name.replace('_', '-')}: expected an integer >= 1, got {value}")
 
 
-def run_cli(args: argparse.Namespace) -> int:
-    """``vdepth predict``: returns 0 on success, 2 on bad input (with a message on stderr)."""
-    ckpt = Path(args.checkpoint)
+def _onnx_backend(net, height: int, width: int, onnx_path):
+    """``--backend onnxruntime``: the ONNX Runtime depth network; an :class:`InputError` naming the option
+    when onnxruntime is not installed."""
     try:
-        check_cli_values(args)
-        list_inputs(args.input)
-        net, config, height, width = load_for_inference(ckpt, args.device, args.height, args.width)
-        if args.backend == "onnxruntime":
-            from .onnx_backend import onnx_depth_net
+        from .onnx_backend import onnx_depth_net
 
-            net = onnx_depth_net(net, height, width, args.onnx)
-    except (InputError, DeviceError, ValueError, ImportError) as exc:
-        print(f"vdepth predict: {exc}", file=sys.stderr)
-        return 2
+        return onnx_depth_net(net, height, width, onnx_path)
+    except ImportError as exc:
+        raise InputError(f"--backend onnxruntime: {exc}") from exc
+
+
+def run_cli(args: argparse.Namespace) -> int:
+    """``vdepth predict``: returns 0 on success. A bad input raises one of the project's errors
+    (:mod:`vdepth.errors`), which ``vdepth`` reports as one line and exit status 2."""
+    ckpt = Path(args.checkpoint)
+    check_cli_values(args)
+    list_inputs(args.input)
+    if problem := writable_folder(args.out):
+        raise OutputError(problem)
+    net, config, height, width = load_for_inference(ckpt, args.device, args.height, args.width)
+    if args.backend == "onnxruntime":
+        net = _onnx_backend(net, height, width, args.onnx)
+    elif args.onnx is not None:
+        raise InputError("--onnx: applies to --backend onnxruntime only")
     camera = None
     if not args.no_depth and (args.focal is None or args.baseline is None):
         from .checkpoint import load_checkpoint
 
         camera = camera_from_config(config, load_checkpoint(ckpt))
         if camera is None:
-            print("vdepth predict: metric depth needs the focal length and baseline, and the checkpoint has no "
-                  "calibration: pass --focal (pixels at the input resolution) and --baseline (metres), or --no-depth",
-                  file=sys.stderr)
-            return 2
-    try:
-        result = predict_path(net, args.input, args.out, height=int(height), width=int(width), camera=camera,
-                              focal_px=args.focal, baseline_m=args.baseline, post_process=args.post_process,
-                              save_depth=not args.no_depth, video_frames=args.frames, max_frames=args.max_frames,
-                              vmax=args.vmax)
-    except InputError as exc:
-        print(f"vdepth predict: {exc}", file=sys.stderr)
-        return 2
+            raise InputError("metric depth needs the focal length and baseline, and the checkpoint has no "
+                             "calibration: pass --focal (pixels at the input resolution) and --baseline (metres), "
+                             "or --no-depth")
+    result = predict_path(net, args.input, args.out, height=int(height), width=int(width), camera=camera,
+                          focal_px=args.focal, baseline_m=args.baseline, post_process=args.post_process,
+                          save_depth=not args.no_depth, video_frames=args.frames, max_frames=args.max_frames,
+                          vmax=args.vmax)
     src = "" if camera is None else f" (camera: {camera.source})"
     print(f"vdepth predict: {result['n_frames']} {result['kind']} frame(s) -> {args.out}{src}")
     return 0

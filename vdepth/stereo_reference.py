@@ -13,6 +13,8 @@ from typing import Sequence
 
 import numpy as np
 
+from .errors import DataError, InputError
+
 from .data.sgbm import sgbm_depth, sgbm_disparity  # re-exported: the matcher lives in the data layer
 
 __all__ = ["sgbm_disparity", "sgbm_depth", "depth_against_sgbm", "drive_against_sgbm", "run_against_sgbm"]
@@ -56,10 +58,10 @@ def drive_against_sgbm(depth_net, drive, frames: Sequence[str], height: int, wid
     from .data.kitti import left_path, read_calib, read_image_uint8, right_path
 
     if not drive.has_right:
-        raise ValueError(f"{drive.path}: no right camera (image_03/data), so no SGBM reference")
+        raise DataError(f"{drive.path}: no right camera (image_03/data), so no SGBM reference")
     unknown = [f for f in frames if f not in set(drive.frames)]
     if unknown or not frames:
-        raise ValueError(f"{drive.path}: frames {unknown[:3] or '(none)'} not in the drive "
+        raise InputError(f"{drive.path}: frames {unknown[:3] or '(none)'} not in the drive "
                          f"({drive.frames[0]}..{drive.frames[-1]})")
     calib = read_calib(Path(drive.path).parent)
     lefts = [read_image_uint8(left_path(drive, f)) for f in frames]
@@ -74,7 +76,7 @@ def _frame_range(text: str | None) -> tuple[int, int] | None:
         return None
     parts = text.split("-")
     if len(parts) != 2 or not all(p.strip().isdigit() for p in parts) or int(parts[0]) > int(parts[1]):
-        raise ValueError(f"--frames: expected FIRST-LAST frame numbers, FIRST <= LAST (e.g. 92-107), got {text!r}")
+        raise InputError(f"--frames: expected FIRST-LAST frame numbers, FIRST <= LAST (e.g. 92-107), got {text!r}")
     return int(parts[0]), int(parts[1])
 
 
@@ -85,7 +87,7 @@ def run_against_sgbm(args, net, height: int, width: int) -> dict:
 
     if args.split or args.pose or args.median_scaling or args.metric_only or args.crop != "garg" \
             or (args.min_depth, args.max_depth) != (1e-3, 80.0):
-        raise ValueError("--reference sgbm: scored with the Garg crop in [1e-3, 80] m, metric and median-scaled; "
+        raise InputError("--reference sgbm: scored with the Garg crop in [1e-3, 80] m, metric and median-scaled; "
                          "--split, --pose, --median-scaling, --metric-only, --crop and the depth range do not apply")
     span = _frame_range(args.frames)
     drives = find_drives(args.data)
@@ -93,7 +95,7 @@ def run_against_sgbm(args, net, height: int, width: int) -> dict:
     names = args.drives or [d.name for d in drives if d.has_right]
     unknown = [n for n in names if n not in by_name]
     if unknown or not names:
-        raise ValueError(f"{args.data}: drive(s) {unknown or '(none with a right camera)'} not found; "
+        raise InputError(f"{args.data}: drive(s) {unknown or '(none with a right camera)'} not found; "
                          f"found {sorted(by_name)}")
     out = {"reference": "sgbm", "drives": {},
            "settings": {"checkpoint": str(args.checkpoint), "height": height, "width": width,
@@ -102,7 +104,7 @@ def run_against_sgbm(args, net, height: int, width: int) -> dict:
         drive = by_name[name]
         frames = [f for f in drive.frames if span is None or span[0] <= int(f) <= span[1]]
         if not frames:
-            raise ValueError(f"{drive.path}: no frame in --frames {args.frames} ({drive.frames[0]}..{drive.frames[-1]})")
+            raise InputError(f"{drive.path}: no frame in --frames {args.frames} ({drive.frames[0]}..{drive.frames[-1]})")
         if args.max_frames and len(frames) > args.max_frames:
             frames = [frames[i] for i in np.linspace(0, len(frames) - 1, args.max_frames).round().astype(int)]
         res = drive_against_sgbm(net, drive, frames, height, width, args.post_process)

@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import argparse
 
+from ..errors import InputError, check_finite
 from .world import make_world
 
 
@@ -19,8 +20,19 @@ def add_cli_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--workers", type=int, default=1, help="drives written in parallel processes (default 1)")
 
 
+def check_cli_values(args: argparse.Namespace) -> None:
+    """An :class:`~vdepth.errors.InputError` naming the option of an impossible value (before anything is written)."""
+    for option, value, minimum in (("--drives", args.drives, 1), ("--frames", args.frames, 1), ("--height", args.height, 2),
+                                   ("--width", args.width, 2), ("--moving", args.moving, 0), ("--workers", args.workers, 1)):
+        if value < minimum:
+            raise InputError(f"{option}: expected an integer >= {minimum}, got {value}")
+    if check_finite("--blur-px", args.blur_px) < 0:
+        raise InputError(f"--blur-px: expected a width in pixels >= 0, got {args.blur_px}")
+
+
 def run_cli(args: argparse.Namespace) -> int:
     """Write the world described by ``args``; print one line per drive."""
+    check_cli_values(args)
     make_world(args.out_root, n_drives=args.drives, n_frames=args.frames, height=args.height, width=args.width,
                seed=args.seed, n_moving=args.moving, blur_px=args.blur_px, progress=True,
                workers=args.workers)

@@ -10,6 +10,7 @@ import json
 import os
 from pathlib import Path
 
+from ..errors import DataError
 from .kitti_layout import DATE, FORMAT_VERSION, drive_is_complete, drive_name, write_calib, write_drive
 from .scene import build_drive, intrinsics_for_size
 
@@ -21,7 +22,7 @@ def _check_existing(drive_dir: Path, expected: dict) -> None:
     diff = {k: (got.get(k), v) for k, v in expected.items() if got.get(k) != v}
     if diff:
         detail = ", ".join(f"{k}: on disk {a!r}, asked {b!r}" for k, (a, b) in diff.items())
-        raise ValueError(f"{drive_dir / 'world.json'}: this drive was generated with other settings ({detail}); "
+        raise DataError(f"{drive_dir / 'world.json'}: this drive was generated with other settings ({detail}); "
                          f"use another out_root or delete the drive to regenerate it")
 
 
@@ -57,7 +58,7 @@ def make_world(out_root: str | os.PathLike, n_drives: int = 2, n_frames: int = 1
     if calib.is_file():
         size = next((ln.split(":", 1)[1].split() for ln in calib.read_text().splitlines() if ln.startswith("S_rect_02:")), None)
         if size is None or [round(float(v)) for v in size] != [width, height]:
-            raise ValueError(f"{calib}: S_rect_02 is {size}, but {width} x {height} images were asked for; "
+            raise DataError(f"{calib}: S_rect_02 is {size}, but {width} x {height} images were asked for; "
                              f"use another out_root")
     else:
         write_calib(date_dir, K, (height, width))
