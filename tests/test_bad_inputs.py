@@ -619,6 +619,148 @@ def test_a_bug_in_predict_or_evaluate_keeps_its_traceback(capsys, tmp_path, trai
         cli.main([command, "--checkpoint", str(trained / "last.pt"), "--device", "cpu", *args])
 
 
+# ----------------------------------------------------------------------------- --overwrite: demo, ablate, crossval
+
+SYNTHETIC_TINY = ["data.synthetic_drives=2", "data.val_drives=[]", "data.synthetic_frames=8", "data.synthetic_height=64",
+                  "data.synthetic_width=128", "data.height=64", "data.width=128", "model.base_channels=4",
+                  "optim.max_steps=2", "optim.batch_size=2", "runtime.progress=false", "runtime.num_threads=1",
+                  "runtime.val_at_start=false"]
+KITTI_TINY = ["data.height=64", "data.width=128", "model.base_channels=4", "optim.max_steps=2", "optim.batch_size=2",
+              "data.holdout_frames=4", "runtime.progress=false", "runtime.num_threads=1", "runtime.val_at_start=false",
+              "data.augment=false", "loss.hint_weight=0"]
+
+
+@pytest.fixture()
+def no_training(monkeypatch):
+    """Bad input must fail before any data is written or any training starts: if it did not, fail at once
+    (and not minutes later, after a real demo)."""
+    from vdepth import demo, synthetic, train
+    from vdepth.synthetic import cli as synthetic_cli
+
+    for module, name in ((train, "fit"), (demo, "prepare_data"), (synthetic, "make_world"),
+                         (synthetic_cli, "make_world")):
+        monkeypatch.setattr(module, name, lambda *a, _name=name, **k: pytest.fail(f"{_name} was called"))
+
+
+class FitCalled(Exception):
+    """Raised by the stand-in for ``train.fit``: the job got as far as training (no real training in these tests)."""
+
+
+def _old_run(folder: Path, cfg, step: int = 5) -> None:
+    """A run of ``cfg`` at ``step`` in ``folder``, as train_within_budget leaves it (last.pt, log, marker)."""
+    import dataclasses
+
+    folder.mkdir(parents=True, exist_ok=True)
+    torch.save({"config": dataclasses.asdict(cfg), "depth_net": {}, "step": step, "epoch": 1, "elapsed_s": 3.0},
+               folder / "last.pt")
+    (folder / "train_log.jsonl").write_text('{"kind": "train", "step": %d}\n' % step)
+
+
+def _job(command: str, out: Path, kitti_root: Path, monkeypatch) -> tuple[list[str], Path, object]:
+    """``(argv, the folder its first training writes to, that training's config with another base_channels)``."""
+    import json
+
+    from vdepth import demo, runs
+
+    configs = REPO / "configs"
+    if command == "crossval":
+        monkeypatch.setenv("VDEPTH_KITTI_ROOT", str(kitti_root))
+        d01, d09 = f"{DATE}_drive_0001_sync", f"{DATE}_drive_0009_sync"
+        sets = KITTI_TINY + [f"data.train_drives={json.dumps([d09])}", f"data.eval_drives={json.dumps([d01])}",
+                             "data.val_drives=[]"]
+        folder = out / f"test_{d01}"
+        cfg = runs.load_job_config(configs / "kitti_subset_cpu.toml", "kitti", sets + ["model.base_channels=8"], folder)
+        return ["crossval", "--data", "kitti", "--out", str(out), "--set", *KITTI_TINY], folder, cfg
+    monkeypatch.delenv("VDEPTH_KITTI_ROOT", raising=False)
+    folder = out / ("train" if command == "demo" else "full")
+    cfg = runs.load_job_config(configs / "synthetic_cpu.toml", "synthetic", SYNTHETIC_TINY + ["model.base_channels=8"],
+                               folder, synthetic_dir=out / "synthetic_world")
+    monkeypatch.setattr(demo, "prepare_data", lambda cfg, kind: {"kind": kind})  # no world: training is never reached
+    extra = ["--variants", "full"] if command == "ablate" else []
+    return [command, "--data", "synthetic", "--out", str(out), *extra, "--set", *SYNTHETIC_TINY], folder, cfg
+
+
+@pytest.fixture(scope="module")
+def two_stereo_drives(tmp_path_factory) -> Path:
+    return make_tiny_kitti(tmp_path_factory.mktemp("kitti2"), drives=("0001", "0009"), n_frames=10, height=64, width=160)
+
+
+@pytest.mark.parametrize("command", ["demo", "ablate", "crossval"])
+def test_a_folder_of_another_config_is_refused_naming_its_step_and_overwrite(capsys, tmp_path, monkeypatch,
+                                                                            two_stereo_drives, command):
+    from vdepth import train
+
+    out = tmp_path / "R"
+    argv, folder, other = _job(command, out, two_stereo_drives, monkeypatch)
+    _old_run(folder, other, step=5)
+    before = digest(out)
+    monkeypatch.setattr(train, "fit", lambda *a, **k: pytest.fail("a folder of another config was trained in"))
+    rc, _, err = vdepth(capsys, *argv)
+    assert rc == 2
+    one_line_error(err, command, "another config", "model.base_channels (8 there, 4 now)", "holds step 5",
+                   "--overwrite")
+    assert len(messages(err)) == 1, err
+    assert digest(out) == before  # nothing of the old run was touched, nothing was added
+
+
+@pytest.mark.parametrize("command", ["demo", "ablate", "crossval"])
+def test_overwrite_deletes_the_previous_run_and_starts_afresh(capsys, tmp_path, monkeypatch, two_stereo_drives,
+                                                             command):
+    from vdepth import train
+
+    out = tmp_path / "R"
+    argv, folder, other = _job(command, out, two_stereo_drives, monkeypatch)
+    _old_run(folder, other, step=5)
+    (out / "state.json").write_text('{"stages": {}, "invocations": []}')
+    (out / "stale_report.md").write_text("the old run's report")
+    seen = []
+
+    def fit_spy(cfg, resume=None, **kw):
+        seen.append((Path(cfg.runtime.out_dir), resume, sorted(p.name for p in Path(cfg.runtime.out_dir).glob("*"))))
+        raise FitCalled
+
+    monkeypatch.setattr(train, "fit", fit_spy)
+    with pytest.raises(FitCalled):
+        cli.main([*argv, "--overwrite"])
+    capsys.readouterr()
+    (where, resume, files), = seen[:1]
+    assert where == folder and resume is None and "last.pt" not in files  # afresh: no checkpoint to resume
+    assert not (out / "stale_report.md").exists() and out.is_dir()
+    assert not [p for p in out.parent.iterdir() if p.name.startswith(".")]  # the old folder, moved aside, is gone
+
+
+def test_overwrite_refuses_a_folder_that_holds_no_run(capsys, tmp_path, monkeypatch, no_training):
+    monkeypatch.delenv("VDEPTH_KITTI_ROOT", raising=False)
+    mine = tmp_path / "my_photos"
+    mine.mkdir()
+    (mine / "holiday.jpg").write_bytes(b"precious")
+    rc, _, err = vdepth(capsys, "demo", "--data", "synthetic", "--out", mine, "--overwrite", "--set", *SYNTHETIC_TINY)
+    assert rc == 2
+    one_line_error(err, "demo", str(mine), "holds no vdepth run", "not deleting")
+    assert (mine / "holiday.jpg").read_bytes() == b"precious" and sorted(os.listdir(mine)) == ["holiday.jpg"]
+
+
+def test_overwrite_refuses_the_current_folder(capsys, tmp_path, monkeypatch, no_training):
+    monkeypatch.delenv("VDEPTH_KITTI_ROOT", raising=False)
+    (tmp_path / "state.json").write_text("{}")
+    monkeypatch.chdir(tmp_path)
+    rc, _, err = vdepth(capsys, "ablate", "--data", "synthetic", "--out", ".", "--overwrite", "--variants", "full",
+                        "--set", *SYNTHETIC_TINY)
+    assert rc == 2
+    one_line_error(err, "ablate", "current folder", "not deleting")
+    assert (tmp_path / "state.json").read_text() == "{}"
+
+
+@pytest.mark.parametrize("examples", ["0", "-1"])
+def test_demo_examples_must_be_positive(capsys, tmp_path, monkeypatch, no_training, examples):
+    """``--examples`` is the number of frames in the depth figure the report shows: there is always one."""
+    monkeypatch.delenv("VDEPTH_KITTI_ROOT", raising=False)
+    rc, _, err = vdepth(capsys, "demo", "--data", "synthetic", "--out", tmp_path / "o", "--examples", examples)
+    assert rc == 2
+    one_line_error(err, "demo", "--examples", f"got {examples}")
+    assert not (tmp_path / "o").exists()
+
+
 # ----------------------------------------------------------------------------- more bad inputs, every command
 
 @pytest.mark.parametrize("args, needle", [
@@ -637,13 +779,18 @@ def test_a_bug_in_predict_or_evaluate_keeps_its_traceback(capsys, tmp_path, trai
     (["evaluate", "--checkpoint", "CKPT", "--data", "KITTI", "--out", "T/FILE/m.json"], "FILE is a file"),
     (["evaluate", "--checkpoint", "CKPT", "--data", "KITTI", "--out", "T"], "--out: "),
     (["evaluate", "--checkpoint", "CKPT", "--data", "T/FILE"], "FILE: KITTI root folder not found"),
+    (["demo", "--data", "synthetic", "--out", "T/o", "--budget-minutes", "inf"], "--budget-minutes"),
+    (["demo", "--data", "synthetic", "--out", "T/o", "--budget-minutes", "nan"], "--budget-minutes"),
+    (["ablate", "--data", "synthetic", "--out", "T/o", "--budget-minutes", "-2"], "--budget-minutes"),
+    (["crossval", "--data", "synthetic", "--out", "T/o", "--budget-minutes", "0"], "--budget-minutes"),
+    (["crossval", "--data", "synthetic", "--out", "T/o"], "holds no synthetic world"),
     (["prepare", "synthetic", "T/o", "--drives", "0"], "--drives"),
     (["prepare", "synthetic", "T/o", "--frames", "0"], "--frames"),
     (["prepare", "synthetic", "T/o", "--height", "1"], "--height"),
     (["prepare", "synthetic", "T/o", "--blur-px", "nan"], "--blur-px"),
 ])
-def test_more_bad_inputs_are_one_line_and_write_nothing(capsys, tmp_path, monkeypatch, old_checkpoint, kitti, args,
-                                                        needle):
+def test_more_bad_inputs_are_one_line_and_write_nothing(capsys, tmp_path, monkeypatch, no_training, old_checkpoint,
+                                                        kitti, args, needle):
     monkeypatch.delenv("VDEPTH_KITTI_ROOT", raising=False)
     (tmp_path / "FILE").write_text("not a folder, not a model")
     (tmp_path / "empty.png").write_bytes(b"")

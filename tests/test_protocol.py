@@ -305,5 +305,5 @@ def test_crossval_exit_status_on_a_signal(monkeypatch, message, status):
 
     monkeypatch.setattr(crossval, "run_crossval", interrupted)
     args = argparse.Namespace(out="x", data="auto", config=None, overrides=[], budget_minutes=None, drives=None,
-                              extra=None, post_process="none")
+                              extra=None, post_process="none", overwrite=False)
     assert crossval.run_cli(args) == status  # 128 + the signal's number, as vdepth demo and ablate

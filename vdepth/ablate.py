@@ -27,7 +27,7 @@ from pathlib import Path
 from .inference import DEFAULT_POST_PROCESS, POST_PROCESS_MODES
 from .runs import (Interrupted, JobError, beats, verdict, choose_data, command_line, config_fingerprint, evaluate_checkpoint, fmt, hardware,
                    peak_rss_mb, eval_device, evaluation_drives, load_job_config, train_within_budget,
-                   write_json_atomic, write_text_atomic)
+                   start_run_folder, write_json_atomic, write_text_atomic)
 
 __all__ = ["Variant", "VARIANTS", "run_ablation", "write_ablation", "add_cli_arguments", "run_cli"]
 
@@ -162,9 +162,10 @@ def write_ablation(out: Path, results: dict, settings: dict) -> str:
 def run_ablation(out_dir: str | None = None, data: str = "auto", config: str | None = None,
                  overrides: list[str] | None = None, budget_minutes: float | None = None,
                  variants: list[str] | None = None, post_process: str = DEFAULT_POST_PROCESS,
-                 command: str | None = None) -> dict:
+                 command: str | None = None, overwrite: bool = False) -> dict:
     """Train and evaluate ``variants`` (default all) in ``out_dir`` (default ``runs/ablate_<kind>``);
-    returns ``{variant: result}`` and writes ``ablation.md``/``.png``/``.json`` after every variant."""
+    returns ``{variant: result}`` and writes ``ablation.md``/``.png``/``.json`` after every variant.
+    A rerun resumes; ``overwrite`` deletes the previous run first (:func:`vdepth.runs.start_run_folder`)."""
     variants = list(variants or VARIANTS)
     unknown = [v for v in variants if v not in VARIANTS]
     if unknown:
@@ -187,6 +188,7 @@ def run_ablation(out_dir: str | None = None, data: str = "auto", config: str | N
         "eval_label": f"{', '.join(eval_names)} ({'exact depth' if kind == 'synthetic' else 'Velodyne ground truth'})",
         "hardware": hardware(str(eval_device(first))),
     }
+    start_run_folder(out, configs.values(), overwrite)  # after every check; another config fails here
     out.mkdir(parents=True, exist_ok=True)
     results: dict[str, dict] = {}
     for n in variants:  # finished variants first, so the table shows them while the others run
@@ -228,6 +230,8 @@ def add_cli_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--budget-minutes", type=float, default=None,
                         help="training budget of EACH variant in minutes (default: the config's optim.time_budget_s)")
     parser.add_argument("--out", default=None, help="output folder (default runs/ablate_<kind>); rerun to resume")
+    parser.add_argument("--overwrite", action="store_true",
+                        help="delete the previous run in --out and start afresh (default: a rerun resumes it)")
     parser.add_argument("--variants", nargs="+", choices=list(VARIANTS), default=None,
                         help=f"variants to run (default all: {' '.join(VARIANTS)})")
     parser.add_argument("--set", dest="overrides", action="append", nargs="+", default=[], metavar="KEY=VALUE",
@@ -237,15 +241,13 @@ def add_cli_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run_cli(args: argparse.Namespace) -> int:
-    """``vdepth ablate``: 0 when the table is written, 2 on bad input, 130 when interrupted (rerun to resume)."""
+    """``vdepth ablate``: 0 when the table is written, 130 when interrupted (rerun to resume); bad input
+    (a :class:`~vdepth.runs.JobError`) is reported by ``vdepth`` as one line and exit status 2."""
     overrides = [o for group in args.overrides for o in group]
     try:
         results = run_ablation(args.out, data=args.data, config=args.config, overrides=overrides,
                                budget_minutes=args.budget_minutes, variants=args.variants,
-                               post_process=args.post_process, command=command_line())
-    except JobError as e:
-        print(f"vdepth ablate: {e}", file=sys.stderr)
-        return 2
+                               post_process=args.post_process, command=command_line(), overwrite=args.overwrite)
     except (Interrupted, KeyboardInterrupt) as e:
         print(f"vdepth ablate: interrupted ({e or 'KeyboardInterrupt'}); run the same command again to resume",
               file=sys.stderr)

@@ -24,8 +24,8 @@ from pathlib import Path
 
 from .inference import DEFAULT_POST_PROCESS, POST_PROCESS_MODES
 from .runs import (Interrupted, JobError, choose_data, command_line, config_fingerprint, data_root, eval_device,
-                   evaluation_drives, fmt, hardware, load_job_config, train_within_budget, verdict, write_json_atomic,
-                   write_text_atomic)
+                   evaluation_drives, fmt, hardware, load_job_config, start_run_folder, train_within_budget, verdict,
+                   write_json_atomic, write_text_atomic)
 
 __all__ = ["folds", "run_crossval", "write_crossval", "add_cli_arguments", "run_cli"]
 
@@ -127,8 +127,9 @@ def write_crossval(out: Path, results: dict, settings: dict) -> str:
 def run_crossval(out_dir: str | None = None, data: str = "auto", config: str | None = None,
                  overrides: list[str] | None = None, budget_minutes: float | None = None,
                  drives: list[str] | None = None, extra: list[str] | None = None,
-                 post_process: str = DEFAULT_POST_PROCESS, command: str | None = None) -> dict:
+                 post_process: str = DEFAULT_POST_PROCESS, command: str | None = None, overwrite: bool = False) -> dict:
     """Train and score every fold in ``out_dir`` (default ``runs/crossval``); returns ``{test drive: result}``.
+    A rerun resumes; ``overwrite`` deletes the previous run first (:func:`vdepth.runs.start_run_folder`).
 
     ``drives``: the stereo drives to rotate (default: the preset's training drives and its evaluation
     drives with a right camera); ``extra``: drives scored by every fold and never trained on (default:
@@ -141,6 +142,9 @@ def run_crossval(out_dir: str | None = None, data: str = "auto", config: str | N
     out = Path(out_dir or "runs/crossval")
     base = load_job_config(config_path, kind, list(overrides or []), out / "base", budget_minutes)
     root, eval_names = evaluation_drives(base)
+    if kind == "synthetic" and not Path(root).is_dir():  # crossval rotates the drives of a world that exists
+        raise JobError(f"--data synthetic: {root} holds no synthetic world; write one first (vdepth prepare synthetic "
+                       f"DIR) and pass --set data.synthetic_dir=DIR, or use --data kitti")
     found = {d.name: d for d in find_drives(root)}
     names = lambda xs: [x.strip("/").split("/")[-1] for x in xs]  # noqa: E731
     if drives is None:
@@ -163,12 +167,15 @@ def run_crossval(out_dir: str | None = None, data: str = "auto", config: str | N
                 else f"{base.optim.time_budget_s / 60:.1f} min of training per fold",
                 "data_label": "the synthetic world" if kind == "synthetic" else "the real KITTI subset",
                 "hardware": hardware(str(eval_device(base)))}
-    out.mkdir(parents=True, exist_ok=True)
-    results: dict[str, dict] = {}
+    fold_cfgs = {}
     for test, train in folds(drives):
         sets = list(overrides or []) + [f"data.train_drives={json.dumps(train)}", f"data.eval_drives={json.dumps([test, *extra])}",
                                         "data.val_drives=[]"]
-        cfg = load_job_config(config_path, kind, sets, out / f"test_{test}", budget_minutes)
+        fold_cfgs[test] = (train, load_job_config(config_path, kind, sets, out / f"test_{test}", budget_minutes))
+    start_run_folder(out, [cfg for _, cfg in fold_cfgs.values()], overwrite)  # after every check
+    out.mkdir(parents=True, exist_ok=True)
+    results: dict[str, dict] = {}
+    for test, (train, cfg) in fold_cfgs.items():
         key = json.loads(json.dumps({"config": config_fingerprint(cfg), "budget_s": cfg.optim.time_budget_s,
                                      "post_process": post_process}, default=str))
         path = out / f"test_{test}" / RESULT_FILE
@@ -195,6 +202,8 @@ def add_cli_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--budget-minutes", type=float, default=None,
                         help="training budget of EACH fold in minutes (default: the config's optim.time_budget_s)")
     parser.add_argument("--out", default=None, help="output folder (default runs/crossval); rerun to resume")
+    parser.add_argument("--overwrite", action="store_true",
+                        help="delete the previous run in --out and start afresh (default: a rerun resumes it)")
     parser.add_argument("--drives", nargs="+", default=None,
                         help="stereo drives to rotate (default: the preset's training drives and its evaluation drives with a right camera)")
     parser.add_argument("--extra", nargs="*", default=None,
@@ -206,15 +215,13 @@ def add_cli_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run_cli(args: argparse.Namespace) -> int:
-    """``vdepth crossval``: 0 when the table is written, 2 on bad input, 130 on SIGINT and 143 on SIGTERM (rerun to resume)."""
+    """``vdepth crossval``: 0 when the table is written, 130 on SIGINT and 143 on SIGTERM (rerun to resume);
+    bad input (a :class:`~vdepth.runs.JobError`) is reported by ``vdepth`` as one line and exit status 2."""
     overrides = [o for group in args.overrides for o in group]
     try:
         results = run_crossval(args.out, data=args.data, config=args.config, overrides=overrides,
                                budget_minutes=args.budget_minutes, drives=args.drives, extra=args.extra,
-                               post_process=args.post_process, command=command_line())
-    except JobError as e:
-        print(f"vdepth crossval: {e}", file=sys.stderr)
-        return 2
+                               post_process=args.post_process, command=command_line(), overwrite=args.overwrite)
     except (Interrupted, KeyboardInterrupt) as e:
         print(f"vdepth crossval: interrupted ({e or 'KeyboardInterrupt'}); run the same command again to resume",
               file=sys.stderr)

@@ -42,7 +42,7 @@ from .demo_eval import EVALUATION_PROTOCOL, evaluate_run
 from .demo_report import TARGETS, write_report
 from .inference import DEFAULT_POST_PROCESS, POST_PROCESS_MODES
 from .runs import (MEMORY_LIMIT_MB, Interrupted, JobError, StageState, choose_data, command_line, config_fingerprint,
-                   data_root, eval_device, evaluation_drives, hardware, peak_rss_mb,
+                   data_root, eval_device, evaluation_drives, hardware, peak_rss_mb, start_run_folder,
                    train_within_budget, write_json_atomic)
 
 __all__ = ["TARGETS", "run_demo", "prepare_data", "make_figures", "write_report", "add_cli_arguments", "run_cli"]
@@ -197,8 +197,11 @@ def make_figures(cfg, evaluation: dict, train_rec: dict, out: Path, n_examples: 
 def run_demo(out_dir: str | os.PathLike = "runs/demo", data: str = "auto", config: str | None = None,
              overrides: list[str] | None = None, budget_minutes: float | None = None,
              post_process: str = DEFAULT_POST_PROCESS, checkpoint: str = "last", n_examples: int = 3,
-             command: str | None = None) -> dict:
+             command: str | None = None, overwrite: bool = False) -> dict:
     """Run (or finish) the demo in ``out_dir``; returns the results written to ``results.json``.
+
+    A rerun resumes; ``overwrite`` deletes the previous run in ``out_dir`` first and starts afresh
+    (:func:`vdepth.runs.start_run_folder`, after the arguments and the config are checked).
 
     Raises :class:`vdepth.runs.JobError` for bad input (a clear message) and
     :class:`vdepth.runs.Interrupted` when training was stopped by a signal (rerun to resume).
@@ -208,10 +211,13 @@ def run_demo(out_dir: str | os.PathLike = "runs/demo", data: str = "auto", confi
         raise JobError(f"--post-process: expected one of {POST_PROCESS_MODES}, got {post_process!r}")
     if checkpoint not in ("last", "best"):
         raise JobError(f"--checkpoint: expected last or best, got {checkpoint!r}")
+    if isinstance(n_examples, bool) or not isinstance(n_examples, int) or n_examples < 1:
+        raise JobError(f"--examples: expected a number of frames >= 1 for the depth figure, got {n_examples!r}")
     overrides = list(overrides or [])
     out = Path(out_dir)
     kind, config_path = choose_data(data, config)
     cfg = load_config_for(out, config_path, kind, overrides, budget_minutes)
+    start_run_folder(out, [cfg], overwrite)  # a folder of another config fails before anything is written
     out.mkdir(parents=True, exist_ok=True)
     state = StageState(out)
     invocation = {"started": datetime.datetime.now().isoformat(timespec="seconds"), "command": command,
@@ -293,6 +299,8 @@ def load_config_for(out: Path, config_path: Path, kind: str, overrides: list[str
 def add_cli_arguments(parser: argparse.ArgumentParser) -> None:
     """Arguments of ``vdepth demo``."""
     parser.add_argument("--out", default="runs/demo", help="output folder (default runs/demo); rerun to resume")
+    parser.add_argument("--overwrite", action="store_true",
+                        help="delete the previous run in --out and start afresh (default: a rerun resumes it)")
     parser.add_argument("--budget-minutes", type=float, default=None,
                         help="training budget in minutes (default: the preset's optim.time_budget_s); a larger "
                              "budget on a finished demo continues its training")
@@ -308,19 +316,18 @@ def add_cli_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--checkpoint", choices=["last", "best"], default="last",
                         help="evaluate last.pt (default) or best.pt (chosen on the validation metric: on the KITTI "
                              "preset the held-out end of the training drives, never an evaluation drive)")
-    parser.add_argument("--examples", type=int, default=3, help="frames shown in the depth figure (default 3)")
+    parser.add_argument("--examples", type=int, default=3, help="frames shown in the depth figure (>= 1, default 3)")
 
 
 def run_cli(args: argparse.Namespace) -> int:
-    """``vdepth demo``: 0 when the report is written, 2 on bad input, 130 when interrupted (rerun to resume)."""
+    """``vdepth demo``: 0 when the report is written, 130 when interrupted (rerun to resume); bad input
+    (a :class:`~vdepth.runs.JobError`) is reported by ``vdepth`` as one line and exit status 2."""
     overrides = [o for group in args.overrides for o in group]
     try:
         results = run_demo(args.out, data=args.data, config=args.config, overrides=overrides,
                            budget_minutes=args.budget_minutes, post_process=args.post_process,
-                           checkpoint=args.checkpoint, n_examples=args.examples, command=command_line())
-    except JobError as e:
-        print(f"vdepth demo: {e}", file=sys.stderr)
-        return 2
+                           checkpoint=args.checkpoint, n_examples=args.examples, command=command_line(),
+                           overwrite=args.overwrite)
     except (Interrupted, KeyboardInterrupt) as e:
         print(f"vdepth demo: interrupted ({e or 'KeyboardInterrupt'}); run the same command again to resume",
               file=sys.stderr)

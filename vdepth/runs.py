@@ -19,16 +19,18 @@ import os
 import platform
 import resource
 import shlex
+import shutil
 import sys
 import time
 from pathlib import Path
 from typing import Any
 
-from .errors import VdepthError
+from .errors import OutputError, VdepthError, writable_folder
 
 __all__ = [
     "PRESETS", "JobError", "Interrupted", "configs_dir", "choose_data", "load_job_config", "evaluation_drives",
-    "data_root", "config_fingerprint", "train_within_budget", "StageState", "hardware", "peak_rss_mb", "write_text_atomic",
+    "data_root", "config_fingerprint", "train_within_budget", "check_resumable", "start_run_folder", "clear_run_folder",
+    "RUN_MARKERS", "StageState", "hardware", "peak_rss_mb", "write_text_atomic",
     "write_json_atomic", "command_line", "beats", "verdict", "LEVEL_RELATIVE", "fmt", "eval_device", "evaluate_checkpoint",
 ]
 
@@ -153,8 +155,8 @@ def load_job_config(config_path: str | os.PathLike, kind: str, overrides: list[s
 
     sets = list(overrides) + [f"runtime.out_dir={out_dir}"]
     if budget_minutes is not None:
-        if not budget_minutes > 0:
-            raise JobError(f"--budget-minutes: expected a positive number of minutes, got {budget_minutes}")
+        if not 0 < budget_minutes < float("inf"):
+            raise JobError(f"--budget-minutes: expected a positive number of minutes (finite), got {budget_minutes}")
         sets.append(f"optim.time_budget_s={60.0 * float(budget_minutes)}")
     try:
         cfg = load_config(config_path, sets)
@@ -222,6 +224,41 @@ def _differences(a: dict, b: dict, prefix: str = "") -> list[str]:
     return out
 
 
+def check_resumable(cfg) -> dict | None:
+    """The checkpoint ``last.pt`` in ``cfg.runtime.out_dir`` (None when there is none) after checking that it
+    was trained with ``cfg`` (up to the budget): a :class:`JobError` naming the fields that differ, the
+    step it holds and ``--overwrite`` otherwise."""
+    from .checkpoint import load_checkpoint
+    from .config import config_from_dict
+
+    last = Path(cfg.runtime.out_dir) / "last.pt"
+    if not last.is_file():
+        return None
+    ckpt = load_checkpoint(last)
+    saved = config_fingerprint(config_from_dict(ckpt["config"], source=f"{last} (config)"))
+    fingerprint = config_fingerprint(cfg)
+    if saved != fingerprint:
+        diff = _differences(saved, fingerprint)
+        raise JobError(f"{last} was trained with another config ({'; '.join(diff[:6])}) and holds step "
+                       f"{int(ckpt.get('step', 0))}; rerun with --overwrite to start afresh (it deletes the "
+                       f"previous run), or use another output folder")
+    return ckpt
+
+
+def start_run_folder(out: str | os.PathLike, cfgs, overwrite: bool) -> None:
+    """Before a job writes into ``out``: with ``overwrite`` the previous run goes (:func:`clear_run_folder`);
+    without, each of ``cfgs`` (the job's trainings) must be resumable (:func:`check_resumable`): a folder of
+    another config fails at once, not after the first of several trainings."""
+    if overwrite:
+        clear_run_folder(out)
+        return
+    problem = writable_folder(out)
+    if problem:
+        raise OutputError(problem)
+    for cfg in cfgs:
+        check_resumable(cfg)
+
+
 def train_within_budget(cfg) -> dict:
     """Train ``cfg`` (:func:`vdepth.train.fit`) to its end or its ``optim.time_budget_s`` in total.
 
@@ -234,8 +271,6 @@ def train_within_budget(cfg) -> dict:
     ``final_metrics`` (fit's last validation), ``checkpoints``, ``log_path``, ``budget_s``,
     ``resumed_from_step``, ``skipped`` (True when nothing was trained in this call).
     """
-    from .checkpoint import load_checkpoint
-    from .config import config_from_dict
     from .train import NonFiniteLossError, fit  # looked up at call time: tests replace train.fit
 
     out = Path(cfg.runtime.out_dir)
@@ -248,12 +283,7 @@ def train_within_budget(cfg) -> dict:
             return {**rec, "skipped": True}
     run_cfg, resume, resumed_from, spent = cfg, None, 0, 0.0
     if last.is_file():
-        ckpt = load_checkpoint(last)
-        saved = config_fingerprint(config_from_dict(ckpt["config"], source=f"{last} (config)"))
-        if saved != fingerprint:
-            diff = _differences(saved, fingerprint)
-            raise JobError(f"{last} was trained with another config ({'; '.join(diff[:6])}) and holds step "
-                           f"{int(ckpt.get('step', 0))}; use another output folder or delete {out}")
+        ckpt = check_resumable(cfg)
         resumed_from, spent = int(ckpt["step"]), float(ckpt.get("elapsed_s", 0.0))
         prev_status = json.loads(record_path.read_text()).get("status") if record_path.is_file() else None
         del ckpt
@@ -295,6 +325,40 @@ def _last_val(log_path: Path) -> dict:
         return {}
     vals = [json.loads(ln) for ln in log_path.read_text().splitlines() if '"val"' in ln]
     return {k: v for k, v in vals[-1].items() if k not in ("kind", "step", "epoch", "seconds")} if vals else {}
+
+
+# A folder holding one of these (or a sub-folder that does) holds a run: only such a folder goes with --overwrite
+RUN_MARKERS = ("state.json", "results.json", "ablation.json", "crossval.json", FIT_RECORD, "last.pt", "best.pt",
+               "train_log.jsonl", "ablation_result.json", "fold_result.json")
+
+
+def _holds_a_run(folder: Path) -> bool:
+    return any((folder / m).is_file() for m in RUN_MARKERS) or any(
+        (sub / m).is_file() for sub in folder.iterdir() if sub.is_dir() for m in RUN_MARKERS)
+
+
+def clear_run_folder(out: str | os.PathLike) -> None:
+    """``--overwrite``: the previous run in ``out`` is renamed aside (atomic: ``out`` never holds half of it),
+    an empty ``out`` made and the old one deleted; a missing or empty ``out`` stays. An
+    :class:`~vdepth.errors.OutputError` refuses a folder without :data:`RUN_MARKERS` (a user's folder,
+    not a run), the current folder, one above it and the home folder."""
+    out = Path(out)
+    problem = writable_folder(out)
+    if problem:
+        raise OutputError(problem)
+    if not out.is_dir() or not any(out.iterdir()):
+        return
+    here, target = Path.cwd().resolve(), out.resolve()
+    if target == here or target in here.parents or target == Path.home().resolve():
+        raise OutputError(f"--overwrite: {out} is the current folder, one above it or the home folder; "
+                          f"not deleting it: choose another --out")
+    if not _holds_a_run(out):
+        raise OutputError(f"--overwrite: {out} holds no vdepth run (none of {', '.join(RUN_MARKERS[:4])}, ... in it "
+                          f"or its sub-folders); not deleting it: choose another --out")
+    aside = target.with_name(f".{target.name}.overwritten.{os.getpid()}")
+    os.replace(target, aside)
+    target.mkdir()
+    shutil.rmtree(aside)
 
 
 # --------------------------------------------------------------------------------------------
