@@ -158,7 +158,9 @@ def test_export_cli_graph_and_outputs(tmp_path, checkpoint, onnx_libs, capsys):
     assert "missing.pt" in capsys.readouterr().err
 
 
-def test_predict_onnxruntime_backend_equals_torch(tmp_path, checkpoint, onnx_libs):
+def test_predict_onnxruntime_backend_equals_torch(tmp_path, checkpoint, onnx_libs, monkeypatch):
+    import tempfile
+
     import cv2
 
     from vdepth import cli, export
@@ -168,7 +170,10 @@ def test_predict_onnxruntime_backend_equals_torch(tmp_path, checkpoint, onnx_lib
     common = ["predict", str(img), "--checkpoint", str(checkpoint), "--focal", "60", "--baseline", "0.5",
               "--post-process", "swapped", "--device", "cpu"]  # the flip pair: a batch of 2
     assert cli.main([*common, "--out", str(tmp_path / "torch")]) == 0
+    (tmp_path / "tmp").mkdir()
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp_path / "tmp"))
     assert cli.main([*common, "--out", str(tmp_path / "ort"), "--backend", "onnxruntime"]) == 0
+    assert not list((tmp_path / "tmp").iterdir())  # the export made for the run is not left behind
     ref, got = np.load(tmp_path / "torch" / "frame_depth.npy"), np.load(tmp_path / "ort" / "frame_depth.npy")
     assert got.shape == (40, 110) and np.allclose(got, ref, rtol=1e-4)
     # --onnx: a file from vdepth export; one of another size is refused with both sizes named

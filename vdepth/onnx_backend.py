@@ -83,11 +83,12 @@ def onnx_depth_net(depth_net: nn.Module, height: int, width: int, onnx_path=None
     """The ONNX Runtime backend for ``depth_net``: ``onnx_path`` when given (its size must be
     ``height x width``), else ``depth_net`` exported now into a temporary folder (``vdepth.export``)."""
     _ort()
-    if onnx_path is None:
+    if onnx_path is None:  # exported into a temporary folder, removed once the session has read the file
         from .export import export_onnx
 
-        onnx_path = Path(tempfile.mkdtemp(prefix="vdepth_onnx_")) / "depth.onnx"
-        export_onnx(depth_net.cpu(), onnx_path, height, width)
+        with tempfile.TemporaryDirectory(prefix="vdepth_onnx_") as tmp:
+            export_onnx(depth_net.cpu(), Path(tmp) / "depth.onnx", height, width)
+            return OnnxDepthNet(Path(tmp) / "depth.onnx", threads)
     net = OnnxDepthNet(onnx_path, threads)
     if (net.height, net.width) != (int(height), int(width)):
         raise InputError(f"{onnx_path}: exported for {net.height} x {net.width} input, but the run uses {height} x {width} "
