@@ -46,6 +46,14 @@ def one_line_error(err: str, command: str, *needles: str) -> None:
         assert n in last, (n, last)
 
 
+def messages(err: str) -> list[str]:
+    """stderr's lines without tqdm's progress bars (``predict:  0%|...``, redrawn after ``\\r``)."""
+    import re
+
+    parts = [p.strip() for line in err.splitlines() for p in line.split("\r")]
+    return [p for p in parts if p and not re.match(r"^[\w ]+:\s+\d+%\|", p)]
+
+
 def digest(folder: Path) -> dict[str, str]:
     """``{relative path: sha1}`` of every file under ``folder``."""
     return {str(p.relative_to(folder)): hashlib.sha1(p.read_bytes()).hexdigest()
@@ -571,3 +579,266 @@ def test_sigterm_to_the_process_group_leaves_no_temporary_file_from_worker_proce
     _, err = proc.communicate(timeout=120)
     assert proc.returncode == 143, err.decode()
     assert no_temporary_files(out)
+
+
+# ----------------------------------------------------------------------------- --debug for predict and evaluate
+
+@pytest.mark.parametrize("command, args, needle", [
+    ("predict", ["IMG", "--checkpoint", "CKPT", "--out", "OUT", "--focal", "0"], "--focal"),
+    ("predict", ["IMG", "--checkpoint", "NONE", "--out", "OUT"], "none.pt"),
+    ("evaluate", ["--checkpoint", "NONE", "--data", "KITTI"], "none.pt"),
+    ("evaluate", ["--checkpoint", "CKPT", "--data", "KITTI", "--drives", "nope"], "'nope' not found"),
+])
+def test_debug_shows_the_traceback_of_predict_and_evaluate(capsys, tmp_path, old_checkpoint, kitti, command, args,
+                                                          needle):
+    args = [{"IMG": str(write_image(tmp_path / "f.png")), "CKPT": str(old_checkpoint), "NONE": str(tmp_path / "none.pt"),
+             "OUT": str(tmp_path / "o"), "KITTI": str(kitti)}.get(a, a) for a in args]
+    rc, _, err = vdepth(capsys, command, *args)
+    assert rc == 2
+    one_line_error(err, command, needle)
+    assert len(messages(err)) == 1, err
+    rc, _, err = vdepth(capsys, "--debug", command, *args)
+    assert rc == 2 and "Traceback" in err
+    assert err.strip().splitlines()[-1].startswith(f"vdepth {command}: ") and needle in err.strip().splitlines()[-1]
+    assert not (tmp_path / "o").exists()
+
+
+@pytest.mark.parametrize("command, target", [("predict", "predict_path"), ("evaluate", "evaluate_drives")])
+def test_a_bug_in_predict_or_evaluate_keeps_its_traceback(capsys, tmp_path, trained, kitti, monkeypatch, command,
+                                                          target):
+    """A plain ValueError from inside (not one of the project's errors) is a bug: not turned into one line."""
+    import importlib
+
+    def broken(*a, **k):
+        raise ValueError("a bug")
+
+    monkeypatch.setattr(importlib.import_module(f"vdepth.{command}"), target, broken)
+    args = ([str(write_image(tmp_path / "f.png")), "--out", str(tmp_path / "o")] if command == "predict"
+            else ["--data", str(kitti)])
+    with pytest.raises(ValueError, match="a bug"):
+        cli.main([command, "--checkpoint", str(trained / "last.pt"), "--device", "cpu", *args])
+
+
+# ----------------------------------------------------------------------------- --overwrite: demo, ablate, crossval
+
+SYNTHETIC_TINY = ["data.synthetic_drives=2", "data.val_drives=[]", "data.synthetic_frames=8", "data.synthetic_height=64",
+                  "data.synthetic_width=128", "data.height=64", "data.width=128", "model.base_channels=4",
+                  "optim.max_steps=2", "optim.batch_size=2", "runtime.progress=false", "runtime.num_threads=1",
+                  "runtime.val_at_start=false"]
+KITTI_TINY = ["data.height=64", "data.width=128", "model.base_channels=4", "optim.max_steps=2", "optim.batch_size=2",
+              "data.holdout_frames=4", "runtime.progress=false", "runtime.num_threads=1", "runtime.val_at_start=false",
+              "data.augment=false", "loss.hint_weight=0"]
+
+
+@pytest.fixture()
+def no_training(monkeypatch):
+    """Bad input must fail before any data is written or any training starts: if it did not, fail at once
+    (and not minutes later, after a real demo)."""
+    from vdepth import demo, synthetic, train
+    from vdepth.synthetic import cli as synthetic_cli
+
+    for module, name in ((train, "fit"), (demo, "prepare_data"), (synthetic, "make_world"),
+                         (synthetic_cli, "make_world")):
+        monkeypatch.setattr(module, name, lambda *a, _name=name, **k: pytest.fail(f"{_name} was called"))
+
+
+class FitCalled(Exception):
+    """Raised by the stand-in for ``train.fit``: the job got as far as training (no real training in these tests)."""
+
+
+def _old_run(folder: Path, cfg, step: int = 5) -> None:
+    """A run of ``cfg`` at ``step`` in ``folder``, as train_within_budget leaves it (last.pt, log, marker)."""
+    import dataclasses
+
+    folder.mkdir(parents=True, exist_ok=True)
+    torch.save({"config": dataclasses.asdict(cfg), "depth_net": {}, "step": step, "epoch": 1, "elapsed_s": 3.0},
+               folder / "last.pt")
+    (folder / "train_log.jsonl").write_text('{"kind": "train", "step": %d}\n' % step)
+
+
+def _job(command: str, out: Path, kitti_root: Path, monkeypatch) -> tuple[list[str], Path, object]:
+    """``(argv, the folder its first training writes to, that training's config with another base_channels)``."""
+    import json
+
+    from vdepth import demo, runs
+
+    configs = REPO / "configs"
+    if command == "crossval":
+        monkeypatch.setenv("VDEPTH_KITTI_ROOT", str(kitti_root))
+        d01, d09 = f"{DATE}_drive_0001_sync", f"{DATE}_drive_0009_sync"
+        sets = KITTI_TINY + [f"data.train_drives={json.dumps([d09])}", f"data.eval_drives={json.dumps([d01])}",
+                             "data.val_drives=[]"]
+        folder = out / f"test_{d01}"
+        cfg = runs.load_job_config(configs / "kitti_subset_cpu.toml", "kitti", sets + ["model.base_channels=8"], folder)
+        return ["crossval", "--data", "kitti", "--out", str(out), "--set", *KITTI_TINY], folder, cfg
+    monkeypatch.delenv("VDEPTH_KITTI_ROOT", raising=False)
+    folder = out / ("train" if command == "demo" else "full")
+    cfg = runs.load_job_config(configs / "synthetic_cpu.toml", "synthetic", SYNTHETIC_TINY + ["model.base_channels=8"],
+                               folder, synthetic_dir=out / "synthetic_world")
+    monkeypatch.setattr(demo, "prepare_data", lambda cfg, kind: {"kind": kind})  # no world: training is never reached
+    extra = ["--variants", "full"] if command == "ablate" else []
+    return [command, "--data", "synthetic", "--out", str(out), *extra, "--set", *SYNTHETIC_TINY], folder, cfg
+
+
+@pytest.fixture(scope="module")
+def two_stereo_drives(tmp_path_factory) -> Path:
+    return make_tiny_kitti(tmp_path_factory.mktemp("kitti2"), drives=("0001", "0009"), n_frames=10, height=64, width=160)
+
+
+@pytest.mark.parametrize("command", ["demo", "ablate", "crossval"])
+def test_a_folder_of_another_config_is_refused_naming_its_step_and_overwrite(capsys, tmp_path, monkeypatch,
+                                                                            two_stereo_drives, command):
+    from vdepth import train
+
+    out = tmp_path / "R"
+    argv, folder, other = _job(command, out, two_stereo_drives, monkeypatch)
+    _old_run(folder, other, step=5)
+    before = digest(out)
+    monkeypatch.setattr(train, "fit", lambda *a, **k: pytest.fail("a folder of another config was trained in"))
+    rc, _, err = vdepth(capsys, *argv)
+    assert rc == 2
+    one_line_error(err, command, "another config", "model.base_channels (8 there, 4 now)", "holds step 5",
+                   "--overwrite")
+    assert len(messages(err)) == 1, err
+    assert digest(out) == before  # nothing of the old run was touched, nothing was added
+
+
+@pytest.mark.parametrize("command", ["demo", "ablate", "crossval"])
+def test_overwrite_deletes_the_previous_run_and_starts_afresh(capsys, tmp_path, monkeypatch, two_stereo_drives,
+                                                             command):
+    from vdepth import train
+
+    out = tmp_path / "R"
+    argv, folder, other = _job(command, out, two_stereo_drives, monkeypatch)
+    _old_run(folder, other, step=5)
+    (out / "state.json").write_text('{"stages": {}, "invocations": []}')
+    (out / "stale_report.md").write_text("the old run's report")
+    seen = []
+
+    def fit_spy(cfg, resume=None, **kw):
+        seen.append((Path(cfg.runtime.out_dir), resume, sorted(p.name for p in Path(cfg.runtime.out_dir).glob("*"))))
+        raise FitCalled
+
+    monkeypatch.setattr(train, "fit", fit_spy)
+    with pytest.raises(FitCalled):
+        cli.main([*argv, "--overwrite"])
+    capsys.readouterr()
+    (where, resume, files), = seen[:1]
+    assert where == folder and resume is None and "last.pt" not in files  # afresh: no checkpoint to resume
+    assert not (out / "stale_report.md").exists() and out.is_dir()
+    assert not [p for p in out.parent.iterdir() if p.name.startswith(".")]  # the old folder, moved aside, is gone
+
+
+def test_overwrite_refuses_a_folder_that_holds_no_run(capsys, tmp_path, monkeypatch, no_training):
+    monkeypatch.delenv("VDEPTH_KITTI_ROOT", raising=False)
+    mine = tmp_path / "my_photos"
+    mine.mkdir()
+    (mine / "holiday.jpg").write_bytes(b"precious")
+    rc, _, err = vdepth(capsys, "demo", "--data", "synthetic", "--out", mine, "--overwrite", "--set", *SYNTHETIC_TINY)
+    assert rc == 2
+    one_line_error(err, "demo", str(mine), "holds no vdepth run", "not deleting")
+    assert (mine / "holiday.jpg").read_bytes() == b"precious" and sorted(os.listdir(mine)) == ["holiday.jpg"]
+
+
+def test_overwrite_refuses_the_current_folder(capsys, tmp_path, monkeypatch, no_training):
+    monkeypatch.delenv("VDEPTH_KITTI_ROOT", raising=False)
+    (tmp_path / "state.json").write_text("{}")
+    monkeypatch.chdir(tmp_path)
+    rc, _, err = vdepth(capsys, "ablate", "--data", "synthetic", "--out", ".", "--overwrite", "--variants", "full",
+                        "--set", *SYNTHETIC_TINY)
+    assert rc == 2
+    one_line_error(err, "ablate", "current folder", "not deleting")
+    assert (tmp_path / "state.json").read_text() == "{}"
+
+
+@pytest.mark.parametrize("examples", ["0", "-1"])
+def test_demo_examples_must_be_positive(capsys, tmp_path, monkeypatch, no_training, examples):
+    """``--examples`` is the number of frames in the depth figure the report shows: there is always one."""
+    monkeypatch.delenv("VDEPTH_KITTI_ROOT", raising=False)
+    rc, _, err = vdepth(capsys, "demo", "--data", "synthetic", "--out", tmp_path / "o", "--examples", examples)
+    assert rc == 2
+    one_line_error(err, "demo", "--examples", f"got {examples}")
+    assert not (tmp_path / "o").exists()
+
+
+# ----------------------------------------------------------------------------- more bad inputs, every command
+
+@pytest.mark.parametrize("args, needle", [
+    (["export", "--checkpoint", "CKPT", "--out", "T/e.onnx", "--opset", "3"], "--opset"),
+    (["export", "--checkpoint", "CKPT", "--out", "T/e.onnx", "--opset", "99"], "--opset"),
+    (["export", "--checkpoint", "CKPT", "--out", "T"], "is a folder"),
+    (["export", "--checkpoint", "CKPT", "--out", "T/FILE/e.onnx"], "FILE is a file"),
+    (["export", "--checkpoint", "T", "--out", "T/e.onnx"], "is a folder; name the .pt file"),
+    (["predict", "IMG", "--checkpoint", "CKPT", "--out", "T/o", "--backend", "onnxruntime", "--onnx", "T/none.onnx"],
+     "none.onnx: ONNX file not found"),
+    (["predict", "IMG", "--checkpoint", "CKPT", "--out", "T/o", "--backend", "onnxruntime", "--onnx", "T/FILE"],
+     "FILE: not a loadable ONNX model"),
+    (["predict", "IMG", "--checkpoint", "CKPT", "--out", "T/o", "--onnx", "T/none.onnx"], "--onnx: applies to"),
+    (["predict", "T/empty.png", "--checkpoint", "CKPT", "--out", "T/o", "--no-depth"], "empty.png: empty file"),
+    (["predict", "IMG", "--checkpoint", "CKPT", "--out", "T/o", "--vmax", "inf"], "--vmax"),
+    (["evaluate", "--checkpoint", "CKPT", "--data", "KITTI", "--out", "T/FILE/m.json"], "FILE is a file"),
+    (["evaluate", "--checkpoint", "CKPT", "--data", "KITTI", "--out", "T"], "--out: "),
+    (["evaluate", "--checkpoint", "CKPT", "--data", "T/FILE"], "FILE: KITTI root folder not found"),
+    (["demo", "--data", "synthetic", "--out", "T/o", "--budget-minutes", "inf"], "--budget-minutes"),
+    (["demo", "--data", "synthetic", "--out", "T/o", "--budget-minutes", "nan"], "--budget-minutes"),
+    (["ablate", "--data", "synthetic", "--out", "T/o", "--budget-minutes", "-2"], "--budget-minutes"),
+    (["crossval", "--data", "synthetic", "--out", "T/o", "--budget-minutes", "0"], "--budget-minutes"),
+    (["crossval", "--data", "synthetic", "--out", "T/o"], "holds no synthetic world"),
+    (["prepare", "synthetic", "T/o", "--drives", "0"], "--drives"),
+    (["prepare", "synthetic", "T/o", "--frames", "0"], "--frames"),
+    (["prepare", "synthetic", "T/o", "--height", "1"], "--height"),
+    (["prepare", "synthetic", "T/o", "--blur-px", "nan"], "--blur-px"),
+])
+def test_more_bad_inputs_are_one_line_and_write_nothing(capsys, tmp_path, monkeypatch, no_training, old_checkpoint,
+                                                        kitti, args, needle):
+    monkeypatch.delenv("VDEPTH_KITTI_ROOT", raising=False)
+    (tmp_path / "FILE").write_text("not a folder, not a model")
+    (tmp_path / "empty.png").write_bytes(b"")
+    img = write_image(tmp_path / "in" / "f.png")
+    before = sorted(os.listdir(tmp_path))
+
+    def place(a: str) -> str:
+        a = {"CKPT": str(old_checkpoint), "IMG": str(img), "KITTI": str(kitti)}.get(a, a)
+        return str(tmp_path) + a[1:] if a == "T" or a.startswith("T/") else a
+
+    args = [place(a) for a in args]
+    rc, _, err = vdepth(capsys, *args)
+    assert rc == 2
+    one_line_error(err, args[0], place(needle) if needle.startswith("T/") else needle)
+    assert len(messages(err)) == 1, err
+    assert sorted(os.listdir(tmp_path)) == before and (tmp_path / "FILE").read_text() == "not a folder, not a model"
+
+
+def test_evaluate_names_the_frame_of_a_non_finite_disparity(tmp_path):
+    from tiny_kitti import add_velodyne
+
+    from vdepth.errors import CheckpointError
+    from vdepth.evaluate import evaluate_drives
+    from vdepth.nets import DepthOutput
+
+    class NanNet(torch.nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.w = torch.nn.Parameter(torch.zeros(1))
+
+        def forward(self, img):
+            d = torch.full((img.shape[0], 1, *img.shape[-2:]), float("nan"))
+            return DepthOutput([d], [d])
+
+    root = make_tiny_kitti(tmp_path / "k", drives=("0001",), height=24, width=40)
+    add_velodyne(root / DATE / DRIVE, [2])
+    with pytest.raises(CheckpointError, match=rf"{DRIVE} frame 0000000002: the network's disparity is not finite"):
+        evaluate_drives(NanNet(), root, height=16, width=32, crop=None, post_process="none")
+
+
+def test_pose_on_a_drive_shorter_than_a_snippet_is_a_data_error(tmp_path):
+    from tiny_kitti import add_odometry_poses
+
+    from vdepth.errors import DataError
+    from vdepth.evaluate import evaluate_pose
+    from vdepth.nets import PoseMaskNet
+
+    root = make_tiny_kitti(tmp_path / "k", drives=("0001",), n_frames=3, height=24, width=40)
+    add_odometry_poses(root / DATE / DRIVE, 3)
+    with pytest.raises(DataError, match=r"no 5-frame snippet in \['2011_09_26_drive_0001_sync'\] \(3 frames\)"):
+        evaluate_pose(PoseMaskNet(n_frames=5), root, height=16, width=32, snippet_length=5)
