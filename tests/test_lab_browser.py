@@ -6,6 +6,11 @@ Skips, saying why, without Chromium and chromedriver (Debian: ``apt-get install 
 chromium-driver``), without selenium (the ``dev`` extra) or without the KITTI subset
 (``VDEPTH_KITTI_ROOT``). JupyterLab serves a copy of the notebook from a temporary folder, on a free
 port of 127.0.0.1 with a token of its own, and is shut down in any case.
+
+"Run All Cells" is done when every prompt in the page is numbered and every code cell of the notebook's
+model has an execution count (``window.jupyterapp``, exposed for the test): the closing cell of asserts
+is collapsed and shows no prompt in the page, so counting prompts alone never reaches the number of
+code cells.
 """
 from __future__ import annotations
 
@@ -32,10 +37,6 @@ REDRAW_S = 60           # the figure redrawn after the slider moved
 
 
 def _missing() -> str | None:
-    # Opt-in until it passes again: since notebook 01's rework, "Run All Cells" leaves prompts unnumbered in
-    # the page within 480 s (seen in CI and by hand); run it with VDEPTH_BROWSER_TEST=1 to work on it.
-    if not os.environ.get("VDEPTH_BROWSER_TEST"):
-        return "opt-in (VDEPTH_BROWSER_TEST=1): it times out on the reworked notebook 01, see the closing note"
     for exe in ("chromium", "chromedriver"):
         if shutil.which(exe) is None:
             return f"{exe} is not installed (Debian: apt-get install chromium chromium-driver)"
@@ -98,7 +99,7 @@ def lab(tmp_path):
     proc = subprocess.Popen(
         [sys.executable, "-m", "jupyterlab", "--no-browser", "--ServerApp.ip=127.0.0.1", f"--ServerApp.port={port}",
          "--ServerApp.port_retries=0", "--allow-root", f"--IdentityProvider.token={token}", f"--ServerApp.root_dir={tmp_path}",
-         "--LabApp.news_url=None", "--LabApp.check_for_updates_class=jupyterlab.NeverCheckForUpdate"],
+         "--LabApp.news_url=None", "--LabApp.expose_app_in_browser=True", "--LabApp.check_for_updates_class=jupyterlab.NeverCheckForUpdate"],
         stdout=log, stderr=subprocess.STDOUT, env=env, start_new_session=True)
     base = f"http://127.0.0.1:{port}"
     try:
@@ -142,6 +143,18 @@ def _figures_of_slider(driver, slider) -> str | None:
         "return srcs.length ? srcs.join(' ') : null;", slider)
 
 
+def _static_figure_above(driver, slider) -> str | None:
+    """The ``src`` of the images of the nearest cell above ``slider``'s that shows one: the figure drawn once
+    at the slider's default (``vdepth.viz.redraw_on_change`` draws nothing until a slider moves)."""
+    return driver.execute_script(
+        "let cell = arguments[0].closest('.jp-Cell');"
+        "while (cell && (cell = cell.previousElementSibling)) {"
+        "  const srcs = Array.from(cell.querySelectorAll('.jp-OutputArea img')).map(i => i.src);"
+        "  if (srcs.length) return srcs.join(' ');"
+        "}"
+        "return null;", slider)
+
+
 def test_notebook_01_runs_and_its_slider_redraws(lab, browser):
     from selenium.webdriver.common.by import By
     from selenium.webdriver.common.keys import Keys
@@ -171,21 +184,29 @@ def test_notebook_01_runs_and_its_slider_redraws(lab, browser):
             "return Array.from(document.querySelectorAll('.jp-OutputArea-output[data-mime-type=\"application/vnd.jupyter.stderr\"]'))"
             ".map(e => e.textContent).filter(t => t.includes('Traceback') || /Error/.test(t.split('\\n')[0]));")
 
-    def all_executed():  # every code cell has a number in its prompt (none queued or running: [*]), or a cell failed
-        p = prompts()
-        return error_shown() or (len(p) == n_cells and all(re.fullmatch(r"\[\s*\d+\s*\]:?", x) for x in p))
+    def execution_counts():  # from the notebook's model: a cell whose input is collapsed shows no prompt in the page
+        return browser.execute_script(
+            "const nb = window.jupyterapp && window.jupyterapp.shell.currentWidget;"
+            "if (!nb || !nb.content || !nb.content.model) return null;"
+            "return Array.from(nb.content.model.cells).filter(c => c.type === 'code').map(c => c.executionCount);")
+
+    def all_executed():  # every shown prompt has a number (none queued or running: [*]), every code cell a count, or a cell failed
+        p, counts = prompts(), execution_counts()
+        return error_shown() or (bool(p) and all(re.fullmatch(r"\[\s*\d+\s*\]:?", x) for x in p)
+                                 and counts is not None and len(counts) == n_cells and all(counts))
 
     try:
         _wait(f"all {n_cells} code cells to run", RUN_ALL_S, all_executed, interval_s=1.0)
     except BaseException:
-        print("prompts:", prompts())
+        print("prompts:", prompts(), "execution counts:", execution_counts())
         raise
     tracebacks = error_shown()
     assert not tracebacks, f"a cell raised: {tracebacks[0][-1500:]}"
     assert "Error displaying widget" not in browser.page_source, "a widget failed to render"
 
     slider = _wait("a rendered slider", REDRAW_S, lambda: browser.find_elements(By.CSS_SELECTOR, ".widget-slider"))[0]
-    before = _wait("the slider's figure", REDRAW_S, lambda: _figures_of_slider(browser, slider))
+    before = _wait("the figure drawn above the slider", REDRAW_S, lambda: _static_figure_above(browser, slider))
+    assert _figures_of_slider(browser, slider) is None, "the slider's figure is drawn twice before it moves"
     handle = slider.find_element(By.CSS_SELECTOR, ".noUi-handle")
     low, high, now = (float(handle.get_attribute(a)) for a in ("aria-valuemin", "aria-valuemax", "aria-valuenow"))
     target = f"{(now + high) / 2:.1f}" if now < high else f"{(now + low) / 2:.1f}"
