@@ -436,6 +436,42 @@ def test_total_reg_is_the_sum_over_scales_of_mask_regularization():
     torch.testing.assert_close(terms["reg"], sum(-torch.log(m).mean() for m in pose.masks))
 
 
+def test_mask_regularization_sum_over_sources_is_n_sources_times_the_mean():
+    for S in (1, 2, 3):
+        masks = rand(2, S, 4, 6, low=0.05, high=1.0)
+        summed = mask_regularization(masks, sources="sum")
+        torch.testing.assert_close(summed, sum(-torch.log(masks[:, s]).mean() for s in range(S)))  # eq. 9/11: sum over s
+        torch.testing.assert_close(summed, S * mask_regularization(masks))
+    with pytest.raises(ValueError, match="sources"):
+        mask_regularization(masks, sources="total")
+
+
+def test_total_mask_reg_sources_sum_scales_reg_by_the_number_of_sources():
+    """mask_reg_sources="sum" (eq. 9/11 as written): L_reg is S = 2 times the default's, nothing else moves,
+    so the paper's lambda_e with "sum" is the library's S x lambda_e with "mean"."""
+    batch, depth, pose = make_inputs()
+    S = batch["srcs"].shape[1]
+    mean = total(batch, depth, pose, LossConfig())
+    summed = total(batch, depth, pose, LossConfig(mask_reg_sources="sum"))
+    assert LossConfig().mask_reg_sources == "mean"
+    torch.testing.assert_close(summed["reg"], S * mean["reg"])
+    assert summed["reg"] > mean["reg"] > 0
+    for k in ("vs", "ap", "lr", "smooth", "syth"):
+        torch.testing.assert_close(summed[k], mean[k])
+    lambda_e = LossConfig().lambda_e
+    torch.testing.assert_close(summed["total"], mean["total"] + lambda_e * (S - 1) * mean["reg"])
+    library = total(batch, depth, pose, LossConfig(lambda_e=S * lambda_e))
+    torch.testing.assert_close(summed["total"], library["total"])
+
+
+def test_mask_reg_sources_rejects_other_values():
+    with pytest.raises(ValueError, match=r"LossConfig.mask_reg_sources: expected 'mean' or 'sum', got 'avg'"):
+        LossConfig(mask_reg_sources="avg")
+    from vdepth.config import ConfigError, load_config
+    with pytest.raises(ConfigError, match=r"\[loss\].*mask_reg_sources.*'mean' or 'sum'"):
+        load_config(None, ["loss.mask_reg_sources=pixels"])
+
+
 def test_total_temporal_off_needs_no_pose_and_gives_zero_vs():
     batch, depth, _ = make_inputs()
     terms = total(batch, depth, None, LossConfig(use_temporal=False))
@@ -655,7 +691,7 @@ def reference_total(batch, depth, pose, cfg):
             mask = None
             if cfg.use_mask and pose.masks is not None:
                 mask = _resize(pose.masks[r], (h, w))
-                t["reg"] = t["reg"] + mask_regularization(pose.masks[r])
+                t["reg"] = t["reg"] + mask_regularization(pose.masks[r], cfg.mask_reg_sources)
             valid = None if tw is None else [_resize(tw, (h, w))] * len(warped)
             t["vs"] = t["vs"] + temporal_photometric(img_l, warped, mask, valid, cfg.ssim_weight)
         dl_r, dr_r = depth.disp_left[r], depth.disp_right[r]
@@ -684,6 +720,7 @@ def _as_dtype(batch, depth, pose, dtype):
     {}, {"scale_mode": "downscale"}, {"ssim_weight": 0.85, "hint_weight": 1.0},
     {"scale_mode": "downscale", "ssim_weight": 0.85, "hint_weight": 1.0, "padding_mode": "zeros", "lr_units": "pixels"},
     {"use_stereo": False}, {"use_temporal": False, "ssim_weight": 0.85}, {"use_mask": False, "smooth_order": 1},
+    {"mask_reg_sources": "sum", "lambda_e": 0.1},
 ])
 def test_total_equals_the_term_by_term_composition(overrides):
     batch, depth, pose = make_inputs(B=2, H=24, W=40)

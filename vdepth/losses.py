@@ -149,12 +149,23 @@ def temporal_photometric(tgt: torch.Tensor, warped_srcs: list[torch.Tensor], mas
     return loss
 
 
-def mask_regularization(masks: torch.Tensor) -> torch.Tensor:
-    """``L_reg = -mean ln M``: cross-entropy of the explainability mask towards 1 (SfMLearner).
+MASK_REG_SOURCES = ("mean", "sum")  # how L_reg combines the S sources (LossConfig.mask_reg_sources)
 
-    Without it, eq. 9 is minimised by ``M = 0`` everywhere (shown in ``03_explainability_masks``).
+
+def mask_regularization(masks: torch.Tensor, sources: str = "mean") -> torch.Tensor:
+    """``L_reg = -ln M`` over the ``B x S x H x W`` masks: cross-entropy towards 1 (SfMLearner).
+
+    Always the mean over pixels (as :func:`temporal_photometric`); over the S sources the ``"mean"``
+    (the library's default) or, with ``sources="sum"``, the sum, as eq. 9 and eq. 11 write it (and as
+    :func:`temporal_photometric` sums eq. 9's sources). With ``"mean"`` a given ``lambda_e`` is
+    S times the paper's for the same mask threshold; with ``"sum"`` the paper's ``lambda_e`` applies
+    as it is. Without it, eq. 9 is minimised by ``M = 0`` everywhere (shown in ``03_explainability_masks``).
     """
-    return -torch.log(masks.clamp(min=1e-6)).mean()
+    if sources not in MASK_REG_SOURCES:
+        raise ValueError(f"mask_regularization: sources must be one of {list(MASK_REG_SOURCES)}, got {sources!r}")
+    check_shape("masks", masks, ("B", "S", "H", "W"))
+    neg_log = -torch.log(masks.clamp(min=1e-6))
+    return neg_log.mean() if sources == "mean" else neg_log.mean(dim=(0, 2, 3)).sum()
 
 
 def _image_gradients(img: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -199,7 +210,7 @@ class LossConfig:
     lambda_a: float = 0.5          # stereo appearance L_ap (eq. 2)
     lambda_c: float = 0.5          # left-right consistency L_lr (eq. 3)
     lambda_s: float = 0.2          # smoothness base weight (eq. 10; sec. IV-A says 0.2)
-    lambda_e: float = 0.2          # mask regularisation L_reg
+    lambda_e: float = 0.2          # mask regularisation L_reg (its convention: mask_reg_sources)
     smooth_scale_rule: str = "constant"  # "constant": lambda_s at every scale; "inverse": lambda_s / 2^r (sec. III-C's 0.1/r)
     smooth_order: int = 2          # 2: the paper's eq. 10; 1: first-order (monodepth)
     smooth_edge_aware: bool = True  # False: SfMLearner's plain smoothness
@@ -211,6 +222,7 @@ class LossConfig:
     scale_mode: str = "upsample"    # "upsample": disparities upsampled to full resolution; "downscale": images and K downscaled
     padding_mode: str = "border"    # grid_sample padding for both warps
     hint_weight: float = 0.0        # depth hints from SGBM on the training pair (Watson et al. 2019; not in the paper), 0: off
+    mask_reg_sources: str = "mean"  # L_reg over the S sources: "mean" (library; lambda_e = S x the paper's for the same threshold) or "sum" (eq. 9/11 as written: the paper's lambda_e as it is)
     lr_units: str = "width"         # L_lr's disparity unit: "width" (fractions of image width, monodepth's code, which lambda_c = 0.5 comes from) or "pixels"
 
     def __post_init__(self):
@@ -220,6 +232,8 @@ class LossConfig:
             raise ValueError(f"LossConfig.scale_mode: expected 'upsample' or 'downscale', got {self.scale_mode!r}")
         if self.lr_units not in ("width", "pixels"):
             raise ValueError(f"LossConfig.lr_units: expected 'width' or 'pixels', got {self.lr_units!r}")
+        if self.mask_reg_sources not in MASK_REG_SOURCES:
+            raise ValueError(f"LossConfig.mask_reg_sources: expected 'mean' or 'sum', got {self.mask_reg_sources!r}")
         if not self.hint_weight >= 0:
             raise ValueError(f"LossConfig.hint_weight: expected a weight >= 0, got {self.hint_weight}")
         if not (self.use_temporal or self.use_stereo):
@@ -331,7 +345,7 @@ def total(batch: dict, depth: DepthOutput, pose: PoseMaskOutput | None, cfg: Los
             if cfg.use_mask and pose.masks is not None:  # eq. 9
                 check_shape(f"pose.masks[{r}]", pose.masks[r], (B, warped.shape[1], "h", "w"))
                 err = err * _resize(pose.masks[r], (h, w))
-                terms["reg"] = terms["reg"] + mask_regularization(pose.masks[r])
+                terms["reg"] = terms["reg"] + mask_regularization(pose.masks[r], cfg.mask_reg_sources)
             if temporal_weight is not None:
                 err = err * _resize(temporal_weight, (h, w))
             terms["vs"] = terms["vs"] + err.mean(dim=(0, 2, 3)).sum()
