@@ -83,6 +83,7 @@ def test_defaults_are_the_papers():
     assert (cfg.optim.epochs, cfg.optim.batch_size, cfg.data.snippet_length) == (80, 4, 3)
     assert isinstance(cfg.loss, LossConfig)
     assert (cfg.loss.lambda_s, cfg.loss.lambda_e, cfg.loss.lambda_a, cfg.loss.lambda_c) == (0.2, 0.2, 0.5, 0.5)
+    assert cfg.loss.mask_reg_sources == "sum"  # eq. 9/11 sum L_reg over the sources: lambda_e is the paper's
 
 
 def test_every_default_has_a_comment():
