@@ -83,7 +83,6 @@ def test_defaults_are_the_papers():
     assert (cfg.optim.epochs, cfg.optim.batch_size, cfg.data.snippet_length) == (80, 4, 3)
     assert isinstance(cfg.loss, LossConfig)
     assert (cfg.loss.lambda_s, cfg.loss.lambda_e, cfg.loss.lambda_a, cfg.loss.lambda_c) == (0.2, 0.2, 0.5, 0.5)
-    assert cfg.loss.mask_reg_sources == "sum"  # eq. 9/11 sum L_reg over the sources: lambda_e is the paper's
 
 
 def test_every_default_has_a_comment():
@@ -99,6 +98,7 @@ def test_paper_preset(monkeypatch):
     monkeypatch.setenv("VDEPTH_SPLITS_DIR", "/splits")
     cfg = train.load_config(REPO / "configs" / "paper_kitti.toml")
     assert (cfg.data.width, cfg.data.height, cfg.optim.batch_size, cfg.optim.epochs) == (512, 256, 4, 80)
+    assert cfg.loss.mask_reg_sources == "sum"  # eq. 9/11 sum L_reg over the sources: lambda_e is the paper's
     assert (cfg.optim.lr, cfg.optim.lr_decay_every_epochs, cfg.optim.lr_decay_factor) == (1e-4, 10, 0.5)
     assert (cfg.loss.lambda_s, cfg.loss.lambda_e, cfg.loss.lambda_a, cfg.loss.lambda_c) == (0.2, 0.2, 0.5, 0.5)
     assert cfg.loss.use_temporal and cfg.loss.use_stereo and cfg.loss.use_mask and cfg.loss.ssim_weight == 0
