@@ -98,3 +98,125 @@ def test_profile_step_attributes_the_step_to_parts():
         assert records[part]["total_ms"] > 0, part
     assert records["DepthNet: encoder"]["backward_ms"] > 0  # backward ops are charged to their forward's part
     assert sum(r["share"] for r in records.values()) == pytest.approx(1.0, abs=0.01)
+
+
+# --- bench/compare_sfmlearner_depth.py: the anchor's data layout, its run stopped on time, its scoring ---
+
+FAKE_DEPTH_ANCHOR = {  # what compare_sfmlearner_depth.py uses of an SfmLearner-Pytorch checkout, in miniature
+    "models/__init__.py": '''
+import torch, torch.nn as nn
+class DispNetS(nn.Module):
+    """A constant disparity (its weight), refusing any input but the anchor's normalised 416 x 128 image."""
+    def __init__(self):
+        super().__init__(); self.w = nn.Parameter(torch.tensor(0.25))
+    def forward(self, x):
+        assert x.shape[1:] == (3, 128, 416) and x.min() >= -1 and x.max() <= 1 and x.min() < -0.1, x.shape
+        return self.w * torch.ones(x.shape[0], 1, 128, 416)
+''',
+    "datasets/sequence_folders.py": "",
+    # its train.py's outputs, in the same places: checkpoints/<run>/ progress_log_full.csv (a row per step)
+    # and dispnet_checkpoint.pth.tar ({'epoch': epoch + 1, 'state_dict': ...}) after every --epoch-size steps
+    "train.py": '''
+import os, sys, time, torch, models
+from pathlib import Path
+data = Path(sys.argv[1]); epoch_size = int(sys.argv[sys.argv.index("--epoch-size") + 1])
+assert sys.argv[2:8] == ["-b4", "-m0.2", "-s0.1", "--sequence-length", "3", "--log-output"], sys.argv
+assert os.environ["OMP_NUM_THREADS"] == "1" and (data / "train.txt").is_file()
+out = Path("checkpoints") / "run"; out.mkdir(parents=True)
+(out / "progress_log_full.csv").write_text("train_loss\\tphoto_loss\\n")
+net, epoch = models.DispNetS(), 0
+while True:
+    for _ in range(epoch_size):
+        time.sleep(0.05)
+        with open(out / "progress_log_full.csv", "a") as f: f.write("1.0\\t1.0\\n")
+    epoch += 1
+    torch.save({"epoch": epoch, "state_dict": net.state_dict()}, out / "dispnet_checkpoint.pth.tar")
+''',
+}
+
+
+def _fake_depth_anchor(tmp_path) -> Path:
+    anchor = tmp_path / "SfmLearner-Pytorch"
+    for rel, text in FAKE_DEPTH_ANCHOR.items():
+        (anchor / rel).parent.mkdir(parents=True, exist_ok=True)
+        (anchor / rel).write_text(text)
+    return anchor
+
+
+def _tiny_protocol(tmp_path):
+    from tiny_kitti import add_velodyne, make_drive
+
+    root = make_tiny_kitti(tmp_path / "kitti", drives=("0001", "0009"), n_frames=8, height=24, width=40)
+    add_velodyne(make_drive(root, "0016", n_frames=3, height=24, width=40, seed=5), range(3))
+    sets = [f"data.root={root}", 'data.train_drives=["2011_09_26_drive_0001_sync","2011_09_26_drive_0009_sync"]',
+            'data.eval_drives=["2011_09_26_drive_0016_sync"]', "data.holdout_frames=3"]
+    return root, sets
+
+
+def _load_depth_bench():
+    import importlib.util
+    spec = importlib.util.spec_from_file_location("compare_sfmlearner_depth", BENCH / "compare_sfmlearner_depth.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_compare_sfmlearner_depth_exports_the_anchors_layout(tmp_path):
+    import cv2
+    import numpy as np
+    from tiny_kitti import tiny_P
+    from vdepth.config import load_config
+
+    bench = _load_depth_bench()
+    root, sets = _tiny_protocol(tmp_path)
+    cfg = load_config(Path(__file__).resolve().parent.parent / "configs" / "kitti_subset_cpu.toml", sets)
+    out = tmp_path / "anchor_data"
+    info = bench.export_training_frames(cfg, out)
+    scenes = [f"2011_09_26_drive_{d}_sync_{c}" for d in ("0001", "0009") for c in ("02", "03")]
+    assert (out / "train.txt").read_text().split() == scenes
+    assert (out / "val.txt").read_text().split() == [f"2011_09_26_drive_{d}_sync_02_holdout" for d in ("0001", "0009")]
+    assert info["train_frames"] == 4 * 5 and info["val_frames"] == 2 * 3
+    # the last holdout_frames frames of each drive are never in a training folder
+    assert sorted(p.name for p in (out / scenes[0]).glob("*.jpg")) == [f"{i:010d}.jpg" for i in range(5)]
+    assert sorted(p.name for p in (out / "2011_09_26_drive_0009_sync_02_holdout").glob("*.jpg")) == \
+        [f"{i:010d}.jpg" for i in range(5, 8)]
+    assert cv2.imread(str(out / scenes[1] / "0000000004.jpg")).shape == (128, 416, 3)
+    for scene, cam in ((scenes[0], 2), (scenes[1], 3)):
+        K = np.loadtxt(out / scene / "cam.txt")
+        expected = tiny_P(24, 40, cam)[:, :3] * np.array([[416 / 40], [128 / 24], [1.0]])
+        np.testing.assert_allclose(K, expected, rtol=1e-9)
+    # right image of the tiny drives = the left shifted 3 px: the exported folders differ
+    assert not np.array_equal(cv2.imread(str(out / scenes[0] / "0000000000.jpg")),
+                              cv2.imread(str(out / scenes[1] / "0000000000.jpg")))
+
+
+def test_compare_sfmlearner_depth_stops_the_anchor_on_time_and_scores_it(tmp_path):
+    import numpy as np
+    from vdepth.data import kitti
+    from vdepth.metrics import image_depth_metrics
+
+    root, sets = _tiny_protocol(tmp_path)
+    anchor = _fake_depth_anchor(tmp_path)
+    cmd = [sys.executable, str(BENCH / "compare_sfmlearner_depth.py"), "--anchor", str(anchor), "--minutes", "0.08",
+           "--epoch-size", "3", "--out", str(tmp_path / "out")] + [a for s in sets for a in ("--set", s)]
+    run = subprocess.run(cmd, capture_output=True, text=True, timeout=180)
+    assert run.returncode == 0, run.stderr
+    records = [json.loads(line) for line in run.stdout.splitlines() if line.startswith("{")]
+    trained = next(r for r in records if r["bench"] == "compare_sfmlearner_depth_train")
+    assert trained["stopped_by"] == "SIGINT" and 4.5 < trained["wall_s"] < 30
+    assert trained["checkpoint_epoch"] >= 1 and trained["checkpoint_steps"] == 3 * trained["checkpoint_epoch"]
+    assert trained["steps_logged"] >= trained["checkpoint_steps"]
+    (line,) = [r for r in records if r["bench"] == "compare_sfmlearner_depth"]
+    assert line["drive"] == "2011_09_26_drive_0016_sync" and line["n_frames"] == 3
+    assert line["steps"] == trained["checkpoint_steps"] and line["threads"] == 1
+    assert (tmp_path / "out" / "results.jsonl").read_text().splitlines() == [json.dumps(line)]
+    # a constant disparity, median-scaled, is the constant = each image's LiDAR median (Garg crop, 1e-3..80 m)
+    drive = kitti.get_drive(kitti.find_drives(root), "2011_09_26_drive_0016_sync")
+    calib = kitti.read_calib(root / "2011_09_26")
+    gts = [kitti.load_gt_depth(drive, f, calib) for f in drive.frames]
+    const = np.mean([image_depth_metrics(g, np.ones_like(g), crop="garg", median_scaling=True)["abs_rel"] for g in gts])
+    assert line["sfmlearner_median_scaled"]["abs_rel"] == pytest.approx(const, abs=1e-4)
+    # a folder that is not the anchor is refused before anything runs
+    (anchor / "train.py").unlink()
+    bad = subprocess.run(cmd, capture_output=True, text=True, timeout=60)
+    assert bad.returncode == 2 and "train.py not found" in bad.stderr

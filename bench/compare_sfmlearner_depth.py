@@ -1,0 +1,395 @@
+"""Depth quality of SfmLearner-Pytorch beside vdepth on the same frames and wall-clock budget; JSON lines.
+
+    python bench/compare_sfmlearner_depth.py --anchor /path/to/SfmLearner-Pytorch --minutes 14 --out runs/peer \\
+        [--ours runs/demo/train/last.pt] [--anchor-pythonpath DIR]
+
+The anchor is a checkout of ClementPinard/SfmLearner-Pytorch; nothing of it lives in this repository. Three steps:
+
+1. **Export** (:func:`export_training_frames`): the training frames of the KITTI preset
+   (``configs/kitti_subset_cpu.toml``: ``data.train_drives`` minus the last ``data.holdout_frames``
+   frames of each) read with :mod:`vdepth.data.kitti`, written in the layout the anchor's
+   ``datasets/sequence_folders.py`` reads, the one its ``data/prepare_train_data.py`` writes for KITTI raw:
+   one folder per drive and camera (``<drive>_02`` left, ``<drive>_03`` right) of ``<frame id>.jpg``
+   resized to 416 x 128 and a ``cam.txt`` with the rectified 3x3 intrinsics (``P_rect_0x``) scaled to
+   that size, and ``train.txt``. ``val.txt`` lists the held-out frames (``<drive>_02_holdout``), the only
+   frames its validation sees, as vdepth's own validation does. Every frame is kept (no static-frame
+   filter, since vdepth trains on all of them).
+2. **Train** (:func:`train_anchor`): the anchor's own, unmodified ``train.py`` with its README settings
+   (``-b4 -m0.2 -s0.1 --sequence-length 3 --log-output``, default lr 2e-4), ``--epoch-size``
+   steps per epoch so that it writes a checkpoint often, ``-j 0`` (data loading in the training
+   process, like vdepth's ``runtime.num_workers = 0``), ``OMP_NUM_THREADS=--threads``, for ``--minutes``
+   of wall clock from the start of its process; then SIGINT. Its latest complete
+   ``dispnet_checkpoint.pth.tar`` (copied as it appears, so an interrupted write cannot spoil it) is
+   scored; its steps are counted from its ``progress_log_full.csv`` (one row per step).
+3. **Score** (:func:`score_anchor`): its DispNetS in eval mode on every LiDAR frame of ``--eval-drives``
+   (default the preset's ``data.eval_drives``), the left image resized to 416 x 128 and normalised as its
+   training normalises it, depth = 1 / disparity resized to the ground truth's size (as its
+   ``test_disp.py`` does), median-scaled per image, against the same ground truth
+   (:func:`vdepth.data.kitti.load_gt_depth`), crop (Garg) and range (1e-3..80 m) as ``vdepth evaluate``,
+   through :func:`vdepth.metrics.image_depth_metrics`. ``--ours CKPT`` adds a vdepth checkpoint's
+   metric and median-scaled numbers on the same frames (:func:`vdepth.evaluate.evaluate_drives`).
+
+One ``"bench": "compare_sfmlearner_depth"`` line per drive goes to stdout and to
+``OUT/results.jsonl``; ``OUT/anchor_train.json`` holds the run (steps, minutes, load average, command).
+The anchor's train.py needs packages vdepth does not (``tensorboardX path imageio blessings progressbar2``):
+install them into a folder of their own (``pip install --target DIR ...``) and pass ``--anchor-pythonpath DIR``;
+it is put on the PYTHONPATH of the anchor's process only.
+"""
+from __future__ import annotations
+
+import argparse
+import csv
+import importlib
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+ANCHOR_HW = (128, 416)  # the anchor's training and test size (its README, prepare_train_data.py defaults)
+ANCHOR_FILES = ("train.py", "models/__init__.py", "datasets/sequence_folders.py")
+# its README's training command (the data folder first, then these); --epoch-size and -j are added
+ANCHOR_README_ARGS = ["-b4", "-m0.2", "-s0.1", "--sequence-length", "3", "--log-output"]
+CAMS = {2: "02", 3: "03"}
+
+
+class AnchorError(RuntimeError):
+    pass
+
+
+def check_anchor(anchor_dir) -> Path:
+    d = Path(anchor_dir).expanduser().resolve()
+    if not d.is_dir():
+        raise AnchorError(f"--anchor {anchor_dir}: not a directory (expected a checkout of ClementPinard/SfmLearner-Pytorch)")
+    for rel in ANCHOR_FILES:
+        if not (d / rel).is_file():
+            raise AnchorError(f"--anchor {d}: {rel} not found (expected a checkout of ClementPinard/SfmLearner-Pytorch)")
+    return d
+
+
+# --------------------------------------------------------------------------------------------
+# 1. export
+# --------------------------------------------------------------------------------------------
+
+def training_frames(cfg) -> dict[str, tuple[list[str], list[str]]]:
+    """``{drive name: (training frame ids, held-out frame ids)}``: each of ``data.train_drives`` but its
+    last ``data.holdout_frames`` frames, the frames no training snippet of the preset touches."""
+    from vdepth.data import kitti
+
+    d = cfg.data
+    found = kitti.find_drives(os.path.expandvars(d.root))
+    out = {}
+    for name in d.train_drives:
+        drive = kitti.get_drive(found, name)
+        frames = sorted(drive.frames)
+        n = int(d.holdout_frames)
+        out[name] = (frames[:-n] if n else frames, frames[-n:] if n else [])
+    return out
+
+
+def _write_text(path: Path, text: str) -> None:
+    from vdepth.atomic import atomic_write_text
+
+    atomic_write_text(path, text)
+
+
+def _write_scene(folder: Path, drive, frames: list[str], cam: int, calib, height: int, width: int) -> int:
+    import cv2
+
+    from vdepth.data import kitti
+    from vdepth.image import resize_image
+
+    folder.mkdir(parents=True, exist_ok=True)
+    size_h, size_w = None, None
+    for frame in frames:
+        image = kitti.read_image_uint8(kitti.camera_path(drive, frame, cam))
+        size_h, size_w = image.shape[:2]
+        small = resize_image(image, height, width)
+        if not cv2.imwrite(str(folder / f"{frame}.jpg"), cv2.cvtColor(small, cv2.COLOR_RGB2BGR)):
+            raise OSError(f"{folder / (frame + '.jpg')}: cv2.imwrite failed")
+    K = np.array(calib.K(cam), dtype=np.float64).copy()  # left 3x3 of P_rect_0x, at the image's size
+    K[0] *= width / size_w
+    K[1] *= height / size_h
+    _write_text(folder / "cam.txt", "\n".join(" ".join(f"{v:.18e}" for v in row) for row in K) + "\n")
+    return len(frames)
+
+
+def export_training_frames(cfg, out_dir, height: int = ANCHOR_HW[0], width: int = ANCHOR_HW[1],
+                           right_camera: bool = True) -> dict:
+    """Write the preset's training frames in the anchor's sequence-folder layout under ``out_dir``
+    (module docstring); returns ``{"train_scenes", "val_scenes", "train_frames", "val_frames", "frames_by_drive"}``."""
+    from vdepth.data import kitti
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    found = {d.name: d for d in kitti.find_drives(os.path.expandvars(cfg.data.root))}
+    train_scenes, val_scenes, n_train, n_val, by_drive = [], [], 0, 0, {}
+    for name, (train_ids, held_ids) in training_frames(cfg).items():
+        drive = found[name]
+        calib = kitti.read_calib(Path(drive.path).parent)
+        cams = [2, 3] if right_camera and drive.has_right else [2]
+        for cam in cams:
+            scene = f"{name}_{CAMS[cam]}"
+            n_train += _write_scene(out / scene, drive, train_ids, cam, calib, height, width)
+            train_scenes.append(scene)
+        if held_ids:
+            scene = f"{name}_02_holdout"
+            n_val += _write_scene(out / scene, drive, held_ids, 2, calib, height, width)
+            val_scenes.append(scene)
+        by_drive[name] = {"train": [train_ids[0], train_ids[-1], len(train_ids)],
+                          "holdout": [held_ids[0], held_ids[-1], len(held_ids)] if held_ids else None}
+    _write_text(out / "train.txt", "".join(f"{s}\n" for s in train_scenes))
+    _write_text(out / "val.txt", "".join(f"{s}\n" for s in val_scenes))
+    return {"train_scenes": train_scenes, "val_scenes": val_scenes, "train_frames": n_train, "val_frames": n_val,
+            "frames_by_drive": by_drive}
+
+
+# --------------------------------------------------------------------------------------------
+# 2. train (the anchor's own train.py, stopped after --minutes)
+# --------------------------------------------------------------------------------------------
+
+def _latest_checkpoints(run_dir: Path) -> list[Path]:
+    return sorted(run_dir.glob("checkpoints/**/dispnet_checkpoint.pth.tar"), key=lambda p: p.stat().st_mtime)
+
+
+def _count_steps(run_dir: Path) -> int:
+    logs = sorted(run_dir.glob("checkpoints/**/progress_log_full.csv"))
+    if not logs:
+        return 0
+    with open(logs[-1], newline="") as f:
+        return max(0, sum(1 for _ in csv.reader(f, delimiter="\t")) - 1)  # minus the header row
+
+
+def _try_load(path: Path):
+    import torch
+
+    try:
+        return torch.load(path, map_location="cpu", weights_only=False)
+    except Exception:  # noqa: BLE001 - a checkpoint caught mid-write: keep the previous one
+        return None
+
+
+def train_anchor(anchor: Path, data_dir: Path, run_dir: Path, minutes: float, *, epoch_size: int = 50,
+                 threads: int = 1, pythonpath: str | None = None, poll_s: float = 2.0) -> dict:
+    """Run the anchor's ``train.py`` on ``data_dir`` for ``minutes`` of wall clock (module docstring)."""
+    run_dir.mkdir(parents=True, exist_ok=True)
+    cmd = [sys.executable, str(anchor / "train.py"), str(data_dir.resolve()), *ANCHOR_README_ARGS,
+           "--epoch-size", str(epoch_size), "-j", "0"]
+    env = dict(os.environ, OMP_NUM_THREADS=str(threads), MKL_NUM_THREADS=str(threads),
+               LINES="40", COLUMNS="160")  # its progress bars ask the terminal's size; none here
+    env["PYTHONPATH"] = os.pathsep.join(p for p in (pythonpath, str(anchor)) if p)
+    log = open(run_dir / "train_stdout.log", "w")
+    kept = run_dir / "dispnet_latest_complete.pth.tar"
+    kept_epoch, seen_mtime = None, None
+    load_start = os.getloadavg()[0]
+    t0 = time.time()
+    proc = subprocess.Popen(cmd, cwd=run_dir, env=env, stdout=log, stderr=subprocess.STDOUT)
+    deadline = t0 + 60.0 * minutes
+
+    def keep_latest(running: bool = True):
+        nonlocal kept_epoch, seen_mtime
+        ckpts = _latest_checkpoints(run_dir)
+        if not ckpts:
+            return
+        mtime = ckpts[-1].stat().st_mtime
+        if mtime == seen_mtime or (running and time.time() - mtime < 1.0):  # unchanged, or perhaps being written
+            return
+        state = _try_load(ckpts[-1])
+        if state is not None and "state_dict" in state:
+            shutil.copyfile(ckpts[-1], kept)
+            kept_epoch, seen_mtime = int(state.get("epoch", -1)), mtime
+
+    while time.time() < deadline and proc.poll() is None:
+        time.sleep(min(poll_s, max(0.0, deadline - time.time())))
+        keep_latest()
+    stopped_by = "exited" if proc.poll() is not None else "SIGINT"
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGINT)
+        try:
+            proc.wait(timeout=60)
+        except subprocess.TimeoutExpired:
+            proc.terminate()
+            stopped_by = "SIGTERM"
+            proc.wait(timeout=60)
+    wall_s = time.time() - t0
+    log.close()
+    keep_latest(running=False)  # a write cut by the signal fails to load and the previous copy stays
+    steps = _count_steps(run_dir)
+    return {"command": " ".join(cmd), "cwd": str(run_dir), "threads": threads, "epoch_size": epoch_size,
+            "wall_s": round(wall_s, 1), "minutes": round(wall_s / 60, 2), "stopped_by": stopped_by,
+            "returncode": proc.returncode, "steps_logged": steps,
+            "checkpoint": str(kept) if kept_epoch is not None else None, "checkpoint_epoch": kept_epoch,
+            "checkpoint_steps": None if kept_epoch is None else kept_epoch * epoch_size,
+            "load_avg_1m_start": round(load_start, 2), "load_avg_1m_end": round(os.getloadavg()[0], 2)}
+
+
+# --------------------------------------------------------------------------------------------
+# 3. score
+# --------------------------------------------------------------------------------------------
+
+def load_anchor_dispnet(anchor: Path, checkpoint):
+    """The anchor's ``models.DispNetS`` with the weights of its ``dispnet_*.pth.tar``, in eval mode."""
+    import torch
+
+    if str(anchor) not in sys.path:
+        sys.path.insert(0, str(anchor))
+    models = importlib.import_module("models")
+    if not str(Path(models.__file__).resolve()).startswith(str(anchor)):
+        raise AnchorError(f"--anchor {anchor}: 'models' resolved to {models.__file__}")
+    net = models.DispNetS()
+    state = torch.load(checkpoint, map_location="cpu", weights_only=False)
+    if not isinstance(state, dict) or "state_dict" not in state:
+        raise AnchorError(f"{checkpoint}: expected the anchor's checkpoint (a dict with 'state_dict')")
+    net.load_state_dict(state["state_dict"])
+    return net.eval()
+
+
+def _gt_entries(root, drives):
+    from vdepth.evaluate import _evaluation_entries
+
+    return _evaluation_entries(root, list(drives), None, None)
+
+
+def score_anchor(disp_net, root, drives, *, min_depth: float = 1e-3, max_depth: float = 80.0,
+                 crop="garg") -> dict[str, dict]:
+    """``{drive: {"median_scaled": mean metrics, "n_frames", "skipped"}}`` of the anchor's DispNetS
+    (module docstring, step 3)."""
+    import torch
+    import torch.nn.functional as F
+
+    from vdepth.data import kitti
+    from vdepth.image import resize_image
+    from vdepth.metrics import image_depth_metrics, mean_metrics
+
+    calibs, per_drive, skipped = {}, {}, {}
+    for drive, frame, cam in _gt_entries(root, drives):
+        date_dir = Path(drive.path).parent
+        calib = calibs.setdefault(date_dir, kitti.read_calib(date_dir))
+        gt = kitti.load_gt_depth(drive, frame, calib, cam=cam)
+        if gt is None or not (np.asarray(gt) > 0).any():
+            skipped.setdefault(drive.name, []).append(frame)
+            continue
+        gt = np.asarray(gt, dtype=np.float32)
+        image = resize_image(kitti.read_image_uint8(kitti.camera_path(drive, frame, cam)), *ANCHOR_HW)
+        x = torch.from_numpy(image.astype(np.float32) / 255.0).permute(2, 0, 1)[None]
+        x = (x - 0.5) / 0.5  # its Normalize(mean=0.5, std=0.5)
+        with torch.no_grad():
+            disp = disp_net(x)
+        disp = disp[0] if isinstance(disp, (list, tuple)) else disp
+        depth = 1.0 / disp.reshape(1, 1, *disp.shape[-2:]).double()
+        depth = F.interpolate(depth, size=gt.shape, mode="bilinear", align_corners=False)[0, 0].numpy()
+        if not np.isfinite(depth).all():
+            raise AnchorError(f"{drive.name} frame {frame}: the anchor's depth is not finite")
+        per_drive.setdefault(drive.name, []).append(image_depth_metrics(gt, depth.astype(np.float32), min_depth,
+                                                                        max_depth, crop, True))
+    return {name: {"median_scaled": mean_metrics(recs), "n_frames": len(recs), "skipped": skipped.get(name, [])}
+            for name, recs in per_drive.items()}
+
+
+def score_ours(checkpoint, root, drives) -> dict[str, dict]:
+    """``{drive: {"metric", "median_scaled", "n_frames"}}`` of a vdepth checkpoint, as ``vdepth evaluate``."""
+    from vdepth.checkpoint import load_depth_net
+    from vdepth.evaluate import evaluate_drives
+
+    net, cfg = load_depth_net(checkpoint)
+    net.eval()
+    out = {}
+    for name in drives:
+        r = evaluate_drives(net, root, [name], height=cfg.data.height, width=cfg.data.width, median_scaling="both")
+        out[name] = {"metric": r["mean"]["metric"], "median_scaled": r["mean"]["median_scaled"],
+                     "n_frames": r["settings"]["n_frames"], "height": cfg.data.height, "width": cfg.data.width}
+    return out
+
+
+def _short(m: dict) -> dict:
+    return {k: round(float(v), 4) for k, v in m.items() if k in ("abs_rel", "sq_rel", "rmse", "rmse_log", "a1", "a2", "a3")}
+
+
+def result_lines(anchor_scores: dict, ours_scores: dict | None, train_info: dict | None, ours=None) -> list[dict]:
+    """One JSON record per drive: the anchor's median-scaled means, its steps and minutes, and beside
+    them (``ours_*``) the vdepth checkpoint's median-scaled and metric means on the same frames when given."""
+    lines = []
+    for name, s in anchor_scores.items():
+        rec = {"bench": "compare_sfmlearner_depth", "drive": name, "n_frames": s["n_frames"],
+               "sfmlearner_median_scaled": _short(s["median_scaled"])}
+        if train_info:
+            rec.update(steps=train_info.get("checkpoint_steps"), steps_logged=train_info.get("steps_logged"),
+                       minutes=train_info.get("minutes"), threads=train_info.get("threads"))
+        if ours_scores and name in ours_scores:
+            o = ours_scores[name]
+            rec.update(ours=str(ours), ours_n_frames=o["n_frames"], ours_hw=[o["height"], o["width"]],
+                       ours_median_scaled=_short(o["median_scaled"]), ours_metric=_short(o["metric"]))
+        lines.append(rec)
+    return lines
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--anchor", required=True, help="checkout of ClementPinard/SfmLearner-Pytorch")
+    p.add_argument("--minutes", type=float, default=14.0, help="wall-clock budget of the anchor's training")
+    p.add_argument("--out", required=True, help="folder for the exported data, the anchor's run and results.jsonl")
+    p.add_argument("--config", default=str(ROOT / "configs" / "kitti_subset_cpu.toml"),
+                   help="the vdepth preset whose training frames and evaluation drives are used")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
+    p.add_argument("--ours", help="a vdepth checkpoint scored on the same frames (optional)")
+    p.add_argument("--eval-drives", nargs="+", help="default: the preset's data.eval_drives")
+    p.add_argument("--epoch-size", type=int, default=50, help="the anchor's steps per epoch (one checkpoint each)")
+    p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--anchor-pythonpath", help="folder with the anchor's extra packages (tensorboardX, path, ...)")
+    p.add_argument("--anchor-checkpoint", help="score this dispnet checkpoint instead of training")
+    p.add_argument("--no-right-camera", action="store_true", help="export the left camera only")
+    args = p.parse_args(argv)
+
+    from vdepth.config import load_config
+
+    try:
+        anchor = check_anchor(args.anchor)
+    except AnchorError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    if args.minutes <= 0 or args.epoch_size < 1 or args.threads < 1:
+        print("error: --minutes must be > 0, --epoch-size and --threads >= 1", file=sys.stderr)
+        return 2
+    cfg = load_config(args.config, args.overrides)
+    root = os.path.expandvars(cfg.data.root)
+    drives = args.eval_drives or list(cfg.data.eval_drives)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    train_info = None
+    checkpoint = args.anchor_checkpoint
+    if checkpoint is None:
+        export = export_training_frames(cfg, out / "anchor_data", right_camera=not args.no_right_camera)
+        print(json.dumps({"bench": "compare_sfmlearner_depth_export", **export}), flush=True)
+        train_info = train_anchor(anchor, out / "anchor_data", out / "anchor_run", args.minutes,
+                                  epoch_size=args.epoch_size, threads=args.threads, pythonpath=args.anchor_pythonpath)
+        train_info["export"] = export
+        _write_text(out / "anchor_train.json", json.dumps(train_info, indent=1) + "\n")
+        print(json.dumps({"bench": "compare_sfmlearner_depth_train", **{k: v for k, v in train_info.items() if k != "export"}}),
+              flush=True)
+        checkpoint = train_info["checkpoint"]
+        if checkpoint is None:
+            print(f"error: the anchor wrote no complete checkpoint in {args.minutes} minutes "
+                  f"(see {out / 'anchor_run' / 'train_stdout.log'})", file=sys.stderr)
+            return 1
+    import torch
+
+    torch.set_num_threads(args.threads)
+    anchor_scores = score_anchor(load_anchor_dispnet(anchor, checkpoint), root, drives)
+    ours_scores = score_ours(args.ours, root, drives) if args.ours else None
+    lines = result_lines(anchor_scores, ours_scores, train_info, args.ours)
+    _write_text(out / "results.jsonl", "".join(json.dumps(r) + "\n" for r in lines))
+    for r in lines:
+        print(json.dumps(r), flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
