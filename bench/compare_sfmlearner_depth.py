@@ -18,9 +18,11 @@ The anchor is a checkout of ClementPinard/SfmLearner-Pytorch; nothing of it live
    (``-b4 -m0.2 -s0.1 --sequence-length 3 --log-output``, default lr 2e-4), ``--epoch-size``
    steps per epoch so that it writes a checkpoint often, ``-j 0`` (data loading in the training
    process, like vdepth's ``runtime.num_workers = 0``), ``OMP_NUM_THREADS=--threads``, for ``--minutes``
-   of wall clock from the start of its process; then SIGINT. Its latest complete
-   ``dispnet_checkpoint.pth.tar`` (copied as it appears, so an interrupted write cannot spoil it) is
-   scored; its steps are counted from its ``progress_log_full.csv`` (one row per step).
+   of wall clock from the start of its process; then it is frozen (SIGSTOP) and its latest complete
+   ``dispnet_checkpoint.pth.tar`` (one that loads: a write caught half-way does not) is the one
+   scored, before SIGINT ends it (SIGTERM 20 s later if it is still there). ``steps`` is that
+   checkpoint's epoch times ``--epoch-size``, ``steps_logged`` the rows of its ``progress_log_full.csv``
+   (one per step) at the deadline.
 3. **Score** (:func:`score_anchor`): its DispNetS in eval mode on every LiDAR frame of ``--eval-drives``
    (default the preset's ``data.eval_drives``), the left image resized to 416 x 128 and normalised as its
    training normalises it, depth = 1 / disparity resized to the ground truth's size (as its
@@ -191,10 +193,13 @@ def train_anchor(anchor: Path, data_dir: Path, run_dir: Path, minutes: float, *,
     kept_epoch, seen_mtime = None, None
     load_start = os.getloadavg()[0]
     t0 = time.time()
-    proc = subprocess.Popen(cmd, cwd=run_dir, env=env, stdout=log, stderr=subprocess.STDOUT)
+    # SIGINT back to its default in the child: a background shell hands its jobs SIGINT ignored
+    proc = subprocess.Popen(cmd, cwd=run_dir, env=env, stdout=log, stderr=subprocess.STDOUT,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     deadline = t0 + 60.0 * minutes
 
     def keep_latest(running: bool = True):
+        """Copy the newest checkpoint that loads (a file caught mid-write does not)."""
         nonlocal kept_epoch, seen_mtime
         ckpts = _latest_checkpoints(run_dir)
         if not ckpts:
@@ -210,24 +215,32 @@ def train_anchor(anchor: Path, data_dir: Path, run_dir: Path, minutes: float, *,
     while time.time() < deadline and proc.poll() is None:
         time.sleep(min(poll_s, max(0.0, deadline - time.time())))
         keep_latest()
-    stopped_by = "exited" if proc.poll() is not None else "SIGINT"
     if proc.poll() is None:
+        # frozen at the deadline, so that what it has written by then, and only that, is what counts
+        proc.send_signal(signal.SIGSTOP)
+        stop_s = time.time() - t0
+        keep_latest(running=False)
+        steps = _count_steps(run_dir)
+        stopped_by = "SIGINT"
         proc.send_signal(signal.SIGINT)
+        proc.send_signal(signal.SIGCONT)
         try:
-            proc.wait(timeout=60)
+            proc.wait(timeout=20)
         except subprocess.TimeoutExpired:
             proc.terminate()
             stopped_by = "SIGTERM"
             proc.wait(timeout=60)
-    wall_s = time.time() - t0
+    else:
+        stop_s, stopped_by = time.time() - t0, "exited"
+        keep_latest(running=False)
+        steps = _count_steps(run_dir)
     log.close()
-    keep_latest(running=False)  # a write cut by the signal fails to load and the previous copy stays
-    steps = _count_steps(run_dir)
     return {"command": " ".join(cmd), "cwd": str(run_dir), "threads": threads, "epoch_size": epoch_size,
-            "wall_s": round(wall_s, 1), "minutes": round(wall_s / 60, 2), "stopped_by": stopped_by,
+            "minutes": minutes, "wall_s_to_stopped": round(stop_s, 1), "stopped_by": stopped_by,
             "returncode": proc.returncode, "steps_logged": steps,
             "checkpoint": str(kept) if kept_epoch is not None else None, "checkpoint_epoch": kept_epoch,
             "checkpoint_steps": None if kept_epoch is None else kept_epoch * epoch_size,
+            "checkpoint_written_s": None if seen_mtime is None else round(seen_mtime - t0, 1),
             "load_avg_1m_start": round(load_start, 2), "load_avg_1m_end": round(os.getloadavg()[0], 2)}
 
 
@@ -322,7 +335,8 @@ def result_lines(anchor_scores: dict, ours_scores: dict | None, train_info: dict
                "sfmlearner_median_scaled": _short(s["median_scaled"])}
         if train_info:
             rec.update(steps=train_info.get("checkpoint_steps"), steps_logged=train_info.get("steps_logged"),
-                       minutes=train_info.get("minutes"), threads=train_info.get("threads"))
+                       minutes=train_info.get("minutes"), checkpoint_written_s=train_info.get("checkpoint_written_s"),
+                       threads=train_info.get("threads"))
         if ours_scores and name in ours_scores:
             o = ours_scores[name]
             rec.update(ours=str(ours), ours_n_frames=o["n_frames"], ours_hw=[o["height"], o["width"]],

@@ -125,12 +125,15 @@ assert os.environ["OMP_NUM_THREADS"] == "1" and (data / "train.txt").is_file()
 out = Path("checkpoints") / "run"; out.mkdir(parents=True)
 (out / "progress_log_full.csv").write_text("train_loss\\tphoto_loss\\n")
 net, epoch = models.DispNetS(), 0
-while True:
-    for _ in range(epoch_size):
-        time.sleep(0.05)
-        with open(out / "progress_log_full.csv", "a") as f: f.write("1.0\\t1.0\\n")
-    epoch += 1
-    torch.save({"epoch": epoch, "state_dict": net.state_dict()}, out / "dispnet_checkpoint.pth.tar")
+try:
+    while True:
+        for _ in range(epoch_size):
+            time.sleep(0.05)
+            with open(out / "progress_log_full.csv", "a") as f: f.write("1.0\\t1.0\\n")
+        epoch += 1
+        torch.save({"epoch": epoch, "state_dict": net.state_dict()}, out / "dispnet_checkpoint.pth.tar")
+except KeyboardInterrupt:  # a checkpoint written after the budget: the bench must not score it
+    torch.save({"epoch": 999, "state_dict": net.state_dict()}, out / "dispnet_checkpoint.pth.tar")
 ''',
 }
 
@@ -203,8 +206,9 @@ def test_compare_sfmlearner_depth_stops_the_anchor_on_time_and_scores_it(tmp_pat
     assert run.returncode == 0, run.stderr
     records = [json.loads(line) for line in run.stdout.splitlines() if line.startswith("{")]
     trained = next(r for r in records if r["bench"] == "compare_sfmlearner_depth_train")
-    assert trained["stopped_by"] == "SIGINT" and 4.5 < trained["wall_s"] < 30
-    assert trained["checkpoint_epoch"] >= 1 and trained["checkpoint_steps"] == 3 * trained["checkpoint_epoch"]
+    assert trained["stopped_by"] == "SIGINT" and 4.5 < trained["wall_s_to_stopped"] < 30
+    assert 1 <= trained["checkpoint_epoch"] < 999 and trained["checkpoint_steps"] == 3 * trained["checkpoint_epoch"]
+    assert trained["checkpoint_written_s"] <= 0.08 * 60
     assert trained["steps_logged"] >= trained["checkpoint_steps"]
     (line,) = [r for r in records if r["bench"] == "compare_sfmlearner_depth"]
     assert line["drive"] == "2011_09_26_drive_0016_sync" and line["n_frames"] == 3
