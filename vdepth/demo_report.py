@@ -10,8 +10,8 @@ from .runs import beats, fmt, verdict, write_text_atomic
 
 __all__ = ["TARGETS", "write_report", "drive_verdicts"]
 
-# The issue's targets for the CPU presets, stated beside the result. The KITTI preset's are per drive
-# (issue 18): drive 0016 metric Abs Rel <= 0.195 with d<1.25 above its row oracle's, sfnd below its constant.
+# The targets set for the CPU presets, stated beside the result. The KITTI preset's are per drive
+# (the cross-drive protocol): drive 0016 metric Abs Rel <= 0.195 with d<1.25 above its row oracle's, sfnd below its constant.
 TARGETS = {
     "synthetic": [("metric Abs Rel <= 0.10", 0.10)],
     "kitti": [("2011_09_30_drive_0016: metric Abs Rel <= 0.195 and d<1.25 above the row oracle's", 0.195),
@@ -66,7 +66,7 @@ def _table(rows: list[tuple[str, dict]]) -> list[str]:
 
 def drive_verdicts(name: str, mean: dict) -> list[str]:
     """The verdicts of one drive's table: metric depth against its constant and its row oracle, and the
-    issue's target for drive 0016."""
+    the target for drive 0016."""
     m = mean["metric"]
     lines = [f"- {name}: metric Abs Rel {m['abs_rel']:.3f} {verdict(m['abs_rel'], mean['constant_gt_median']['abs_rel'])} "
              f"the constant ({mean['constant_gt_median']['abs_rel']:.3f})"]
