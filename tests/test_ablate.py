@@ -247,3 +247,11 @@ def test_plot_metric_bars_draws_the_values():
     assert any(np.allclose(line.get_ydata(), 0.35) for line in ax.get_lines())
     with pytest.raises(ValueError, match="has 2 values for 3 labels"):
         viz.plot_metric_bars(["a", "b", "c"], {"metric": [1, 2]})
+
+
+def test_hardware_reports_the_runs_threads_not_the_callers():
+    """A run's report names the threads it trained with (``runtime.num_threads``), not those of the
+    process that writes the report; 0 (torch's default) falls back to torch's count."""
+    assert runs.hardware("cpu", 1)["torch_threads"] == 1
+    assert runs.hardware("cpu", 0)["torch_threads"] == torch.get_num_threads()
+    assert runs.hardware("cpu")["torch_threads"] == torch.get_num_threads()

@@ -312,7 +312,7 @@ def run_ablation(out_dir: str | None = None, data: str = "auto", config: str | N
         "budget_label": "no time limit" if budget is None else f"{budget / 60:.1f} min of training",
         "data_label": "the synthetic world" if kind == "synthetic" else "the real KITTI subset",
         "eval_label": f"{', '.join(eval_names)} ({'exact depth' if kind == 'synthetic' else 'Velodyne ground truth'})",
-        "hardware": hardware(str(eval_device(first))),
+        "hardware": hardware(str(eval_device(first)), first.runtime.num_threads),
     }
     start_run_folder(out, configs.values(), overwrite)  # after every check; another config fails here
     out.mkdir(parents=True, exist_ok=True)

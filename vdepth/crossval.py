@@ -112,7 +112,7 @@ def write_crossval(out: Path, results: dict, settings: dict) -> str:
           "row's median LiDAR depth over the drive's frames (a drive without LiDAR has none).", "",
           "![crossval](crossval.png)", "",
           f"- Hardware: {settings['hardware']['cpu_model']}; torch {settings['hardware']['torch']} "
-          f"({settings['hardware']['torch_threads']} threads).", ""]
+          f"(training threads: {settings['hardware']['torch_threads']}).", ""]
     fig = viz.plot_metric_bars(labels, {"model, metric": model, "constant (reference median)": const,
                                         "row oracle": oracle}, ylabel="Abs Rel, metric depth (lower is better)",
                                title="leave-one-drive-out: each bar group one drive of one fold", figsize=(8.0, 3.6))
@@ -166,7 +166,7 @@ def run_crossval(out_dir: str | None = None, data: str = "auto", config: str | N
                 "budget_label": "no time limit" if base.optim.time_budget_s is None
                 else f"{base.optim.time_budget_s / 60:.1f} min of training per fold",
                 "data_label": "the synthetic world" if kind == "synthetic" else "the real KITTI subset",
-                "hardware": hardware(str(eval_device(base)))}
+                "hardware": hardware(str(eval_device(base)), base.runtime.num_threads)}
     fold_cfgs = {}
     for test, train in folds(drives):
         sets = list(overrides or []) + [f"data.train_drives={json.dumps(train)}", f"data.eval_drives={json.dumps([test, *extra])}",

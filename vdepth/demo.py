@@ -267,7 +267,7 @@ def run_demo(out_dir: str | os.PathLike = "runs/demo", data: str = "auto", confi
         results = {
             "command": command or "vdepth demo", "kind": kind, "config_path": str(config_path), "overrides": overrides,
             "config": dataclasses.asdict(cfg), "data": prep, "train": {k: v for k, v in train_rec.items() if k != "config"},
-            "evaluation": evaluation, "figures": figures, "hardware": hardware(str(eval_device(cfg))),
+            "evaluation": evaluation, "figures": figures, "hardware": hardware(str(eval_device(cfg)), cfg.runtime.num_threads),
             "wall_time_s": sum(float(inv.get("wall_s", 0.0)) for inv in state.data["invocations"]),
             "invocations": state.data["invocations"], "stage_seconds": dict(stage_seconds),
             "peak_rss_mb": peak, "memory_under_limit": max(peak.values()) < MEMORY_LIMIT_MB,

@@ -216,7 +216,7 @@ def write_report(out: Path, results: dict) -> str:
     mem = results["peak_rss_mb"]
     L += ["## Run", "",
           f"- Hardware: {hw['cpu_model']}; {hw['cpu_cores_usable']} usable of {hw['cpu_cores']} cores; "
-          f"torch {hw['torch']} ({hw['torch_threads']} threads); device {hw['device']}"
+          f"torch {hw['torch']} (training threads: {hw['torch_threads']}); device {hw['device']}"
           + (f" ({hw['gpu']})" if hw.get("gpu") else "") + f"; Python {hw['python']}.",
           f"- Wall time: {fmt(results['wall_time_s'] / 60, 1)} minutes over {len(results['invocations'])} "
           f"invocation(s) of the command (stages: "

@@ -416,8 +416,8 @@ def _cpu_model() -> str:
     return platform.processor() or platform.machine() or "unknown"
 
 
-def hardware(device: str | None = None) -> dict:
-    """CPU model (``/proc/cpuinfo``), cores (all and usable), torch version and threads, device, GPU name."""
+def hardware(device: str | None = None, threads: int | None = None) -> dict:
+    """CPU model, cores (all, usable), torch version, threads (``threads``: the run's, else torch's now), device, GPU."""
     import torch
 
     try:
@@ -427,7 +427,7 @@ def hardware(device: str | None = None) -> dict:
     if device is None:
         device = "cuda" if torch.cuda.is_available() else "cpu"
     info = {"cpu_model": _cpu_model(), "cpu_cores": os.cpu_count(), "cpu_cores_usable": usable,
-            "torch": torch.__version__, "torch_threads": torch.get_num_threads(), "device": str(device),
+            "torch": torch.__version__, "torch_threads": threads or torch.get_num_threads(), "device": str(device),
             "python": platform.python_version(), "platform": platform.platform()}
     if str(device).startswith("cuda") and torch.cuda.is_available():
         info["gpu"] = torch.cuda.get_device_name(0)
