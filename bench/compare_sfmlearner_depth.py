@@ -25,10 +25,10 @@ The anchor is a checkout of ClementPinard/SfmLearner-Pytorch; nothing of it live
    (one per step) at the deadline.
 3. **Score** (:func:`score_anchor`): its DispNetS in eval mode on every LiDAR frame of ``--eval-drives``
    (default the preset's ``data.eval_drives``), the left image resized to 416 x 128 and normalised as its
-   training normalises it, depth = 1 / disparity resized to the ground truth's size (as its
-   ``test_disp.py`` does), median-scaled per image, against the same ground truth
-   (:func:`vdepth.data.kitti.load_gt_depth`), crop (Garg) and range (1e-3..80 m) as ``vdepth evaluate``,
-   through :func:`vdepth.metrics.image_depth_metrics`. ``--ours CKPT`` adds a vdepth checkpoint's
+   training normalises it, scored by :func:`vdepth.evaluate.evaluate_drives` itself (no flip
+   post-processing; its disparity resized to the ground truth's size, then inverted), median-scaled
+   per image: the same frames, ground truth, crop (Garg) and range (1e-3..80 m) as ``vdepth
+   evaluate``. (Its own ``test_disp.py`` resizes the depth instead.) ``--ours CKPT`` adds a vdepth checkpoint's
    metric and median-scaled numbers on the same frames (:func:`vdepth.evaluate.evaluate_drives`).
 
 One ``"bench": "compare_sfmlearner_depth"`` line per drive goes to stdout and to
@@ -55,6 +55,8 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+
+from vdepth.atomic import atomic_write_text  # noqa: E402 (after the repository is on the path)
 
 ANCHOR_HW = (128, 416)  # the anchor's training and test size (its README, prepare_train_data.py defaults)
 ANCHOR_FILES = ("train.py", "models/__init__.py", "datasets/sequence_folders.py")
@@ -97,12 +99,6 @@ def training_frames(cfg) -> dict[str, tuple[list[str], list[str]]]:
     return out
 
 
-def _write_text(path: Path, text: str) -> None:
-    from vdepth.atomic import atomic_write_text
-
-    atomic_write_text(path, text)
-
-
 def _write_scene(folder: Path, drive, frames: list[str], cam: int, calib, height: int, width: int) -> int:
     import cv2
 
@@ -120,7 +116,7 @@ def _write_scene(folder: Path, drive, frames: list[str], cam: int, calib, height
     K = np.array(calib.K(cam), dtype=np.float64).copy()  # left 3x3 of P_rect_0x, at the image's size
     K[0] *= width / size_w
     K[1] *= height / size_h
-    _write_text(folder / "cam.txt", "\n".join(" ".join(f"{v:.18e}" for v in row) for row in K) + "\n")
+    atomic_write_text(folder / "cam.txt", "\n".join(" ".join(f"{v:.18e}" for v in row) for row in K) + "\n")
     return len(frames)
 
 
@@ -148,8 +144,8 @@ def export_training_frames(cfg, out_dir, height: int = ANCHOR_HW[0], width: int 
             val_scenes.append(scene)
         by_drive[name] = {"train": [train_ids[0], train_ids[-1], len(train_ids)],
                           "holdout": [held_ids[0], held_ids[-1], len(held_ids)] if held_ids else None}
-    _write_text(out / "train.txt", "".join(f"{s}\n" for s in train_scenes))
-    _write_text(out / "val.txt", "".join(f"{s}\n" for s in val_scenes))
+    atomic_write_text(out / "train.txt", "".join(f"{s}\n" for s in train_scenes))
+    atomic_write_text(out / "val.txt", "".join(f"{s}\n" for s in val_scenes))
     return {"train_scenes": train_scenes, "val_scenes": val_scenes, "train_frames": n_train, "val_frames": n_val,
             "frames_by_drive": by_drive}
 
@@ -265,46 +261,38 @@ def load_anchor_dispnet(anchor: Path, checkpoint):
     return net.eval()
 
 
-def _gt_entries(root, drives):
-    from vdepth.evaluate import _evaluation_entries
-
-    return _evaluation_entries(root, list(drives), None, None)
-
-
 def score_anchor(disp_net, root, drives, *, min_depth: float = 1e-3, max_depth: float = 80.0,
                  crop="garg") -> dict[str, dict]:
     """``{drive: {"median_scaled": mean metrics, "n_frames", "skipped"}}`` of the anchor's DispNetS
-    (module docstring, step 3)."""
+    (module docstring, step 3), through :func:`vdepth.evaluate.evaluate_drives`: the same frames, ground
+    truth, resizing and crop as ``vdepth evaluate``, no flip post-processing, median-scaled per image."""
+    import types
+
     import torch
-    import torch.nn.functional as F
 
-    from vdepth.data import kitti
-    from vdepth.image import resize_image
-    from vdepth.metrics import image_depth_metrics, mean_metrics
+    from vdepth.evaluate import evaluate_drives
 
-    calibs, per_drive, skipped = {}, {}, {}
-    for drive, frame, cam in _gt_entries(root, drives):
-        date_dir = Path(drive.path).parent
-        calib = calibs.setdefault(date_dir, kitti.read_calib(date_dir))
-        gt = kitti.load_gt_depth(drive, frame, calib, cam=cam)
-        if gt is None or not (np.asarray(gt) > 0).any():
-            skipped.setdefault(drive.name, []).append(frame)
-            continue
-        gt = np.asarray(gt, dtype=np.float32)
-        image = resize_image(kitti.read_image_uint8(kitti.camera_path(drive, frame, cam)), *ANCHOR_HW)
-        x = torch.from_numpy(image.astype(np.float32) / 255.0).permute(2, 0, 1)[None]
-        x = (x - 0.5) / 0.5  # its Normalize(mean=0.5, std=0.5)
-        with torch.no_grad():
-            disp = disp_net(x)
-        disp = disp[0] if isinstance(disp, (list, tuple)) else disp
-        depth = 1.0 / disp.reshape(1, 1, *disp.shape[-2:]).double()
-        depth = F.interpolate(depth, size=gt.shape, mode="bilinear", align_corners=False)[0, 0].numpy()
-        if not np.isfinite(depth).all():
-            raise AnchorError(f"{drive.name} frame {frame}: the anchor's depth is not finite")
-        per_drive.setdefault(drive.name, []).append(image_depth_metrics(gt, depth.astype(np.float32), min_depth,
-                                                                        max_depth, crop, True))
-    return {name: {"median_scaled": mean_metrics(recs), "n_frames": len(recs), "skipped": skipped.get(name, [])}
-            for name, recs in per_drive.items()}
+    class AnchorAsDepthNet(torch.nn.Module):
+        """[0, 1] images in, the anchor's normalisation (mean 0.5, std 0.5), its disparity out as
+        ``disp_left[0]``: scale-free, which median scaling makes irrelevant."""
+
+        def __init__(self, net):
+            super().__init__()
+            self.net = net
+
+        def forward(self, images):
+            disp = self.net((images - 0.5) / 0.5)
+            disp = disp[0] if isinstance(disp, (list, tuple)) else disp
+            return types.SimpleNamespace(disp_left=[disp.reshape(images.shape[0], 1, *disp.shape[-2:])])
+
+    net = AnchorAsDepthNet(disp_net).eval()
+    out = {}
+    for name in drives:
+        r = evaluate_drives(net, root, [name], height=ANCHOR_HW[0], width=ANCHOR_HW[1], post_process="none",
+                            median_scaling=True, crop=crop, min_depth=min_depth, max_depth=max_depth)
+        out[name] = {"median_scaled": r["mean"]["median_scaled"], "n_frames": r["settings"]["n_frames"],
+                     "skipped": r["settings"]["skipped"]}
+    return out
 
 
 def score_ours(checkpoint, root, drives) -> dict[str, dict]:
@@ -385,7 +373,7 @@ def main(argv=None) -> int:
         train_info = train_anchor(anchor, out / "anchor_data", out / "anchor_run", args.minutes,
                                   epoch_size=args.epoch_size, threads=args.threads, pythonpath=args.anchor_pythonpath)
         train_info["export"] = export
-        _write_text(out / "anchor_train.json", json.dumps(train_info, indent=1) + "\n")
+        atomic_write_text(out / "anchor_train.json", json.dumps(train_info, indent=1) + "\n")
         print(json.dumps({"bench": "compare_sfmlearner_depth_train", **{k: v for k, v in train_info.items() if k != "export"}}),
               flush=True)
         checkpoint = train_info["checkpoint"]
@@ -399,7 +387,7 @@ def main(argv=None) -> int:
     anchor_scores = score_anchor(load_anchor_dispnet(anchor, checkpoint), root, drives)
     ours_scores = score_ours(args.ours, root, drives) if args.ours else None
     lines = result_lines(anchor_scores, ours_scores, train_info, args.ours)
-    _write_text(out / "results.jsonl", "".join(json.dumps(r) + "\n" for r in lines))
+    atomic_write_text(out / "results.jsonl", "".join(json.dumps(r) + "\n" for r in lines))
     for r in lines:
         print(json.dumps(r), flush=True)
     return 0
