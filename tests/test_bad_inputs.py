@@ -581,6 +581,55 @@ def test_sigterm_to_the_process_group_leaves_no_temporary_file_from_worker_proce
     assert no_temporary_files(out)
 
 
+
+@pytest.mark.parametrize("stage", ["made", "removing"])
+def test_a_signal_right_after_the_temporary_file_is_made_or_while_it_is_removed_leaves_nothing(tmp_path, monkeypatch,
+                                                                                              stage):
+    """The window the group SIGTERM above hits at random under load, made certain: the signal lands
+    just after the temporary file was made (before its name reached the code that removes it), or
+    just before a failed write's clean-up removes it. The write stops either way, and nothing is left."""
+    from vdepth import atomic
+    from vdepth.errors import Terminated, sigterm_as_interrupt
+
+    real = {"made": os.open, "removing": os.unlink}[stage]
+    fired = []
+
+    def signal_once():
+        if not fired:
+            fired.append(True)
+            os.kill(os.getpid(), signal.SIGTERM)
+            for _ in range(10_000):  # bytecodes after the signal: its handler runs in here
+                pass
+
+    def open_then_signal(*args, **kwargs):
+        fd = real(*args, **kwargs)
+        signal_once()
+        return fd
+
+    def signal_then_unlink(*args, **kwargs):
+        signal_once()
+        return real(*args, **kwargs)
+
+    previous = signal.getsignal(signal.SIGTERM)
+    sigterm_as_interrupt()
+    try:
+        if stage == "made":
+            monkeypatch.setattr(os, "open", open_then_signal)
+            with pytest.raises(Terminated):
+                atomic.atomic_write_text(tmp_path / "a.json", "{}")
+        else:
+            monkeypatch.setattr(os, "unlink", signal_then_unlink)
+            with pytest.raises(Terminated):
+                with atomic.atomic_path(tmp_path / "a.json") as tmp:
+                    tmp.write_text("half")
+                    raise OSError("the writer failed")
+    finally:
+        monkeypatch.undo()
+        signal.signal(signal.SIGTERM, previous)
+    assert fired
+    assert not (tmp_path / "a.json").exists()
+    assert no_temporary_files(tmp_path), sorted(p.name for p in tmp_path.iterdir())
+
 # ----------------------------------------------------------------------------- --debug for predict and evaluate
 
 @pytest.mark.parametrize("command, args, needle", [

@@ -8,34 +8,57 @@ from __future__ import annotations
 import contextlib
 import json
 import os
-import tempfile
+import secrets
 from pathlib import Path
 from typing import Iterator
 
 __all__ = ["atomic_path", "atomic_write_bytes", "atomic_write_text", "write_json_atomic"]
 
 
+def _remove(path: str) -> None:
+    """Remove ``path`` if it is there, finishing even when an interrupt lands meanwhile; that
+    interrupt is raised once the file is gone (stopping wins over the error being cleaned up)."""
+    interrupt = None
+    while True:
+        try:
+            with contextlib.suppress(FileNotFoundError):
+                os.unlink(path)
+            break
+        except KeyboardInterrupt as e:  # SIGINT, or SIGTERM as vdepth.errors.Terminated
+            interrupt = e
+    if interrupt is not None:
+        raise interrupt
+
+
 @contextlib.contextmanager
 def atomic_path(path: str | os.PathLike, suffix: str = ".tmp") -> Iterator[Path]:
-    """Yield a temporary path beside ``path``; on success it replaces ``path``, on error it is removed.
+    """Yield a temporary path beside ``path``; on success it replaces ``path``, on error or interruption
+    it is removed.
 
     For writers that need a file name (``torch.save``, ``cv2.imwrite``, ``savefig``): give ``suffix``
     the real extension when the writer picks the format from it. The file gets the permissions the
-    umask allows (``mkstemp`` alone would make it owner-only).
+    umask allows, as any file ``open`` makes.
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=suffix, dir=path.parent)
-    try:  # from here on an interruption (SIGINT, or SIGTERM under vdepth.errors.run_command) removes tmp
-        os.close(fd)
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)
+    while True:
+        # the name is chosen before the file exists, so that the ``try`` that removes it owns it from
+        # the moment it is made: an interruption can land anywhere (``mkstemp`` would make the file
+        # before returning its name, and a signal landing in between would leave it behind)
+        tmp = str(path.parent / f".{path.name}.{secrets.token_hex(4)}{suffix}")
+        try:
+            os.close(os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666))
+        except FileExistsError:
+            continue
+        except BaseException:
+            _remove(tmp)
+            raise
+        break
+    try:
         yield Path(tmp)
         os.replace(tmp, path)
     except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
+        _remove(tmp)
         raise
 
 

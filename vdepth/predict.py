@@ -18,8 +18,8 @@ a video ``NAME.mp4``: ``NAME_disp.mp4`` (or ``NAME_disp/<frame>.png`` with ``--f
 from __future__ import annotations
 
 import argparse
+import contextlib
 import os
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterator
@@ -29,7 +29,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from .atomic import atomic_write_bytes
+from .atomic import atomic_path, atomic_write_bytes
 from .errors import InputError, OutputError, check_positive, writable_folder
 from .image import resize_image, truncation_problem
 from .inference import DEFAULT_POST_PROCESS, POST_PROCESS_MODES, load_for_inference, predict_disparity
@@ -290,9 +290,11 @@ def predict_path(depth_net: torch.nn.Module, input_path, out_dir, *, height: int
     frames, total, fps = _video_frames(video, max_frames)
     out_dir.mkdir(parents=True, exist_ok=True)
     depth_dir = out_dir / f"{video.stem}_depth"
-    writer, tmp_video, n_done = None, None, 0
+    writer, n_done = None, 0
     final_video = out_dir / f"{video.stem}_disp.mp4"
-    try:
+    # the video is written to a temporary file beside it, released and renamed as the block ends
+    # (removed instead on an error or an interruption); the exit stack runs release before the rename
+    with contextlib.ExitStack() as video_file:
         for n, rgb in enumerate(tqdm(frames, total=total or None, desc="predict", unit="frame", disable=not progress)):
             try:
                 disp, depth = predict_frame(depth_net, rgb, **kw)
@@ -307,13 +309,10 @@ def predict_path(depth_net: torch.nn.Module, input_path, out_dir, *, height: int
                 written.append(str(png))
             else:
                 if writer is None:
-                    fd, tmp_video = tempfile.mkstemp(prefix=f".{final_video.stem}.", suffix=".mp4", dir=out_dir)
-                    os.close(fd)
-                    umask = os.umask(0)
-                    os.umask(umask)
-                    os.chmod(tmp_video, 0o666 & ~umask)  # the permissions of every other output (mkstemp: 0600)
+                    tmp_video = video_file.enter_context(atomic_path(final_video, suffix=".mp4"))
                     h, w = colour.shape[:2]
-                    writer = cv2.VideoWriter(tmp_video, cv2.VideoWriter_fourcc(*"mp4v"), fps, (w, h))
+                    writer = cv2.VideoWriter(str(tmp_video), cv2.VideoWriter_fourcc(*"mp4v"), fps, (w, h))
+                    video_file.callback(writer.release)
                     if not writer.isOpened():
                         raise OSError(f"{final_video}: OpenCV VideoWriter (mp4v) could not be opened; use --frames")
                 writer.write(np.ascontiguousarray(colour[..., ::-1]))
@@ -322,17 +321,8 @@ def predict_path(depth_net: torch.nn.Module, input_path, out_dir, *, height: int
                 _write_npy(npy, depth)
                 written.append(str(npy))
             n_done = n + 1
-        if writer is not None:
-            writer.release()
-            writer = None
-            os.replace(tmp_video, final_video)
-            tmp_video = None
-            written.insert(0, str(final_video))
-    finally:
-        if writer is not None:
-            writer.release()
-        if tmp_video is not None and os.path.exists(tmp_video):
-            os.unlink(tmp_video)
+    if writer is not None:
+        written.insert(0, str(final_video))
     return {"kind": kind, "n_frames": n_done, "fps": fps, "written": written}
 
 

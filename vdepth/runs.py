@@ -25,6 +25,7 @@ import time
 from pathlib import Path
 from typing import Any
 
+from .atomic import atomic_write_text
 from .errors import OutputError, VdepthError, writable_folder
 
 __all__ = [
@@ -49,12 +50,8 @@ class Interrupted(RuntimeError):
 
 def write_text_atomic(path: str | os.PathLike, text: str) -> Path:
     """Write ``text`` to ``path`` through a temporary file in the same folder and ``os.replace``."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    tmp.write_text(text, encoding="utf-8")
-    os.replace(tmp, path)
-    return path
+    atomic_write_text(path, text)
+    return Path(path)
 
 
 def write_json_atomic(obj, path: str | os.PathLike) -> Path:

@@ -2,13 +2,13 @@
 metric that picks ``best.pt``, and the disparity samples written under ``<out_dir>/samples``."""
 from __future__ import annotations
 
-import os
 from pathlib import Path
 
 import numpy as np
 import torch
 import torch.nn.functional as F
 
+from ..atomic import atomic_write_bytes
 from ..geometry import pose_vec2mat
 from ..losses import LossConfig, photometric_error, stereo_appearance, total
 from ..metrics import METRIC_NAMES, depth_metrics
@@ -118,10 +118,7 @@ def save_sample(depth_net: DepthNet, img: torch.Tensor, path: Path) -> None:
     both = np.concatenate([cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), colorize_bgr(disp)], axis=0)
     ok, buf = cv2.imencode(".png", both)
     if ok:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-        tmp.write_bytes(buf.tobytes())
-        os.replace(tmp, path)
+        atomic_write_bytes(path, buf.tobytes())
 
 
 def better(metric_name: str, new: float, old: float | None) -> bool:
