@@ -21,7 +21,7 @@ from vdepth import train
 from vdepth.losses import LossConfig
 from vdepth.nets import DepthNet
 from vdepth.training.datasets import snippet_info
-from vdepth.training.ema import ema_avg_fn
+from vdepth.training.ema import build_ema, ema_avg_fn
 
 REPO = Path(__file__).resolve().parents[1]
 H, W = 64, 128
@@ -324,6 +324,29 @@ def test_weight_average_warm_up():
     with pytest.raises(ValueError, match="ema_decay"):
         train.load_config(None, ["optim.ema_decay=1.0"])
 
+
+
+def test_the_batched_weight_average_is_the_per_tensor_one():
+    """``build_ema``'s one-call update (``torch._foreach_lerp_``) gives the per-tensor reference's
+    weights and buffers, the warm-up included, and copies BatchNorm's integer counter."""
+    torch.manual_seed(0)
+    net = torch.nn.Sequential(torch.nn.Conv2d(3, 4, 3), torch.nn.BatchNorm2d(4), torch.nn.Conv2d(4, 2, 1))
+    ema = build_ema(net, 0.99)
+    reference = {k: v.clone() for k, v in net.state_dict().items()}
+    avg = ema_avg_fn(0.99)
+    for n in range(30):
+        with torch.no_grad():
+            for p in net.parameters():
+                p.add_(torch.randn_like(p))
+        net.train()(torch.randn(2, 3, 8, 8))  # moves the BatchNorm statistics and counter
+        ema.update_parameters(net)
+        now = net.state_dict()
+        reference = {k: (now[k].clone() if n == 0 else avg(reference[k], now[k], torch.tensor(n))) for k in reference}
+    averaged = ema.module.state_dict()
+    assert int(averaged["1.num_batches_tracked"]) == 30
+    for k, v in reference.items():
+        assert torch.allclose(averaged[k], v, rtol=1e-5, atol=1e-6), k
+    assert not torch.allclose(averaged["0.weight"], net.state_dict()["0.weight"])  # an average, not a copy
 
 def test_dataloader_workers_do_not_change_the_result(tmp_path, tiny_world):
     """Persistent workers get (epoch, index) keys, so their augmentation draws match the in-process run."""

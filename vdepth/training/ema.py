@@ -5,20 +5,39 @@ from __future__ import annotations
 import torch
 import torch.nn as nn
 
-__all__ = ["ema_avg_fn", "build_ema"]
+__all__ = ["ema_decay_after", "ema_avg_fn", "ema_multi_avg_fn", "build_ema"]
+
+
+def ema_decay_after(decay: float, n_averaged) -> float:
+    """The decay of the update after ``n`` earlier ones: ``min(decay, (1 + n) / (10 + n))``, a warm-up
+    so that early averages do not drag the random initialisation along."""
+    n = float(n_averaged)
+    return min(decay, (1.0 + n) / (10.0 + n))
 
 
 def ema_avg_fn(decay: float):
-    """EMA step for ``torch.optim.swa_utils.AveragedModel`` with a warm-up: the decay is
-    ``min(decay, (1 + n) / (10 + n))`` after ``n`` updates, so early averages do not drag the
-    random initialisation along. Integer buffers (BatchNorm's batch counter) are copied."""
+    """The EMA step on one tensor (``ema * d + current * (1 - d)``, :func:`ema_decay_after`); integer
+    buffers (BatchNorm's batch counter) are copied: the reference for :func:`ema_multi_avg_fn`."""
     def avg(ema: torch.Tensor, current: torch.Tensor, n_averaged: torch.Tensor) -> torch.Tensor:
         if not ema.is_floating_point():
             return current
-        n = float(n_averaged)
-        d = min(decay, (1.0 + n) / (10.0 + n))
+        d = ema_decay_after(decay, n_averaged)
         return d * ema + (1.0 - d) * current
     return avg
+
+
+def ema_multi_avg_fn(decay: float):
+    """The same step on all of a network's tensors at once (``AveragedModel``'s ``multi_avg_fn``): one
+    ``torch._foreach_lerp_`` over the floating-point ones, a copy of the integer ones. Per tensor in
+    Python, the update cost about 7% of a CPU training step at 192x64."""
+    def update(ema: list[torch.Tensor], current: list[torch.Tensor], n_averaged: torch.Tensor) -> None:
+        floats = [(e, c) for e, c in zip(ema, current) if e.is_floating_point()]
+        for e, c in zip(ema, current):
+            if not e.is_floating_point():
+                e.copy_(c)
+        if floats:
+            torch._foreach_lerp_([e for e, _ in floats], [c for _, c in floats], 1.0 - ema_decay_after(decay, n_averaged))
+    return update
 
 
 def build_ema(net: nn.Module | None, decay: float):
@@ -26,6 +45,6 @@ def build_ema(net: nn.Module | None, decay: float):
     if net is None or decay <= 0:
         return None
     from torch.optim.swa_utils import AveragedModel
-    ema = AveragedModel(net, avg_fn=ema_avg_fn(decay), use_buffers=True)
+    ema = AveragedModel(net, multi_avg_fn=ema_multi_avg_fn(decay), use_buffers=True)
     ema.module.eval()
     return ema
