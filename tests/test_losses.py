@@ -77,6 +77,29 @@ def test_ssim_drops_for_different_images():
     assert s.shape == a.shape and s.mean() < 0.5 and (s <= 1 + 1e-9).all() and (s >= -1 - 1e-9).all()
 
 
+
+def test_ssim_is_the_3x3_window_statistics_of_its_definition():
+    """The separable box filter gives the window means of ``avg_pool2d`` (the textbook form, in
+    float64 here), so SSIM and its gradient are those of the definition."""
+    c1, c2 = 0.01 ** 2, 0.03 ** 2
+
+    def textbook(x, y):
+        px, py = F.pad(x, (1, 1, 1, 1), mode="reflect"), F.pad(y, (1, 1, 1, 1), mode="reflect")
+        pool = lambda t: F.avg_pool2d(t, 3, 1)
+        mu_x, mu_y = pool(px), pool(py)
+        var_x, var_y, cov = pool(px * px) - mu_x ** 2, pool(py * py) - mu_y ** 2, pool(px * py) - mu_x * mu_y
+        return ((2 * mu_x * mu_y + c1) * (2 * cov + c2)) / ((mu_x ** 2 + mu_y ** 2 + c1) * (var_x + var_y + c2))
+
+    a, b = rand(2, 3, 13, 17, seed=3), rand(2, 3, 13, 17, seed=4)
+    torch.testing.assert_close(ssim(a, b), textbook(a, b), rtol=1e-10, atol=1e-12)
+    weights = rand(2, 3, 13, 17, seed=5)  # a gradient that weighs every pixel differently
+    grads = []
+    for f in (ssim, textbook):
+        x = a.clone().requires_grad_()
+        (f(x, b) * weights).sum().backward()
+        grads.append(x.grad)
+    torch.testing.assert_close(grads[0], grads[1], rtol=1e-9, atol=1e-11)
+
 def test_photometric_error_is_channel_mean_l1_by_default():
     a, b = rand(2, 3, 8, 10, seed=1), rand(2, 3, 8, 10, seed=2)
     torch.testing.assert_close(photometric_error(a, b), (a - b).abs().mean(dim=1, keepdim=True))

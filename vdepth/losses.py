@@ -38,14 +38,22 @@ __all__ = [
 ]
 
 
+def _box3(padded: torch.Tensor) -> torch.Tensor:
+    """The 3x3 mean of a ``B x C x (H+2) x (W+2)`` tensor, ``B x C x H x W``: three shifted slices
+    summed along each axis in turn (separable). ``avg_pool2d(x, 3, 1)`` up to float32 rounding, and
+    about twice as fast forward and backward on a CPU."""
+    rows = padded[..., :, :-2] + padded[..., :, 1:-1] + padded[..., :, 2:]
+    return (rows[..., :-2, :] + rows[..., 1:-1, :] + rows[..., 2:, :]) * (1.0 / 9.0)
+
+
 def ssim(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
     """Per-pixel SSIM of ``B x C x H x W`` images over 3x3 windows (reflect padded), in [-1, 1]."""
     c1, c2 = 0.01 ** 2, 0.03 ** 2
     x, y = F.pad(x, (1, 1, 1, 1), mode="reflect"), F.pad(y, (1, 1, 1, 1), mode="reflect")
-    mu_x, mu_y = F.avg_pool2d(x, 3, 1), F.avg_pool2d(y, 3, 1)
-    var_x = F.avg_pool2d(x * x, 3, 1) - mu_x ** 2
-    var_y = F.avg_pool2d(y * y, 3, 1) - mu_y ** 2
-    cov = F.avg_pool2d(x * y, 3, 1) - mu_x * mu_y
+    mu_x, mu_y = _box3(x), _box3(y)
+    var_x = _box3(x * x) - mu_x ** 2
+    var_y = _box3(y * y) - mu_y ** 2
+    cov = _box3(x * y) - mu_x * mu_y
     return ((2 * mu_x * mu_y + c1) * (2 * cov + c2)) / ((mu_x ** 2 + mu_y ** 2 + c1) * (var_x + var_y + c2))
 
 
