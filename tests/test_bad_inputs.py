@@ -1,4 +1,5 @@
-"""Bad and awkward inputs, as a new user gives them, to every command (issue "fail safe everywhere").
+"""Bad and awkward inputs, as a new user gives them, to every command: no lost runs, no silently
+wrong depth, one-line errors.
 
 Each case asserts the exit status (2 for a user's error, 143 for SIGTERM), that stderr holds one line
 ``vdepth <command>: ...`` naming the culprit (the option, field or file), and that nothing was lost
@@ -799,6 +800,23 @@ def test_overwrite_refuses_the_current_folder(capsys, tmp_path, monkeypatch, no_
     one_line_error(err, "ablate", "current folder", "not deleting")
     assert (tmp_path / "state.json").read_text() == "{}"
 
+
+
+def test_what_an_interrupted_overwrite_left_aside_goes_at_the_next_start(tmp_path):
+    """``--overwrite`` renames the old run to ``.<name>.overwritten.<pid>`` and then deletes it; killed in
+    between, the next job in that folder deletes the leftover, unless its process still runs."""
+    from vdepth.runs import start_run_folder
+
+    out = tmp_path / "run[1]"  # glob characters in the name are matched literally
+    gone, running, other = (tmp_path / ".run[1].overwritten.2147483646", tmp_path / f".run[1].overwritten.{os.getppid()}",
+                            tmp_path / ".run2.overwritten.2147483646")
+    for folder in (gone, running, other):
+        (folder / "train").mkdir(parents=True)
+        (folder / "train" / "last.pt").write_bytes(b"old")
+    start_run_folder(out, [], overwrite=True)
+    assert not gone.exists()
+    assert (running / "train" / "last.pt").is_file()  # its process may still be deleting it
+    assert (other / "train" / "last.pt").is_file()    # another run's
 
 @pytest.mark.parametrize("examples", ["0", "-1"])
 def test_demo_examples_must_be_positive(capsys, tmp_path, monkeypatch, no_training, examples):

@@ -1,4 +1,4 @@
-"""The KITTI protocol of issue 18 on tiny KITTI trees: one table per drive (each equal to evaluating that
+"""The cross-drive KITTI protocol on tiny KITTI trees: one table per drive (each equal to evaluating that
 drive alone, with its constant and row oracle), the Eigen present subset ("N of M"), the demo's report on
 that protocol, and leave-one-drive-out (``vdepth crossval``)."""
 from __future__ import annotations

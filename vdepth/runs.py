@@ -22,6 +22,7 @@ import shlex
 import shutil
 import sys
 import time
+from glob import escape as glob_escape
 from pathlib import Path
 from typing import Any
 
@@ -246,6 +247,7 @@ def start_run_folder(out: str | os.PathLike, cfgs, overwrite: bool) -> None:
     """Before a job writes into ``out``: with ``overwrite`` the previous run goes (:func:`clear_run_folder`);
     without, each of ``cfgs`` (the job's trainings) must be resumable (:func:`check_resumable`): a folder of
     another config fails at once, not after the first of several trainings."""
+    remove_overwritten_leftovers(out)
     if overwrite:
         clear_run_folder(out)
         return
@@ -332,6 +334,33 @@ RUN_MARKERS = ("state.json", "results.json", "ablation.json", "crossval.json", F
 def _holds_a_run(folder: Path) -> bool:
     return any((folder / m).is_file() for m in RUN_MARKERS) or any(
         (sub / m).is_file() for sub in folder.iterdir() if sub.is_dir() for m in RUN_MARKERS)
+
+
+def _pid_is_running(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # another user's process: running
+        return True
+    return True
+
+
+def remove_overwritten_leftovers(out: str | os.PathLike) -> list[Path]:
+    """Delete what an interrupted ``--overwrite`` left beside ``out``: the old run it had renamed to
+    ``.<name>.overwritten.<pid>`` and not finished deleting (skipped while that process still runs).
+    Returns the folders removed."""
+    target = Path(out).resolve()
+    removed = []
+    if not target.parent.is_dir():
+        return removed
+    for aside in target.parent.glob(f".{glob_escape(target.name)}.overwritten.*"):
+        pid = aside.name.rsplit(".", 1)[-1]
+        mine_or_gone = pid.isdigit() and (int(pid) == os.getpid() or not _pid_is_running(int(pid)))
+        if aside.is_dir() and not aside.is_symlink() and mine_or_gone:
+            shutil.rmtree(aside, ignore_errors=True)
+            removed.append(aside)
+    return removed
 
 
 def clear_run_folder(out: str | os.PathLike) -> None:
