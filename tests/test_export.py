@@ -158,6 +158,39 @@ def test_export_cli_graph_and_outputs(tmp_path, checkpoint, onnx_libs, capsys):
     assert "missing.pt" in capsys.readouterr().err
 
 
+
+@pytest.mark.parametrize("opset", [11, 13])
+def test_every_accepted_opset_exports_the_same_network(tmp_path, checkpoint, onnx_libs, opset):
+    """The oldest opsets ``--opset`` accepts compute what torch does, as the default one does (at 9
+    and 10, ONNX's ``Upsample`` has no half-pixel coordinates and the disparity moved by 1e-3: refused)."""
+    _, onnx = onnx_libs
+    from vdepth import cli
+    from vdepth.onnx_backend import OnnxDepthNet
+    from vdepth.train import load_depth_net
+
+    out = tmp_path / f"model_{opset}.onnx"
+    assert cli.main(["export", "--checkpoint", str(checkpoint), "--out", str(out), "--opset", str(opset)]) == 0
+    model = onnx.load(str(out))
+    assert [o.version for o in model.opset_import if o.domain in ("", "ai.onnx")] == [opset]
+    net, _ = load_depth_net(checkpoint)
+    x = torch.rand(2, 3, 32, 96, generator=torch.Generator().manual_seed(opset))
+    with torch.no_grad():
+        ref = net.eval()(x)
+    got = OnnxDepthNet(out, threads=1)(x)
+    assert ref.disp_left[0].std() > 5e-3
+    assert torch.allclose(got.disp_left[0], ref.disp_left[0], atol=1e-4, rtol=0)
+    assert torch.allclose(got.disp_right[0], ref.disp_right[0], atol=1e-4, rtol=0)
+
+
+@pytest.mark.parametrize("opset", ["9", "10"])
+def test_opsets_whose_upsampling_differs_from_torch_are_refused(tmp_path, checkpoint, capsys, opset):
+    from vdepth import cli
+
+    out = tmp_path / "model.onnx"
+    assert cli.main(["export", "--checkpoint", str(checkpoint), "--out", str(out), "--opset", opset]) == 2
+    assert "--opset: expected an ONNX opset from 11 to" in capsys.readouterr().err
+    assert not out.exists()
+
 def test_predict_onnxruntime_backend_equals_torch(tmp_path, checkpoint, onnx_libs, monkeypatch):
     import tempfile
 

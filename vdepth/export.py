@@ -34,7 +34,8 @@ from .nets import DepthNet
 __all__ = ["OPSET", "DepthExport", "export_onnx", "add_cli_arguments", "run_cli"]
 
 OPSET = 17
-MIN_OPSET = 9  # opset 8 has no bilinear up-sampling (upsample_bilinear2d) for the decoder
+MIN_OPSET = 11  # before 11, ONNX bilinear Upsample has no half-pixel coordinates: 9 and 10 export, but their
+                # disparity differs from torch's by about 1e-3 (tests/test_export.py); 8 cannot export
 
 
 class DepthExport(nn.Module):
@@ -97,7 +98,7 @@ def _max_opset() -> int:
 def check_cli_values(args: argparse.Namespace) -> None:
     """An :class:`~vdepth.errors.InputError` or :class:`~vdepth.errors.OutputError` naming the option of an
     impossible value, before the checkpoint is loaded: ``--opset`` outside what the graph and torch export
-    (the bilinear up-sampling needs opset >= 9), ``--out`` that is a folder or cannot be written."""
+    (the decoder's bilinear up-sampling matches torch's from opset 11), ``--out`` that is a folder or cannot be written."""
     from .errors import InputError, writable_folder
 
     top = _max_opset()
