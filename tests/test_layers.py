@@ -36,7 +36,7 @@ LAYERS: list[tuple[str, list[str]]] = [
                   "vdepth.training.validation", "vdepth.train"]),
     ("using a trained model", ["vdepth.inference", "vdepth.per_drive", "vdepth.evaluate", "vdepth.predict", "vdepth.stereo_reference",
                                "vdepth.make3d_eval", "vdepth.export", "vdepth.onnx_backend"]),
-    ("jobs a user starts", ["vdepth.runs", "vdepth.demo_eval", "vdepth.crossval", "vdepth.demo_report", "vdepth.demo", "vdepth.ablate", "vdepth.cli"]),
+    ("jobs a user starts", ["vdepth.run_folder", "vdepth.runs", "vdepth.demo_eval", "vdepth.crossval", "vdepth.demo_report", "vdepth.demo", "vdepth.ablate", "vdepth.cli"]),
 ]
 
 MAX_LINES = 500

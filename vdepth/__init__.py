@@ -3,7 +3,8 @@
 The package is built in layers; a module imports only from its own layer and the ones below it
 (``tests/test_layers.py`` reads every import and holds the list)::
 
-    8  runs, demo, demo_report, ablate, cli       jobs a user starts (vdepth demo | ablate | ...)
+    8  run_folder, runs, demo, demo_report,       jobs a user starts (vdepth demo | ablate | ...)
+       ablate, cli
     7  inference, evaluate, predict,              using a trained model: prediction, sec. IV-B evaluation,
        stereo_reference                           images and videos, the SGBM reference
     6  train, training/                           the loop (fit) and its parts: datasets, DDP, the step,
