@@ -47,3 +47,17 @@ def test_setup_seeds_and_figure_defaults(monkeypatch):
     assert not torch.is_grad_enabled()
     torch.set_grad_enabled(True)
     assert plt.rcParams["font.size"] >= MIN_FONT_PT and plt.rcParams["xtick.labelsize"] >= MIN_FONT_PT
+
+
+def test_without_paths_writes_the_data_folders_as_their_variables(tmp_path, monkeypatch, capsys):
+    kitti, splits = tmp_path / "kitti", tmp_path / "splits"
+    kitti.mkdir()
+    splits.mkdir()
+    monkeypatch.setenv("VDEPTH_KITTI_ROOT", str(kitti))
+    monkeypatch.setenv("VDEPTH_SPLITS_DIR", str(splits))
+    monkeypatch.delenv("VDEPTH_MAKE3D_DIR", raising=False)
+    nb = setup()
+    text = f"SnippetDataset({kitti}): snippets=4; lists in {splits}/eigen; config {nb.repo}/configs/a.toml"
+    assert nb.without_paths(text) == ("SnippetDataset($VDEPTH_KITTI_ROOT): snippets=4; lists in "
+                                      "$VDEPTH_SPLITS_DIR/eigen; config configs/a.toml")
+    assert str(tmp_path) not in nb.without_paths(text)

@@ -11,6 +11,7 @@ from __future__ import annotations
 import ast
 import base64
 import json
+import os
 from pathlib import Path
 
 import pytest
@@ -115,3 +116,27 @@ def test_size_caps(notebook):
                     continue
                 raw = len(base64.b64decode("".join(data) if isinstance(data, list) else data))
                 assert raw < MAX_IMAGE_BYTES, f"{path.name}: code cell {i} has a {mime} output of {raw / 1e3:.0f} KB (cap {MAX_IMAGE_BYTES / 1e3:.0f} KB)"
+
+
+def _text_outputs(cell: dict) -> str:
+    parts = []
+    for out in cell.get("outputs", []):
+        text = out.get("text", "")
+        parts.append("".join(text) if isinstance(text, list) else text)
+        for mime in ("text/plain", "text/markdown", "text/html"):
+            data = out.get("data", {}).get(mime, "")
+            parts.append("".join(data) if isinstance(data, list) else data)
+    return "\n".join(parts)
+
+
+def test_stored_outputs_show_no_local_path(notebook):
+    """A reader has neither this checkout's location nor its data folders: outputs name data folders by
+    their variables (``NotebookSetup.without_paths``) and files relative to the checkout."""
+    path, nb = notebook
+    local = [str(NOTEBOOK_DIR.parent) + "/", "/tmp/", "/home/", "/root/"]
+    local += [str(Path(os.environ[v]).resolve()) for v in ("VDEPTH_KITTI_ROOT", "VDEPTH_SPLITS_DIR", "VDEPTH_MAKE3D_DIR")
+              if os.environ.get(v)]
+    for i, cell in enumerate(code_cells(nb)):
+        text = _text_outputs(cell)
+        found = [p for p in local if p in text]
+        assert not found, f"{path.name}: code cell {i} output shows the local path {found[0]!r}"

@@ -49,6 +49,15 @@ class NotebookSetup:
                          if v is not None)
         return f"{'short (CI) budget' if self.fast else 'full budget'}, seed {self.seed}; data: {data or 'none'}"
 
+    def without_paths(self, text: str) -> str:
+        """``text`` with this machine's data folders written as their variables (``$VDEPTH_KITTI_ROOT``, ...)
+        and the checkout's path dropped, so that a notebook's stored output shows no local path."""
+        for var, folder in (("VDEPTH_KITTI_ROOT", self.kitti_root), ("VDEPTH_SPLITS_DIR", self.splits_dir),
+                            ("VDEPTH_MAKE3D_DIR", self.make3d_dir)):
+            if folder is not None:
+                text = text.replace(str(folder), f"${var}")
+        return text.replace(f"{self.repo}/", "")
+
 
 def repo_root() -> Path:
     """The checkout holding the ``vdepth`` package (``configs/``, ``runs/``)."""
