@@ -36,10 +36,11 @@ import sys
 import time
 from pathlib import Path
 
+from .atomic import atomic_write_text
 from .inference import DEFAULT_POST_PROCESS, POST_PROCESS_MODES
 from .runs import (Interrupted, JobError, beats, verdict, choose_data, command_line, config_fingerprint, evaluate_checkpoint, fmt, hardware,
                    peak_rss_mb, eval_device, evaluation_drives, load_job_config, train_within_budget,
-                   start_run_folder, write_json_atomic, write_text_atomic)
+                   start_run_folder, write_json_atomic)
 
 __all__ = ["Variant", "VARIANTS", "DEFAULT_VARIANTS", "COMPARISONS", "run_ablation", "write_ablation",
            "add_cli_arguments", "run_cli"]
@@ -240,7 +241,7 @@ def write_ablation(out: Path, results: dict, settings: dict, at_steps: dict | No
         viz.save_figure(fig, out / "ablation.png")
     write_json_atomic({"settings": settings, "variants": results, "at_equal_steps": at_steps, "peak_rss_mb": mem},
                       out / "ablation.json")
-    write_text_atomic(out / "ablation.md", text)
+    atomic_write_text(out / "ablation.md", text)
     return text
 
 

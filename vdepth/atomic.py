@@ -73,6 +73,7 @@ def atomic_write_text(path: str | os.PathLike, text: str) -> None:
     atomic_write_bytes(path, text.encode("utf-8"))
 
 
-def write_json_atomic(obj, path: str | os.PathLike) -> None:
-    """Write ``obj`` as indented JSON to ``path`` atomically."""
-    atomic_write_text(path, json.dumps(obj, indent=1) + "\n")
+def write_json_atomic(obj, path: str | os.PathLike, default=None) -> None:
+    """Write ``obj`` as indented JSON to ``path`` atomically (``default``: as ``json.dumps``'s, e.g. ``str``
+    to write paths and other non-JSON values as strings; by default they are an error)."""
+    atomic_write_text(path, json.dumps(obj, indent=1, default=default) + "\n")

@@ -22,10 +22,11 @@ import sys
 import time
 from pathlib import Path
 
+from .atomic import atomic_write_text
 from .inference import DEFAULT_POST_PROCESS, POST_PROCESS_MODES
 from .runs import (Interrupted, JobError, choose_data, command_line, config_fingerprint, data_root, eval_device,
                    evaluation_drives, fmt, hardware, load_job_config, start_run_folder, train_within_budget, verdict,
-                   write_json_atomic, write_text_atomic)
+                   write_json_atomic)
 
 __all__ = ["folds", "run_crossval", "write_crossval", "add_cli_arguments", "run_cli"]
 
@@ -119,7 +120,7 @@ def write_crossval(out: Path, results: dict, settings: dict) -> str:
     fig.axes[0].set_xlabel("scored drive (fold: the drive left out of training)")
     viz.save_figure(fig, out / "crossval.png")
     text = "\n".join(L)
-    write_text_atomic(out / "crossval.md", text)
+    atomic_write_text(out / "crossval.md", text)
     write_json_atomic({"settings": settings, "folds": results}, out / "crossval.json")
     return text
 

@@ -6,7 +6,8 @@ from pathlib import Path
 
 from .metrics import METRIC_NAMES
 from .per_drive import PAPER_TABLE2_OURS
-from .runs import beats, fmt, verdict, write_text_atomic
+from .atomic import atomic_write_text
+from .runs import beats, fmt, verdict
 
 __all__ = ["TARGETS", "write_report", "drive_verdicts"]
 
@@ -225,5 +226,5 @@ def write_report(out: Path, results: dict) -> str:
           f"{'under' if results['memory_under_limit'] else 'OVER'} the 3 GB limit.",
           "- All numbers in `results.json` beside this file.", ""]
     text = "\n".join(L)
-    write_text_atomic(out / "report.md", text)
+    atomic_write_text(out / "report.md", text)
     return text

@@ -24,14 +24,14 @@ import time
 from pathlib import Path
 from typing import Any
 
-from .atomic import atomic_write_text
+from . import atomic
 from .errors import OutputError, VdepthError, writable_folder
 from .run_folder import FIT_RECORD, RUN_MARKERS, clear_run_folder, remove_overwritten_leftovers
 
 __all__ = [
     "PRESETS", "JobError", "Interrupted", "configs_dir", "choose_data", "load_job_config", "evaluation_drives",
     "data_root", "config_fingerprint", "train_within_budget", "check_resumable", "start_run_folder", "clear_run_folder",
-    "RUN_MARKERS", "StageState", "hardware", "peak_rss_mb", "write_text_atomic",
+    "RUN_MARKERS", "StageState", "hardware", "peak_rss_mb",
     "write_json_atomic", "command_line", "beats", "verdict", "LEVEL_RELATIVE", "fmt", "eval_device", "evaluate_checkpoint",
 ]
 
@@ -47,15 +47,9 @@ class Interrupted(RuntimeError):
     """Training was stopped by SIGINT/SIGTERM; ``last.pt`` was saved and a rerun resumes from it."""
 
 
-def write_text_atomic(path: str | os.PathLike, text: str) -> Path:
-    """Write ``text`` to ``path`` through a temporary file in the same folder and ``os.replace``."""
-    atomic_write_text(path, text)
-    return Path(path)
-
-
-def write_json_atomic(obj, path: str | os.PathLike) -> Path:
+def write_json_atomic(obj, path: str | os.PathLike) -> None:
     """``obj`` as indented JSON, written atomically (non-JSON values such as paths become strings)."""
-    return write_text_atomic(path, json.dumps(obj, indent=1, default=str) + "\n")
+    atomic.write_json_atomic(obj, path, default=str)
 
 
 def command_line() -> str:
