@@ -577,6 +577,11 @@ def test_kitti_subset_preset_datasets(tmp_path):
     item = held[len(held) - 1]  # drive 0009: a right image and a Velodyne scan
     assert "right" in item and item["gt_depth"].shape == (1, 375, 1242) and (item["gt_depth"] > 0).sum() > 1000
     assert torch.allclose(item["K"][0, 0], item["focal"]) and 0.5 < float(item["baseline"]) < 0.6
+    # training never reads the LiDAR: its items (drive 0009's too) skip the projection; train_gt keeps it
+    last = tr[len(tr) - 1]
+    assert snippet_info(tr, len(tr) - 1)[0].endswith("0009_sync") and not set(last) & {"gt_depth", "gt_depth_right"}
+    with_gt, _ = train.build_datasets(cfg, train_gt=True)
+    assert (with_gt[len(tr) - 1]["gt_depth"] > 0).sum() > 1000
     with pytest.raises(train.ConfigError, match="also in data.train_drives"):
         train.build_datasets(train.load_config(REPO / "configs" / "kitti_subset_cpu.toml", [
             f"runtime.out_dir={tmp_path}", 'data.eval_drives=["2011_09_26_drive_0009_sync"]']))

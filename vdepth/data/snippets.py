@@ -111,17 +111,18 @@ class SnippetDataset(Dataset):
     construction, all at once; unreadable or mis-sized images when first read); ``"skip"`` checks
     every frame at construction, drops the bad snippets, and counts them in :attr:`skipped`.
     ``stereo_hints``: add SGBM's disparity of the (augmented) pair as ``hint_disp``, and ``hint_exact``
-    (``vdepth.data.hints``).
+    (``vdepth.data.hints``). ``with_gt=False``: items carry no ground truth even where a drive has it
+    (training never reads it; projecting a LiDAR scan costs about a millisecond per item).
 
     Items: ``tgt`` 3xHxW, ``srcs`` (N-1)x3xHxW (time order), ``right`` 3xHxW, ``K`` 3x3 at HxW,
     ``baseline`` (m) and ``focal`` (px) scalars, and ``gt_depth`` 1xH0xW0 at the original
-    resolution (0 = none) when a drive of the dataset has ground truth.
+    resolution (0 = none) when a drive of the dataset has ground truth and ``with_gt``.
     """
 
     def __init__(self, root, height: int, width: int, drives: Iterable[str] | None = None, snippet_length: int = 3,
                  static_frames=None, min_motion: float | None = None, train_fraction: float = 1.0, seed: int = 0,
                  augment: Augment | None = None, cache: bool = True, on_error: str = "raise",
-                 stereo_hints: bool = False):
+                 stereo_hints: bool = False, with_gt: bool = True):
         if on_error not in ("raise", "skip"):
             raise DataError(f"on_error: expected 'raise' or 'skip', got {on_error!r}")
         if snippet_length < 3 or snippet_length % 2 == 0:
@@ -146,7 +147,7 @@ class SnippetDataset(Dataset):
 
         self.drives = self._select_drives(drives)
         self.calibs: dict[str, KittiCalib] = self._read_calibs()
-        self.has_gt = any(d.has_gt for d in self.drives)
+        self.has_gt = bool(with_gt) and any(d.has_gt for d in self.drives)
 
         snippets = [(di, ids) for di, d in enumerate(self.drives) for ids in snippets_of_drive(d, snippet_length)]
         self.stats["candidates"] = len(snippets)

@@ -166,11 +166,13 @@ def _synthetic_root(cfg: Config) -> str:
     return str(root)
 
 
-def build_datasets(cfg: Config) -> tuple[Dataset, Dataset | None]:
+def build_datasets(cfg: Config, train_gt: bool = False) -> tuple[Dataset, Dataset | None]:
     """``(train, val)`` datasets of ``cfg.data`` (val None when nothing is held out).
 
     Training uses ``SnippetDataset`` with ``Augment`` when ``data.augment``; validation never augments.
     Validation drives without a right camera (the LiDAR clip) give items without ``"right"``.
+    Training items carry no ground truth (``train_gt=True`` keeps it, for the held-out frames of
+    :func:`build_holdout_dataset`); validation items do.
     """
     from ..data.augment import Augment
     from ..data.kitti import find_drives
@@ -217,7 +219,7 @@ def build_datasets(cfg: Config) -> tuple[Dataset, Dataset | None]:
     static = expand_path(d.static_frames, "data.static_frames") if d.static_frames else None
     train = SnippetDataset(root, drives=train_drives, static_frames=static, min_motion=d.min_motion,
                            train_fraction=d.train_fraction, seed=cfg.runtime.seed, augment=augment,
-                           stereo_hints=stereo_hints, **common)
+                           stereo_hints=stereo_hints, with_gt=train_gt, **common)
     if train_targets is not None:
         train = _filter_targets(train, train_targets, f"data.train_split {d.train_split}")
     if d.holdout_frames:
@@ -269,7 +271,7 @@ def build_holdout_dataset(cfg: Config) -> Dataset | None:
     # every snippet of the training drives, whatever fraction of them trains (the 3/5 ablation validates
     # alike) and whatever val_fraction takes from their end
     whole = dataclasses.replace(d, holdout_frames=0, augment=False, train_fraction=1.0, val_fraction=0.0)
-    train, _ = build_datasets(dataclasses.replace(cfg, data=whole))
+    train, _ = build_datasets(dataclasses.replace(cfg, data=whole), train_gt=True)
     root = _synthetic_root(cfg) if d.root == "synthetic" else expand_path(d.root, "data.root")
     by_name = {dr.name: dr for dr in find_drives(root)}
     _, holdout = _split_holdout(train, by_name, d.holdout_frames)
