@@ -5,7 +5,9 @@
 Frames are decoded once (the dataset's cache) before timing, so what is timed is building the item
 and augmenting it: sec. IV-A's flip and colour alone, then with the zoom-ins, the occluders
 (``vdepth.data.occluder``) and both, at the probabilities of the CPU presets (0.5), then the presets'
-SGBM depth hints on top (``vdepth.data.hints``). One JSON line per
+SGBM depth hints on top (``vdepth.data.hints``), and on a drive with LiDAR the same items with
+the ground truth that training items no longer carry (``with_gt``, the scan projected per item:
+``--drive 2011_09_26_drive_0009_sync``). One JSON line per
 variant (median over passes of the mean ms per item, peak resident memory, load average); one thread.
 """
 from __future__ import annotations
@@ -30,7 +32,9 @@ VARIANTS = {
     "+occluder": {"occluder_prob": 0.5},
     "+zoom+occluder": {"zoom_prob": 0.5, "occluder_prob": 0.5},
     "+zoom+occluder+hints": {"zoom_prob": 0.5, "occluder_prob": 0.5, "stereo_hints": True},
+    "+zoom+occluder+hints+gt": {"zoom_prob": 0.5, "occluder_prob": 0.5, "stereo_hints": True, "with_gt": True},
 }
+_DATASET_KEYS = ("stereo_hints", "with_gt")
 
 
 def main(argv=None) -> int:
@@ -47,9 +51,11 @@ def main(argv=None) -> int:
     torch.set_num_threads(1)
     cv2.setNumThreads(1)  # decoding and SGBM too, as runtime.num_threads=1 does in training
     for name, kwargs in VARIANTS.items():
-        aug_kwargs = {k: v for k, v in kwargs.items() if k != "stereo_hints"}
+        aug_kwargs = {k: v for k, v in kwargs.items() if k not in _DATASET_KEYS}
         ds = SnippetDataset(args.root, args.height, args.width, drives=[args.drive], augment=Augment(**aug_kwargs),
-                            stereo_hints=kwargs.get("stereo_hints", False))
+                            stereo_hints=kwargs.get("stereo_hints", False), with_gt=kwargs.get("with_gt", False))
+        if kwargs.get("with_gt") and not ds.has_gt:
+            continue  # the drive has no LiDAR: nothing to add
         for i in range(len(ds)):  # decode and cache every frame
             ds[i]
         per_item = []

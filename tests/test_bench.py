@@ -9,7 +9,7 @@ from pathlib import Path
 
 import pytest
 
-from tiny_kitti import make_tiny_kitti
+from tiny_kitti import DATE, add_velodyne, make_tiny_kitti
 
 BENCH = Path(__file__).resolve().parent.parent / "bench"
 
@@ -27,6 +27,16 @@ def test_augment_bench_prints_one_line_per_variant(tmp_path):
     missing = subprocess.run([sys.executable, str(BENCH / "augment.py"), "--root", str(tmp_path / "none")],
                              capture_output=True, text=True, timeout=60)
     assert missing.returncode == 2 and "not found" in missing.stderr
+
+
+def test_augment_bench_times_the_ground_truth_training_items_skip_on_a_lidar_drive(tmp_path):
+    root = make_tiny_kitti(tmp_path / "kitti", n_frames=6, height=24, width=40)
+    add_velodyne(root / DATE / f"{DATE}_drive_0001_sync", range(6))
+    out = subprocess.run([sys.executable, str(BENCH / "augment.py"), "--root", str(root), "--height", "24",
+                          "--width", "40", "--passes", "1"], capture_output=True, text=True, timeout=120, check=True)
+    records = [json.loads(line) for line in out.stdout.splitlines()]
+    assert records[-1]["variant"] == "+zoom+occluder+hints+gt" and records[-1]["with_gt"] is True
+    assert len(records) == 6 and "with_gt" not in records[-2]
 
 
 FAKE_ANCHOR = {  # the API bench/compare_sfmlearner.py imports from an SfmLearner-Pytorch checkout, in miniature
