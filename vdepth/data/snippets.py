@@ -112,7 +112,7 @@ class SnippetDataset(Dataset):
     every frame at construction, drops the bad snippets, and counts them in :attr:`skipped`.
     ``stereo_hints``: add SGBM's disparity of the (augmented) pair as ``hint_disp``, and ``hint_exact``
     (``vdepth.data.hints``). ``with_gt=False``: items carry no ground truth even where a drive has it
-    (training never reads it; projecting a LiDAR scan costs about a millisecond per item).
+    (training never reads it; projecting the scans took 11 of an item's 14 ms on drive 0009, ``bench/augment.py``).
 
     Items: ``tgt`` 3xHxW, ``srcs`` (N-1)x3xHxW (time order), ``right`` 3xHxW, ``K`` 3x3 at HxW,
     ``baseline`` (m) and ``focal`` (px) scalars, and ``gt_depth`` 1xH0xW0 at the original
