@@ -60,6 +60,7 @@ class DataConfig:
     height: int = 128                # training height in pixels (multiples of 64 avoid DepthNet's padding)
     width: int = 416                 # training width in pixels
     snippet_length: int = 3          # frames per snippet, target in the middle (sec. IV-A: 3)
+    frame_strides: list[int] = field(default_factory=lambda: [1])  # frame steps of the training snippets: [1] consecutive (the paper); [1, 2] adds every snippet t-2, t, t+2 (validation stays at 1)
     static_frames: str = ""          # static-frames list ("DATE DRIVE FRAME" lines) whose targets are dropped; "" = keep all
     min_motion: float | None = None  # drop snippets whose median optical flow is below this (px at training size); None = keep all
     train_fraction: float = 1.0      # seeded fraction of training snippets kept (the paper's "3/5 of the data")
@@ -85,6 +86,10 @@ class DataConfig:
                synthetic_drives=(self.synthetic_drives, 1),
                synthetic_frames=(self.synthetic_frames, 3))
         _check_choice("data.on_error", self.on_error, ("raise", "skip"))
+        steps = list(self.frame_strides)
+        if (not steps or any(isinstance(k, bool) or not isinstance(k, int) or k < 1 for k in steps)
+                or len(set(steps)) != len(steps)):
+            raise ValueError(f"data.frame_strides: expected distinct positive integers (frame steps), got {steps!r}")
         _check_choice("data.dataset", self.dataset, ("kitti", "cityscapes"))
         if self.dataset == "cityscapes" and self.root == "synthetic":
             raise ValueError("data.dataset: 'cityscapes' needs data.root to be a Cityscapes root, got 'synthetic'")

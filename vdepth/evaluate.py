@@ -260,13 +260,15 @@ def read_poses(path) -> np.ndarray:
 
 
 def evaluate_pose(pose_net: torch.nn.Module, root, drives: Sequence[str] | None = None, *, height: int, width: int,
-                  snippet_length: int = 5, stride: int | None = None, max_snippets: int | None = None) -> dict:
+                  snippet_length: int = 5, stride: int | None = None, max_snippets: int | None = None,
+                  frame_step: int = 1, first_frame: int = 0) -> dict:
     """ATE (:func:`mean_pose_ate`: scale-aligned, unscaled and the scale ratio) of a pose network on
     ``snippet_length``-frame snippets of drives with ground-truth poses
     (:func:`vdepth.data.poses.drive_poses`: the synthetic world's ``poses_02.txt``, KITTI odometry
     poses or oxts GPS/IMU records, as camera-2 poses). Snippets start every ``stride`` frames
-    (default: ``snippet_length``, non-overlapping). Returns :func:`mean_pose_ate`'s dict, ``drives``
-    and ``pose_sources``.
+    (default: ``snippet_length``, non-overlapping), from the drive's ``first_frame``-th frame on; the
+    frames of a snippet are ``frame_step`` apart (2: twice the motion per frame pair). Returns
+    :func:`mean_pose_ate`'s dict, ``drives``, ``pose_sources``, ``snippet_length`` and ``frame_step``.
     """
     from .data import kitti
     from .data.poses import drive_poses, pose_source
@@ -277,15 +279,19 @@ def evaluate_pose(pose_net: torch.nn.Module, root, drives: Sequence[str] | None 
         raise FileNotFoundError(f"evaluate_pose: no drive under {root} has ground-truth poses (poses_02.txt, "
                                 f"odometry_poses.txt or oxts/)" + (f" among {list(drives)}" if drives else ""))
     device, dtype = net_device_dtype(pose_net)
+    if int(frame_step) < 1 or int(first_frame) < 0:
+        raise DataError(f"evaluate_pose: frame_step must be >= 1 and first_frame >= 0, got {frame_step}, {first_frame}")
     stride = stride or snippet_length
+    span = (snippet_length - 1) * frame_step
     preds, gts = [], []
     for d in chosen:
         T_world_cam = drive_poses(d)
-        for start in range(0, len(d.frames) - snippet_length + 1, stride):
-            ids = d.frames[start:start + snippet_length]
-            imgs = image_tensor([resize_image(kitti.load_image(kitti.left_path(d, f)), height, width) for f in ids], device, dtype)
+        for start in range(first_frame, len(d.frames) - span, stride):
+            idx = list(range(start, start + span + 1, frame_step))
+            imgs = image_tensor([resize_image(kitti.load_image(kitti.left_path(d, d.frames[i])), height, width)
+                                 for i in idx], device, dtype)
             preds.append(predict_snippet_trajectory(pose_net, imgs).cpu().numpy())
-            gts.append(T_world_cam[start:start + snippet_length])
+            gts.append(T_world_cam[idx])
             if max_snippets is not None and len(preds) >= max_snippets:
                 break
         if max_snippets is not None and len(preds) >= max_snippets:
@@ -297,6 +303,7 @@ def evaluate_pose(pose_net: torch.nn.Module, root, drives: Sequence[str] | None 
     out["drives"] = [d.name for d in chosen]
     out["pose_sources"] = {d.name: pose_source(d) for d in chosen}
     out["snippet_length"] = snippet_length
+    out["frame_step"] = int(frame_step)
     return out
 
 

@@ -224,7 +224,7 @@ def cityscapes_datasets(root, data, *, augment=None, stereo_hints: bool = False,
                   on_error=data.on_error)
     train = CityscapesSnippets(root, split="train", cities=data.train_drives or None, min_motion=data.min_motion,
                                train_fraction=data.train_fraction, seed=seed, augment=augment,
-                               stereo_hints=stereo_hints, **common)
+                               stereo_hints=stereo_hints, frame_strides=data.frame_strides, **common)
     val = None
     if (Path(root) / _LEFT / "val").is_dir():
         val = CityscapesSnippets(root, split="val", cities=data.val_drives or None, seed=seed, augment=None, **common)

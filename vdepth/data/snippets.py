@@ -72,14 +72,18 @@ def snippet_motion(tgt: np.ndarray, srcs: Sequence[np.ndarray]) -> float:
     return float(np.mean([flow_magnitude(tgt, s) for s in srcs]))
 
 
-def snippets_of_drive(drive: Drive, snippet_length: int) -> list[list[str]]:
-    """Every run of ``snippet_length`` consecutive frame ids of ``drive`` (target in the middle)."""
+def snippets_of_drive(drive: Drive, snippet_length: int, frame_step: int = 1) -> list[list[str]]:
+    """Every run of ``snippet_length`` frame ids of ``drive``, ``frame_step`` frames apart (1: consecutive;
+    2: ``t-2, t, t+2``, twice the motion between target and sources), target in the middle."""
+    if int(frame_step) < 1:
+        raise DataError(f"frame_step: expected a positive number of frames, got {frame_step}")
     half = snippet_length // 2
     have = set(drive.frames)
     out = []
     for f in drive.frames:
         t = int(f)
-        ids = [frame_id(t + o) for o in range(-half, half + 1)] if t - half >= 0 else None
+        ids = ([frame_id(t + o * frame_step) for o in range(-half, half + 1)]
+               if t - half * frame_step >= 0 else None)
         if ids and all(i in have for i in ids):
             out.append(ids)
     return out
@@ -113,6 +117,8 @@ class SnippetDataset(Dataset):
     ``stereo_hints``: add SGBM's disparity of the (augmented) pair as ``hint_disp``, and ``hint_exact``
     (``vdepth.data.hints``). ``with_gt=False``: items carry no ground truth even where a drive has it
     (training never reads it; projecting the scans took 11 of an item's 14 ms on drive 0009, ``bench/augment.py``).
+    ``frame_strides``: the frame steps of the snippets (``(1, 2)``: every snippet of consecutive frames and
+    every one of frames two apart, so the pose network sees more than one speed per drive).
 
     Items: ``tgt`` 3xHxW, ``srcs`` (N-1)x3xHxW (time order), ``right`` 3xHxW, ``K`` 3x3 at HxW,
     ``baseline`` (m) and ``focal`` (px) scalars, and ``gt_depth`` 1xH0xW0 at the original
@@ -122,7 +128,7 @@ class SnippetDataset(Dataset):
     def __init__(self, root, height: int, width: int, drives: Iterable[str] | None = None, snippet_length: int = 3,
                  static_frames=None, min_motion: float | None = None, train_fraction: float = 1.0, seed: int = 0,
                  augment: Augment | None = None, cache: bool = True, on_error: str = "raise",
-                 stereo_hints: bool = False, with_gt: bool = True):
+                 stereo_hints: bool = False, with_gt: bool = True, frame_strides: Sequence[int] = (1,)):
         if on_error not in ("raise", "skip"):
             raise DataError(f"on_error: expected 'raise' or 'skip', got {on_error!r}")
         if snippet_length < 3 or snippet_length % 2 == 0:
@@ -131,6 +137,10 @@ class SnippetDataset(Dataset):
             raise DataError(f"train_fraction: expected a fraction in (0, 1], got {train_fraction}")
         if int(height) <= 0 or int(width) <= 0:
             raise DataError(f"height, width: expected positive sizes, got {height} x {width}")
+        frame_strides = tuple(int(k) for k in frame_strides)
+        if not frame_strides or min(frame_strides) < 1 or len(set(frame_strides)) != len(frame_strides):
+            raise DataError(f"frame_strides: expected distinct positive frame steps, got {list(frame_strides)}")
+        self.frame_strides = frame_strides
         self.root = str(root)
         self.height, self.width = int(height), int(width)
         self.snippet_length = snippet_length
@@ -149,7 +159,8 @@ class SnippetDataset(Dataset):
         self.calibs: dict[str, KittiCalib] = self._read_calibs()
         self.has_gt = bool(with_gt) and any(d.has_gt for d in self.drives)
 
-        snippets = [(di, ids) for di, d in enumerate(self.drives) for ids in snippets_of_drive(d, snippet_length)]
+        snippets = [(di, ids) for k in frame_strides for di, d in enumerate(self.drives)
+                    for ids in snippets_of_drive(d, snippet_length, k)]
         self.stats["candidates"] = len(snippets)
         if static_frames is not None:
             static = read_static_frames(static_frames)

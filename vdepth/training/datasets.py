@@ -219,7 +219,7 @@ def build_datasets(cfg: Config, train_gt: bool = False) -> tuple[Dataset, Datase
     static = expand_path(d.static_frames, "data.static_frames") if d.static_frames else None
     train = SnippetDataset(root, drives=train_drives, static_frames=static, min_motion=d.min_motion,
                            train_fraction=d.train_fraction, seed=cfg.runtime.seed, augment=augment,
-                           stereo_hints=stereo_hints, with_gt=train_gt, **common)
+                           stereo_hints=stereo_hints, with_gt=train_gt, frame_strides=d.frame_strides, **common)
     if train_targets is not None:
         train = _filter_targets(train, train_targets, f"data.train_split {d.train_split}")
     if d.holdout_frames:
@@ -248,7 +248,8 @@ def build_datasets(cfg: Config, train_gt: bool = False) -> tuple[Dataset, Datase
             base = train.dataset if isinstance(train, Subset) else train
             idx = train.indices if isinstance(train, Subset) else list(range(len(train)))
             val_base = SnippetDataset(root, drives=train_drives, static_frames=static, min_motion=d.min_motion,
-                                      train_fraction=d.train_fraction, seed=cfg.runtime.seed, augment=None, **common)
+                                      train_fraction=d.train_fraction, seed=cfg.runtime.seed, augment=None,
+                                      frame_strides=d.frame_strides, **common)  # the same snippets as train
             val = Subset(val_base, list(idx[-n_val:]))
             train = Subset(base, list(idx[:-n_val]))
     if val is not None and d.val_gt_only:
@@ -270,7 +271,8 @@ def build_holdout_dataset(cfg: Config) -> Dataset | None:
         return None
     # every snippet of the training drives, whatever fraction of them trains (the 3/5 ablation validates
     # alike) and whatever val_fraction takes from their end
-    whole = dataclasses.replace(d, holdout_frames=0, augment=False, train_fraction=1.0, val_fraction=0.0)
+    whole = dataclasses.replace(d, holdout_frames=0, augment=False, train_fraction=1.0, val_fraction=0.0,
+                                frame_strides=[1])
     train, _ = build_datasets(dataclasses.replace(cfg, data=whole), train_gt=True)
     root = _synthetic_root(cfg) if d.root == "synthetic" else expand_path(d.root, "data.root")
     by_name = {dr.name: dr for dr in find_drives(root)}
