@@ -487,6 +487,29 @@ def test_evaluate_pose_on_a_world_with_poses(tmp_path):
         E.read_poses(d / "poses_02.txt")
 
 
+def test_evaluate_pose_with_frames_two_apart_from_a_first_frame(tmp_path):
+    """frame_step=2 scores snippets of frames 0, 2, 4, 6, 8 (shifted by first_frame) against the poses of
+    those frames: an exact pose network stays exact, and a wrong pairing of frames and poses would not."""
+    date = "2011_01_01"
+    _write_calib(tmp_path / date)
+    T = trajectory(12, seed=2)
+    d = tmp_path / date / f"{date}_drive_0001_sync"
+    for i in range(12):
+        p = d / "image_02" / "data" / f"{i:010d}.png"
+        p.parent.mkdir(parents=True, exist_ok=True)
+        cv2.imwrite(str(p), np.full((GT_H, GT_W, 3), i * 10, np.uint8))
+    np.savetxt(d / "poses_02.txt", T[:, :3, :4].reshape(12, 12))
+    res = E.evaluate_pose(OraclePoseNet(T), tmp_path, height=16, width=48, snippet_length=5, stride=1,
+                          frame_step=2, first_frame=1)
+    assert res["n"] == 3 and res["frame_step"] == 2 and res["mean"] < 1e-5  # snippets from frames 1, 2, 3
+    assert E.evaluate_pose(OraclePoseNet(T), tmp_path, height=16, width=48, snippet_length=5, stride=1,
+                           first_frame=5)["n"] == 3  # consecutive frames from 5: 5-9, 6-10, 7-11
+    with pytest.raises(ValueError, match="no 5-frame snippet"):
+        E.evaluate_pose(OraclePoseNet(T), tmp_path, height=16, width=48, snippet_length=5, frame_step=3)
+    with pytest.raises(ValueError, match="frame_step"):
+        E.evaluate_pose(OraclePoseNet(T), tmp_path, height=16, width=48, snippet_length=5, frame_step=0)
+
+
 # --------------------------------------------------------------------------------------------
 # reporting and CLI
 # --------------------------------------------------------------------------------------------

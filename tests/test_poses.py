@@ -200,3 +200,28 @@ def test_evaluate_pose_on_real_drives_with_odometry_and_oxts():
     ratios = np.asarray(res["scale_ratio"]["min"]), np.asarray(res["scale_ratio"]["max"])
     assert 1.0 < ratios[0] and ratios[1] < 1.5
     assert res["mean"] < 0.05 < res["mean_unscaled"]  # nearly straight: the shape is right, the scale is not
+    # the held-out frames of drive 0009 two apart: the car drives 2.2 m per pair, a net that says 1 m is off by 2x
+    held = evaluate_pose(_ForwardPoseNet(), KITTI_ROOT, drives=["2011_09_26_drive_0009_sync"], height=32, width=104,
+                         snippet_length=5, stride=1, frame_step=2, first_frame=39)
+    assert held["n"] == 4 and held["frame_step"] == 2 and 2.0 < held["scale_ratio"]["median"] < 2.5
+
+
+@needs_kitti
+def test_demo_scores_the_pose_on_held_out_frames_consecutive_and_two_apart():
+    """``vdepth demo``'s pose on a training drive's held-out frames (0009: 39-50), at frame steps 1 and 2,
+    and its report rows: a one-speed pose network is metric-ish at step 1 and off by 2x at step 2."""
+    from vdepth.config import load_config
+    from vdepth.demo_eval import _held_out_pose
+    from vdepth.demo_report import pose_section
+
+    cfg = load_config(Path(__file__).resolve().parents[1] / "configs" / "kitti_subset_cpu.toml",
+                      ["data.height=32", "data.width=104"])
+    held = _held_out_pose(cfg, _ForwardPoseNet(), "2011_09_26_drive_0009_sync")
+    one, two = held["by_step"]["1"], held["by_step"]["2"]
+    assert held["first_frame"] == "0000000039" and (one["n"], two["n"]) == (8, 4)  # starts 39-46, and 39-42
+    assert 1.0 < one["scale_ratio"]["median"] < 1.3 and 2.0 < two["scale_ratio"]["median"] < 2.5
+    assert two["mean_unscaled"] > 3 * one["mean_unscaled"]
+    rows = [ln for ln in pose_section({"2011_09_26_drive_0009_sync": {**one, "n": 10, "trained_on": True, "held_out": held}})
+            if "held-out frames from 39" in ln]
+    assert len(rows) == 2 and "consecutive" in rows[0] and "2 apart" in rows[1]
+    assert rows[1].split("|")[3].strip() == "4" and rows[1].rstrip(" |").endswith(f"{two['scale_ratio']['median']:.3f}")

@@ -78,6 +78,22 @@ def test_snippet_length_five(tiny):
         SnippetDataset(tiny, 24, 40, snippet_length=4)
 
 
+def test_frame_strides_add_snippets_of_frames_two_apart(tiny):
+    ds = SnippetDataset(tiny, 24, 40, frame_strides=(1, 2))
+    infos = [ds.snippet_info(i)[1] for i in range(len(ds))]
+    assert len(ds) == 6 + 4  # 8 frames: 6 consecutive triples, 4 of frames two apart
+    plain = SnippetDataset(tiny, 24, 40)
+    assert infos[:6] == [plain.snippet_info(i)[1] for i in range(len(plain))]
+    assert infos[6:] == [[f"{t - 2:010d}", f"{t:010d}", f"{t + 2:010d}"] for t in range(2, 6)]
+    item = ds[6]
+    assert torch.allclose(item["tgt"], frame_image(tiny, 2, 2)) and torch.allclose(item["right"], frame_image(tiny, 3, 2))
+    assert torch.allclose(item["srcs"][0], frame_image(tiny, 2, 0)) and torch.allclose(item["srcs"][1], frame_image(tiny, 2, 4))
+    assert [ids for ids in (SnippetDataset(tiny, 24, 40, frame_strides=(2,)).snippet_info(i)[1] for i in range(4))] == infos[6:]
+    for bad in ((), (0,), (1, 1), (-2,)):
+        with pytest.raises(ValueError, match="frame_strides"):
+            SnippetDataset(tiny, 24, 40, frame_strides=bad)
+
+
 def test_gaps_in_frame_ids_break_snippets(tiny):
     (tiny / DATE / DRIVE / "image_02" / "data" / "0000000004.png").unlink()
     ds = SnippetDataset(tiny, 24, 40)

@@ -587,6 +587,31 @@ def test_kitti_subset_preset_datasets(tmp_path):
             f"runtime.out_dir={tmp_path}", 'data.eval_drives=["2011_09_26_drive_0009_sync"]']))
 
 
+@pytest.mark.kitti
+@pytest.mark.skipif(not os.environ.get("VDEPTH_KITTI_ROOT"), reason="needs the real KITTI subset (VDEPTH_KITTI_ROOT)")
+def test_frame_strides_train_at_two_speeds_and_validate_at_one(tmp_path):
+    """data.frame_strides = [1, 2]: the training drives also give snippets of frames two apart (twice the
+    motion per frame pair), none touching a held-out frame; the held-out set stays at consecutive frames."""
+    plain = train.load_config(REPO / "configs" / "kitti_subset_cpu.toml", [f"runtime.out_dir={tmp_path}"])
+    cfg = train.load_config(REPO / "configs" / "kitti_subset_cpu.toml",
+                            [f"runtime.out_dir={tmp_path}", "data.frame_strides=[1, 2]"])
+    assert cfg.data.frame_strides == [1, 2] and plain.data.frame_strides == [1]
+    tr, _ = train.build_datasets(cfg)
+    steps = {}
+    for i in range(len(tr)):
+        rel, ids = snippet_info(tr, i)
+        frames = [int(f) for f in ids]
+        steps[frames[1] - frames[0]] = steps.get(frames[1] - frames[0], 0) + 1
+        assert frames[2] - frames[1] == frames[1] - frames[0]
+        assert frames[-1] <= (95 if rel.endswith("0001_sync") else 38)  # the held-out frames stay unseen
+    assert steps == {1: 94 + 37, 2: 92 + 35}
+    held, held_plain = train.build_holdout_dataset(cfg), train.build_holdout_dataset(plain)
+    assert [snippet_info(held, i) for i in range(len(held))] == [snippet_info(held_plain, i) for i in range(len(held_plain))]
+    for bad in ("[]", "[0, 1]", "[2, 2]", '["1"]'):
+        with pytest.raises(train.ConfigError, match="frame_strides"):
+            train.load_config(REPO / "configs" / "kitti_subset_cpu.toml", [f"data.frame_strides={bad}"])
+
+
 def test_split_files_select_the_listed_targets(tmp_path, tiny_world):
     """train_split / val_split (the paper preset's Eigen-Zhou path): exactly the listed targets, env vars expanded."""
     from vdepth.data.kitti import write_split

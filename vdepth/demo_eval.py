@@ -11,7 +11,7 @@ the evaluation drives (``data.eval_drives``) are never seen by training. The sta
 * **Eigen**: the frames of the 697-frame Eigen test split present here, on drives not trained on
   (``--split-present`` of ``vdepth evaluate``), for the paper's Table 2;
 * **pose**: the ATE of 5-frame snippets on each drive with ground-truth poses (odometry, oxts), scale-aligned
-  and unscaled, with the scale ratio.
+  and unscaled, with the scale ratio; on a training drive's held-out frames also with frames two apart.
 """
 from __future__ import annotations
 
@@ -23,7 +23,7 @@ __all__ = ["EVALUATION_PROTOCOL", "evaluate_run", "held_out_in_domain", "eigen_p
 
 # Bumped when the evaluation stage computes something new, so that a finished demo re-evaluates
 # (and re-draws) on its next run instead of reusing results of the older protocol.
-EVALUATION_PROTOCOL = 3  # 3: per-drive tables with the row oracle, in-domain LiDAR/SGBM, Eigen present subset, pose per drive
+EVALUATION_PROTOCOL = 4  # 3: per-drive tables with the row oracle, in-domain LiDAR/SGBM, Eigen present subset, pose per drive; 4: + held-out pose at frame steps 1 and 2
 
 
 def _slim(r: dict) -> dict:
@@ -158,6 +158,37 @@ def pose_by_drive(cfg, checkpoint: str) -> dict:
     except (OSError, ValueError) as e:
         raise JobError(f"pose evaluation under {data_root(cfg)}: {e}") from None
     trained = set(_training_drive_names(cfg))
-    return {n: {**{k: p[k] for k in ("mean", "std", "n", "snippet_length", "mean_unscaled", "std_unscaled",
-                                     "scale_ratio", "pose_sources")}, "trained_on": n in trained}
-            for n, p in res.items()}
+    out = {n: {**_pose_fields(p), "trained_on": n in trained} for n, p in res.items()}
+    for n in out:
+        if n in trained and cfg.data.holdout_frames:
+            out[n]["held_out"] = _held_out_pose(cfg, pose_net, n)
+    return out
+
+
+_POSE_KEYS = ("mean", "std", "n", "snippet_length", "mean_unscaled", "std_unscaled", "scale_ratio", "pose_sources")
+HELD_OUT_FRAME_STEPS = (1, 2)  #: frames 1 and 2 apart: the second doubles the motion the pose network must read
+
+
+def _pose_fields(p: dict) -> dict:
+    return {k: p[k] for k in _POSE_KEYS}
+
+
+def _held_out_pose(cfg, pose_net, name: str) -> dict:
+    """ATE of every 5-frame snippet within a training drive's held-out frames (``data.holdout_frames``),
+    of consecutive frames and of frames two apart: ``{"first_frame", "by_step": {step: result}}``. At two
+    apart the car moves twice as far per frame pair; a pose network that learned one speed shows it
+    there as a scale ratio near 2."""
+    from .data.kitti import find_drives
+    from .evaluate import evaluate_pose
+
+    drive = {d.name: d for d in find_drives(data_root(cfg))}[name]
+    first = len(drive.frames) - cfg.data.holdout_frames
+    by_step = {}
+    for step in HELD_OUT_FRAME_STEPS:
+        try:
+            by_step[str(step)] = _pose_fields(evaluate_pose(
+                pose_net, data_root(cfg), drives=[name], height=cfg.data.height, width=cfg.data.width,
+                snippet_length=5, stride=1, frame_step=step, first_frame=first))
+        except ValueError:  # too few held-out frames for a snippet this wide
+            continue
+    return {"first_frame": drive.frames[first], "by_step": by_step}

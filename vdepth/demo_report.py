@@ -130,17 +130,29 @@ def _kitti_sections(ev: dict, untrained: dict) -> list[str]:
                       + [("row oracle (these frames)", t["mean"]["row_oracle"]) for t in eig["by_drive"].values()
                          if "row_oracle" in t["mean"]][:1]
                       + [("paper, Table 2 \"Ours\" (697 frames)", PAPER_TABLE2_OURS)]), ""]
-    poses = ev.get("pose_by_drive") or {}
-    if poses:
-        L += ["### Pose", "", "Absolute trajectory error of 5-frame snippets (metres; SfMLearner's protocol) against "
-              "each drive's ground-truth poses: scale-aligned, and unscaled (the network's own metric scale) with the "
-              "scale ratio median(gt . pred / pred . pred) (1.0 = metric).", "",
-              "| drive | poses | snippets | ATE scale-aligned | ATE unscaled | scale ratio |", "|---|---|---|---|---|---|"]
-        for name, p in poses.items():
-            L.append(f"| {name}{' (a training drive)' if p.get('trained_on') else ''} | {', '.join(p['pose_sources'].values())} | "
-                     f"{p['n']} | {p['mean']:.4f} +- {p['std']:.4f} | {p['mean_unscaled']:.4f} +- {p['std_unscaled']:.4f} | "
-                     f"{p['scale_ratio']['median']:.3f} |")
-        L.append("")
+    L += pose_section(ev.get("pose_by_drive") or {})
+    return L
+
+
+def pose_section(poses: dict) -> list[str]:
+    """The pose table: one row per drive with ground-truth poses, and for a training drive its held-out
+    frames at frame steps 1 and 2 (``vdepth.demo_eval.pose_by_drive``)."""
+    if not poses:
+        return []
+    L = ["### Pose", "", "Absolute trajectory error of 5-frame snippets (metres; SfMLearner's protocol) against "
+          "each drive's ground-truth poses: scale-aligned, and unscaled (the network's own metric scale) with the "
+          "scale ratio median(gt . pred / pred . pred) (1.0 = metric).", "",
+          "| drive | poses | snippets | ATE scale-aligned | ATE unscaled | scale ratio |", "|---|---|---|---|---|---|"]
+    for name, p in poses.items():
+        L.append(f"| {name}{' (a training drive)' if p.get('trained_on') else ''} | {', '.join(p['pose_sources'].values())} | "
+                 f"{p['n']} | {p['mean']:.4f} +- {p['std']:.4f} | {p['mean_unscaled']:.4f} +- {p['std_unscaled']:.4f} | "
+                 f"{p['scale_ratio']['median']:.3f} |")
+        for step, q in (p.get("held_out") or {}).get("by_step", {}).items():
+            L.append(f"| {name}, held-out frames from {int(p['held_out']['first_frame'])}, "
+                     f"{'consecutive' if step == '1' else f'{step} apart'} | {', '.join(q['pose_sources'].values())} | "
+                     f"{q['n']} | {q['mean']:.4f} +- {q['std']:.4f} | {q['mean_unscaled']:.4f} +- "
+                     f"{q['std_unscaled']:.4f} | {q['scale_ratio']['median']:.3f} |")
+    L.append("")
     return L
 
 
