@@ -225,3 +225,27 @@ def test_demo_scores_the_pose_on_held_out_frames_consecutive_and_two_apart():
             if "held-out frames from 39" in ln]
     assert len(rows) == 2 and "consecutive" in rows[0] and "2 apart" in rows[1]
     assert rows[1].split("|")[3].strip() == "4" and rows[1].rstrip(" |").endswith(f"{two['scale_ratio']['median']:.3f}")
+
+
+@needs_kitti
+def test_evaluate_cli_pose_frame_step(tmp_path, capsys):
+    """``vdepth evaluate --pose --pose-frame-step 2``: snippets of frames two apart, said in the output line
+    and the JSON; a step below 1 is refused naming the flag."""
+    import json
+
+    from vdepth import cli
+    from vdepth.config import config_from_dict
+    from vdepth.models import build_models
+
+    cfg = {"data": {"root": KITTI_ROOT, "height": 32, "width": 104}, "model": {"base_channels": 4, "n_levels": 4}}
+    depth_net, pose_net = build_models(config_from_dict(cfg))
+    ckpt = tmp_path / "ckpt.pt"
+    torch.save({"config": cfg, "depth_net": depth_net.state_dict(), "pose_net": pose_net.state_dict()}, ckpt)
+    base = ["evaluate", "--checkpoint", str(ckpt), "--data", KITTI_ROOT, "--drives", "2011_09_26_drive_0009_sync",
+            "--max-frames", "2", "--device", "cpu", "--pose"]
+    assert cli.main(base + ["--pose-frame-step", "2", "--out", str(tmp_path / "r.json")]) == 0
+    assert "ATE over 2 5-frame snippets of frames 2 apart" in capsys.readouterr().out
+    res = json.loads((tmp_path / "r.json").read_text())
+    assert res["pose"]["frame_step"] == 2 and res["pose"]["n"] == 2
+    assert cli.main(base + ["--pose-frame-step", "0"]) == 2
+    assert "--pose-frame-step" in capsys.readouterr().err

@@ -319,7 +319,8 @@ def evaluate_pose_by_drive(pose_net: torch.nn.Module, root, drives: Sequence[str
 
 def pose_line(name: str, p: dict) -> str:
     """One line of a pose result: both ATEs (metres) and the scale ratio median(gt/pred)."""
-    return (f"{name} ({', '.join(p['pose_sources'].values())}): ATE over {p['n']} {p['snippet_length']}-frame snippets "
+    apart = f" of frames {p['frame_step']} apart" if p.get("frame_step", 1) > 1 else ""
+    return (f"{name} ({', '.join(p['pose_sources'].values())}): ATE over {p['n']} {p['snippet_length']}-frame snippets{apart} "
             f"scale-aligned {p['mean']:.4f} +- {p['std']:.4f} m, unscaled {p['mean_unscaled']:.4f} "
             f"+- {p['std_unscaled']:.4f} m, scale ratio {p['scale_ratio']['median']:.3f} (1.0 = metric)")
 
@@ -360,6 +361,9 @@ def add_cli_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--max-frames", type=int, default=None, help="evaluate at most this many frames (evenly spaced)")
     parser.add_argument("--pose", action="store_true",
                         help="also report the pose network's ATE on 5-frame snippets of drives with ground-truth poses (synthetic poses_02.txt, KITTI odometry poses, oxts)")
+    parser.add_argument("--pose-frame-step", type=int, default=1, metavar="N",
+                        help="with --pose: the frames of a snippet are N apart (2: twice the motion per frame pair; "
+                             "a pose network that learned one speed shows a scale ratio near N)")
     parser.add_argument("--reference", choices=["gt", "sgbm"], default="gt",
                         help="gt (default): LiDAR or exact depth; sgbm: OpenCV's semi-global matching on the full-size "
                              "stereo pair of drives with a right camera (a classical reference, not ground truth), "
@@ -379,6 +383,8 @@ def _check_cli_values(args: argparse.Namespace) -> None:
         raise InputError(f"--min-depth, --max-depth: expected 0 <= min < max metres, got {lo}, {hi}")
     if args.max_frames is not None and args.max_frames < 1:
         raise InputError(f"--max-frames: expected an integer >= 1, got {args.max_frames}")
+    if args.pose_frame_step < 1:
+        raise InputError(f"--pose-frame-step: expected an integer >= 1 (frames apart), got {args.pose_frame_step}")
     for option, path in (("--out", args.out), ("--figure", args.figure)):  # checked before minutes of evaluation
         if path is None:
             continue
@@ -464,13 +470,16 @@ def run_cli(args: argparse.Namespace) -> int:
     print(format_drive_tables(result["by_drive"], result["mean"]))
     if pose_net is not None:
         pose_net = pose_net.to(next(net.parameters()).device)
+        step = args.pose_frame_step
         result["pose_by_drive"] = evaluate_pose_by_drive(pose_net, args.data, drives=args.drives, height=int(height),
-                                                         width=int(width), snippet_length=5, max_snippets=args.max_frames)
+                                                         width=int(width), snippet_length=5, max_snippets=args.max_frames,
+                                                         frame_step=step)
         for name, p in result["pose_by_drive"].items():
             print("pose " + pose_line(name, p))
         if len(result["pose_by_drive"]) > 1:
             result["pose"] = evaluate_pose(pose_net, args.data, drives=list(result["pose_by_drive"]), height=int(height),
-                                           width=int(width), snippet_length=5, max_snippets=args.max_frames)
+                                           width=int(width), snippet_length=5, max_snippets=args.max_frames,
+                                           frame_step=step)
             print("pose, pooled (extra line): " + pose_line("all", result["pose"]))
         else:
             result["pose"] = next(iter(result["pose_by_drive"].values()))
