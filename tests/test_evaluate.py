@@ -469,16 +469,22 @@ def test_snippet_trajectory_from_exact_relative_poses(n_frames):
     assert E.pose_ate(T_0_i, T) < 1e-5
 
 
-def test_evaluate_pose_on_a_world_with_poses(tmp_path):
+def _drive_with_poses(root, n_frames: int, seed: int):
+    """A one-drive tree whose frame i is grey level 10 i (read by OraclePoseNet), with poses_02.txt."""
     date = "2011_01_01"
-    _write_calib(tmp_path / date)
-    T = trajectory(7, seed=1)
-    d = tmp_path / date / f"{date}_drive_0001_sync"
-    for i in range(7):
+    _write_calib(root / date)
+    T = trajectory(n_frames, seed=seed)
+    d = root / date / f"{date}_drive_0001_sync"
+    for i in range(n_frames):
         p = d / "image_02" / "data" / f"{i:010d}.png"
         p.parent.mkdir(parents=True, exist_ok=True)
         cv2.imwrite(str(p), np.full((GT_H, GT_W, 3), i * 10, np.uint8))
-    np.savetxt(d / "poses_02.txt", T[:, :3, :4].reshape(7, 12))
+    np.savetxt(d / "poses_02.txt", T[:, :3, :4].reshape(n_frames, 12))
+    return d, T
+
+
+def test_evaluate_pose_on_a_world_with_poses(tmp_path):
+    d, T = _drive_with_poses(tmp_path, 7, seed=1)
     assert np.allclose(E.read_poses(d / "poses_02.txt"), T)
     res = E.evaluate_pose(OraclePoseNet(T), tmp_path, height=16, width=48, snippet_length=5, stride=1)
     assert res["n"] == 3 and res["mean"] < 1e-5
@@ -490,15 +496,7 @@ def test_evaluate_pose_on_a_world_with_poses(tmp_path):
 def test_evaluate_pose_with_frames_two_apart_from_a_first_frame(tmp_path):
     """frame_step=2 scores snippets of frames 0, 2, 4, 6, 8 (shifted by first_frame) against the poses of
     those frames: an exact pose network stays exact, and a wrong pairing of frames and poses would not."""
-    date = "2011_01_01"
-    _write_calib(tmp_path / date)
-    T = trajectory(12, seed=2)
-    d = tmp_path / date / f"{date}_drive_0001_sync"
-    for i in range(12):
-        p = d / "image_02" / "data" / f"{i:010d}.png"
-        p.parent.mkdir(parents=True, exist_ok=True)
-        cv2.imwrite(str(p), np.full((GT_H, GT_W, 3), i * 10, np.uint8))
-    np.savetxt(d / "poses_02.txt", T[:, :3, :4].reshape(12, 12))
+    _, T = _drive_with_poses(tmp_path, 12, seed=2)
     res = E.evaluate_pose(OraclePoseNet(T), tmp_path, height=16, width=48, snippet_length=5, stride=1,
                           frame_step=2, first_frame=1)
     assert res["n"] == 3 and res["frame_step"] == 2 and res["mean"] < 1e-5  # snippets from frames 1, 2, 3
