@@ -568,7 +568,7 @@ def test_kitti_subset_preset_datasets(tmp_path):
     for i in range(len(tr)):
         rel, ids = snippet_info(tr, i)
         by_drive.setdefault(rel.split("/")[-1], set()).update(int(f) for f in ids)
-    assert len(tr) == (94 + 37) + (92 + 35)  # 96 frames of 0001 and 39 of 0009: 3-frame snippets, 1 and 2 frames apart
+    assert len(tr) == (94 + 37) + (92 + 35) + (90 + 33)  # 96 frames of 0001 and 39 of 0009: 3-frame snippets, 1-3 frames apart
     assert {n: max(f) for n, f in by_drive.items()} == {"2011_09_26_drive_0001_sync": 95, "2011_09_26_drive_0009_sync": 38}
     held = train.build_holdout_dataset(cfg)  # frames 96-107 of 0001 and 39-50 of 0009: 10 snippets each
     targets = [(snippet_info(held, i)[0].split("/")[-1], snippet_info(held, i)[1][1]) for i in range(len(held))]
@@ -590,12 +590,13 @@ def test_kitti_subset_preset_datasets(tmp_path):
 @pytest.mark.kitti
 @pytest.mark.skipif(not os.environ.get("VDEPTH_KITTI_ROOT"), reason="needs the real KITTI subset (VDEPTH_KITTI_ROOT)")
 def test_frame_strides_train_at_two_speeds_and_validate_at_one(tmp_path):
-    """data.frame_strides = [1, 2] (the KITTI preset): the training drives also give snippets of frames two apart (twice the
-    motion per frame pair), none touching a held-out frame; the held-out set stays at consecutive frames."""
+    """data.frame_strides = [1, 2, 3] (the KITTI preset): the training drives also give snippets of frames two and
+    three apart (2x and 3x the motion per frame pair), none touching a held-out frame; the held-out set stays at
+    consecutive frames."""
     plain = train.load_config(REPO / "configs" / "kitti_subset_cpu.toml", [f"runtime.out_dir={tmp_path}",
                                                                             "data.frame_strides=[1]"])
     cfg = train.load_config(REPO / "configs" / "kitti_subset_cpu.toml", [f"runtime.out_dir={tmp_path}"])
-    assert cfg.data.frame_strides == [1, 2] and train.Config().data.frame_strides == [1]  # the preset; the paper
+    assert cfg.data.frame_strides == [1, 2, 3] and train.Config().data.frame_strides == [1]  # the preset; the paper
     tr, _ = train.build_datasets(cfg)
     steps = {}
     for i in range(len(tr)):
@@ -604,7 +605,7 @@ def test_frame_strides_train_at_two_speeds_and_validate_at_one(tmp_path):
         steps[frames[1] - frames[0]] = steps.get(frames[1] - frames[0], 0) + 1
         assert frames[2] - frames[1] == frames[1] - frames[0]
         assert frames[-1] <= (95 if rel.endswith("0001_sync") else 38)  # the held-out frames stay unseen
-    assert steps == {1: 94 + 37, 2: 92 + 35}
+    assert steps == {1: 94 + 37, 2: 92 + 35, 3: 90 + 33}
     held, held_plain = train.build_holdout_dataset(cfg), train.build_holdout_dataset(plain)
     assert [snippet_info(held, i) for i in range(len(held))] == [snippet_info(held_plain, i) for i in range(len(held_plain))]
     for bad in ("[]", "[0, 1]", "[2, 2]", '["1"]'):
