@@ -216,7 +216,10 @@ def test_demo_scores_the_pose_on_held_out_frames_consecutive_and_two_apart():
 
     cfg = load_config(Path(__file__).resolve().parents[1] / "configs" / "kitti_subset_cpu.toml",
                       ["data.height=32", "data.width=104"])
-    held = _held_out_pose(cfg, _ForwardPoseNet(), "2011_09_26_drive_0009_sync")
+    from vdepth.training.datasets import holdout_frames_by_drive
+
+    held_frames = holdout_frames_by_drive(cfg)["2011_09_26_drive_0009_sync"]
+    held = _held_out_pose(cfg, _ForwardPoseNet(), "2011_09_26_drive_0009_sync", held_frames)
     one, two = held["by_step"]["1"], held["by_step"]["2"]
     assert held["first_frame"] == "0000000039" and (one["n"], two["n"]) == (8, 4)  # starts 39-46, and 39-42
     assert 1.0 < one["scale_ratio"]["median"] < 1.3 and 2.0 < two["scale_ratio"]["median"] < 2.5

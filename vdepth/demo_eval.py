@@ -146,6 +146,7 @@ def pose_by_drive(cfg, checkpoint: str) -> dict:
     from .checkpoint import inference_state, load_checkpoint
     from .evaluate import evaluate_pose_by_drive
     from .models import build_models
+    from .training.datasets import holdout_frames_by_drive
 
     state = inference_state(load_checkpoint(checkpoint), "pose_net")
     _, pose_net = build_models(cfg)
@@ -159,9 +160,10 @@ def pose_by_drive(cfg, checkpoint: str) -> dict:
         raise JobError(f"pose evaluation under {data_root(cfg)}: {e}") from None
     trained = set(_training_drive_names(cfg))
     out = {n: {**_pose_fields(p), "trained_on": n in trained} for n, p in res.items()}
+    held = holdout_frames_by_drive(cfg) if cfg.data.holdout_frames else {}
     for n in out:
-        if n in trained and cfg.data.holdout_frames:
-            out[n]["held_out"] = _held_out_pose(cfg, pose_net, n)
+        if n in held:
+            out[n]["held_out"] = _held_out_pose(cfg, pose_net, n, held[n])
     return out
 
 
@@ -173,8 +175,9 @@ def _pose_fields(p: dict) -> dict:
     return {k: p[k] for k in _POSE_KEYS}
 
 
-def _held_out_pose(cfg, pose_net, name: str) -> dict:
-    """ATE of every 5-frame snippet within a training drive's held-out frames (``data.holdout_frames``),
+def _held_out_pose(cfg, pose_net, name: str, held_frames: list[str]) -> dict:
+    """ATE of every 5-frame snippet from the first of a training drive's held-out frames
+    (``held_frames``, :func:`vdepth.training.datasets.holdout_frames_by_drive`) to the drive's end,
     of consecutive frames and of frames two apart: ``{"first_frame", "by_step": {step: result}}``. At two
     apart the car moves twice as far per frame pair; a pose network that learned one speed shows it
     there as a scale ratio near 2."""
@@ -182,7 +185,7 @@ def _held_out_pose(cfg, pose_net, name: str) -> dict:
     from .evaluate import evaluate_pose
 
     drive = {d.name: d for d in find_drives(data_root(cfg))}[name]
-    first = len(drive.frames) - cfg.data.holdout_frames
+    first = drive.frames.index(held_frames[0])
     by_step = {}
     for step in HELD_OUT_FRAME_STEPS:
         try:
