@@ -23,7 +23,7 @@ LAYERS: list[tuple[str, list[str]]] = [
     ("foundations: numpy and torch helpers, no networks",
      ["vdepth", "vdepth.atomic", "vdepth.errors", "vdepth.geometry", "vdepth.image", "vdepth.metrics", "vdepth.viz",
       "vdepth.notebook"]),
-    ("sampling and networks", ["vdepth.warp", "vdepth.resnet", "vdepth.nets", "vdepth.inference_net"]),
+    ("sampling and networks", ["vdepth.warp", "vdepth.resnet", "vdepth.nets", "vdepth.inference_net", "vdepth.ensemble"]),
     ("losses", ["vdepth.losses"]),
     ("data", ["vdepth.data", "vdepth.data.augment", "vdepth.data.download", "vdepth.data.hints", "vdepth.data.kitti",
               "vdepth.data.occluder", "vdepth.data.poses", "vdepth.data.prepare", "vdepth.data.sgbm", "vdepth.data.snippets",
@@ -36,7 +36,7 @@ LAYERS: list[tuple[str, list[str]]] = [
                   "vdepth.training.validation", "vdepth.train"]),
     ("using a trained model", ["vdepth.inference", "vdepth.per_drive", "vdepth.evaluate", "vdepth.predict", "vdepth.stereo_reference",
                                "vdepth.make3d_eval", "vdepth.export", "vdepth.onnx_backend"]),
-    ("jobs a user starts", ["vdepth.run_folder", "vdepth.runs", "vdepth.demo_eval", "vdepth.crossval", "vdepth.demo_report", "vdepth.demo", "vdepth.ablate", "vdepth.cli"]),
+    ("jobs a user starts", ["vdepth.run_folder", "vdepth.runs", "vdepth.members", "vdepth.demo_eval", "vdepth.crossval", "vdepth.demo_report", "vdepth.demo", "vdepth.ablate", "vdepth.cli"]),
 ]
 
 MAX_LINES = 500

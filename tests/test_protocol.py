@@ -185,10 +185,17 @@ def test_demo_follows_the_protocol_on_a_tiny_kitti_tree(kitti_demo, tree):
     for text in ("### Cross-drive", "### In-domain", "2 of 4 Eigen test frames", "paper, Table 2", "### Pose",
                  "row oracle (drive's row medians)", "against SGBM (not ground truth)", "Pooled over all 15 frames"):
         assert text in report, text
+    # the preset's two members trained side by side (seeds 0 and 1), and every number is of their ensemble
+    members = results["train"]["members"]
+    assert [m["step"] for m in members] == [2, 2] and len(results["evaluation"]["model"]["checkpoint"]) == 2
+    assert results["evaluation"]["model"]["checkpoint"] == [str(out / "train" / "last.pt"),
+                                                            str(out / "train_member1" / "last.pt")]
+    assert results["peak_rss_mb"]["with_members"] > results["peak_rss_mb"]["self"]
+    assert "the ensemble of 2 members' `last.pt` (steps 2, 2)" in report and "Member 1 (seed 1): stopped" in report
     # the report's metric row of drive 0016 is its table, and that table is drive 0016 evaluated alone
     from vdepth.checkpoint import load_depth_net
 
-    net, _ = load_depth_net(out / "train" / "last.pt")
+    net, _ = load_depth_net([out / "train" / "last.pt", out / "train_member1" / "last.pt"])
     alone = E.evaluate_drives(net, tree, drives=[D16], height=64, width=128)
     block = report[report.index(f"**{D16}**"):]
     row = next(ln for ln in block.splitlines() if ln.startswith("| **model, metric (no scaling)** |"))

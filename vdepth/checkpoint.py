@@ -9,8 +9,9 @@ also ``depth_net_ema``, ``pose_net_ema`` and ``ema_n_averaged``; ``optimizer``, 
 ``nonfinite_steps``, ``elapsed_s`` (training seconds over every invocation), ``camera`` (the training
 camera of eq. 1: ``focal_over_width`` -- ``fx / W`` -- and ``baseline_m``, or None when the data has no
 calibration; older checkpoints lack the key) and ``vdepth_checkpoint`` (the format version, 1). :func:`training_checkpoint` builds it, :func:`restore_training` resumes from it,
-:func:`init_from_checkpoint` starts a new run from its weights, and :func:`load_depth_net` /
-:func:`inference_state` hand its (averaged) weights to evaluation. Taught in ``05_training``.
+:func:`init_from_checkpoint` starts a new run from its weights, and :func:`load_depth_net`,
+:func:`load_pose_net` / :func:`inference_state` hand its (averaged) weights to evaluation (several
+checkpoints: an ensemble, :mod:`vdepth.ensemble`). Taught in ``05_training``.
 """
 from __future__ import annotations
 
@@ -25,12 +26,13 @@ import torch
 from .atomic import atomic_path
 from .config import Config, ModelConfig, OptimConfig, config_from_dict
 from .errors import CheckpointError, CheckpointNotFound
-from .models import ARCHITECTURE_FIELDS, build_depth_net
+from .models import ARCHITECTURE_FIELDS, build_depth_net, build_models
 from .nets import DepthNet, PoseMaskNet
 
 __all__ = [
     "CHECKPOINT_VERSION", "RunCounters", "TrainingState", "atomic_save", "rng_state", "set_rng_state",
-    "load_checkpoint", "inference_state", "load_depth_net", "init_from_checkpoint", "resolve_resume",
+    "load_checkpoint", "inference_state", "load_depth_net", "load_pose_net", "checkpoint_paths", "checkpoint_label",
+    "init_from_checkpoint", "resolve_resume",
     "training_checkpoint", "restore_training", "load_weights", "snapshot_checkpoint", "snapshot_path",
 ]
 
@@ -147,9 +149,42 @@ def inference_state(ckpt: dict, net: str = "depth_net") -> dict | None:
     return ema if ema is not None else ckpt.get(net)
 
 
-def load_depth_net(path: str | os.PathLike, map_location="cpu") -> tuple[DepthNet, Config]:
+def checkpoint_paths(path) -> list[Path]:
+    """One checkpoint (a path) or an ensemble's members (a list or tuple of paths) as a list of paths;
+    an empty list is a :class:`CheckpointError`."""
+    paths = [Path(p) for p in path] if isinstance(path, (list, tuple)) else [Path(path)]
+    if not paths:
+        raise CheckpointError("no checkpoint named")
+    return paths
+
+
+def checkpoint_label(checkpoint):
+    """A checkpoint as JSON: its path as a string, an ensemble's as a list of strings, None as None."""
+    if not checkpoint:
+        return None
+    return [str(p) for p in checkpoint] if isinstance(checkpoint, (list, tuple)) else str(checkpoint)
+
+
+def _check_same_input(paths: list[Path], configs: list[Config]) -> None:
+    sizes = {(c.data.height, c.data.width) for c in configs}
+    if len(sizes) > 1:
+        listing = ", ".join(f"{p} {c.data.height}x{c.data.width}" for p, c in zip(paths, configs))
+        raise CheckpointError(f"ensemble members must share one input size (data.height x data.width): {listing}")
+
+
+def load_depth_net(path, map_location="cpu") -> tuple[DepthNet, Config]:
     """``(DepthNet in eval mode with the checkpoint's weights, its Config)`` from ``last.pt``/``best.pt``:
-    the moving average of the weights when the run kept one (``optim.ema_decay``)."""
+    the moving average of the weights when the run kept one (``optim.ema_decay``). Several paths (a list
+    or tuple): their :class:`vdepth.ensemble.DepthEnsemble` (depths averaged) and the first one's Config;
+    the members must share one input size."""
+    paths = checkpoint_paths(path)
+    if len(paths) > 1:
+        from .ensemble import DepthEnsemble
+
+        loaded = [load_depth_net(p, map_location) for p in paths]
+        _check_same_input(paths, [c for _, c in loaded])
+        return DepthEnsemble([n for n, _ in loaded]).eval(), loaded[0][1]
+    path = paths[0]
     ckpt = load_checkpoint(path, map_location)
     try:
         cfg = config_from_dict(ckpt["config"], source=f"{path} (config)")
@@ -160,6 +195,34 @@ def load_depth_net(path: str | os.PathLike, map_location="cpu") -> tuple[DepthNe
     if isinstance(map_location, (str, torch.device)):
         depth_net.to(map_location)
     return depth_net.eval(), cfg
+
+
+def load_pose_net(path, map_location="cpu") -> PoseMaskNet | None:
+    """The pose + mask network of a checkpoint in eval mode (its moving average when kept), built from the
+    checkpoint's own config; None when the run had no temporal term. Several paths: their
+    :class:`vdepth.ensemble.PoseEnsemble` (None unless every member has a pose network)."""
+    paths = checkpoint_paths(path)
+    if len(paths) > 1:
+        from .ensemble import PoseEnsemble
+
+        members = [load_pose_net(p, map_location) for p in paths]
+        return None if any(m is None for m in members) else PoseEnsemble(members).eval()
+    path = paths[0]
+    ckpt = load_checkpoint(path, map_location)
+    state = inference_state(ckpt, "pose_net")
+    if state is None:
+        return None
+    try:
+        cfg = config_from_dict(ckpt["config"], source=f"{path} (config)")
+    except ValueError as e:
+        raise CheckpointError(f"{path}: its config is not one this vdepth reads ({e})") from None
+    pose_net = build_models(cfg)[1]
+    if pose_net is None:
+        return None
+    load_weights(pose_net, state, path, "pose_net")
+    if isinstance(map_location, (str, torch.device)):
+        pose_net.to(map_location)
+    return pose_net.eval()
 
 
 def init_from_checkpoint(depth_net: DepthNet, pose_net: PoseMaskNet | None, path: str | os.PathLike,

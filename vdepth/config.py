@@ -187,6 +187,9 @@ class RuntimeConfig:
     checkpoint_every: int = 0        # steps between last.pt saves (0 = at epoch ends and at the end)
     snapshot_every: int = 0          # steps between kept weights-only copies, snapshots/step_NNNNNNN.pt (0 = none; vdepth ablate's equal-step comparison)
     progress: bool = True            # tqdm progress bar (rank 0)
+    members: int = 1                 # vdepth demo: networks trained side by side (seeds seed, seed+1, ...; num_threads
+                                     # shared out), evaluated as one with their depths averaged (vdepth.ensemble);
+                                     # vdepth train, crossval and ablate train one
 
     def __post_init__(self):
         _check_choice("runtime.device", self.device, ("auto", "cpu", "cuda"))
@@ -196,7 +199,7 @@ class RuntimeConfig:
         _check("runtime", num_workers=(self.num_workers, 0), num_threads=(self.num_threads, 0),
                log_every=(self.log_every, 1), val_every_epochs=(self.val_every_epochs, 0),
                sample_every=(self.sample_every, 0), checkpoint_every=(self.checkpoint_every, 0),
-               snapshot_every=(self.snapshot_every, 0))
+               snapshot_every=(self.snapshot_every, 0), members=(self.members, 1))
 
 
 @dataclass

@@ -10,7 +10,10 @@ interruption does not redo it):
 2. **train**: the CPU preset (``configs/kitti_subset_cpu.toml`` or ``configs/synthetic_cpu.toml``)
    within its time budget (``--budget-minutes`` for longer runs), by :func:`vdepth.train.fit`;
    an interrupted run resumes from ``last.pt`` with the budget that is left
-   (:func:`vdepth.runs.train_within_budget`).
+   (:func:`vdepth.runs.train_within_budget`). With ``runtime.members`` > 1 (the KITTI preset: 2) that many
+   networks of different seeds train side by side, one process each (:func:`vdepth.members.train_members`;
+   member 0 in ``<out>/train``, member k in ``<out>/train_member<k>``), and every later stage evaluates
+   them as one, their depths averaged (:mod:`vdepth.ensemble`).
 3. **evaluate** (sec. IV-B, :mod:`vdepth.demo_eval`): each evaluation drive alone (on the KITTI preset
    0016 and ``sfnd``, never seen by training; the synthetic world's last drive) in metres without any
    scaling (the paper's claim) and median-scaled, beside the constant handed each image's ground-truth
@@ -41,9 +44,10 @@ import numpy as np
 from .demo_eval import EVALUATION_PROTOCOL, evaluate_run
 from .demo_report import TARGETS, write_report
 from .inference import DEFAULT_POST_PROCESS, POST_PROCESS_MODES
+from .members import member_configs, train_members
 from .runs import (MEMORY_LIMIT_MB, Interrupted, JobError, StageState, choose_data, command_line, config_fingerprint,
                    data_root, eval_device, evaluation_drives, hardware, peak_rss_mb, start_run_folder,
-                   train_within_budget, write_json_atomic)
+                   write_json_atomic)
 
 __all__ = ["TARGETS", "run_demo", "prepare_data", "make_figures", "write_report", "add_cli_arguments", "run_cli"]
 
@@ -244,18 +248,28 @@ def run_demo(out_dir: str | os.PathLike = "runs/demo", data: str = "auto", confi
         _log(f"train: {config_path.name}, budget "
              f"{'none' if cfg.optim.time_budget_s is None else f'{cfg.optim.time_budget_s / 60:.1f} min'}, "
              f"device {eval_device(cfg)} ...")
+        if cfg.runtime.members > 1:
+            _log(f"train: {cfg.runtime.members} members side by side (seeds {cfg.runtime.seed}.."
+                 f"{cfg.runtime.seed + cfg.runtime.members - 1}), evaluated as one (vdepth.ensemble)")
         t0 = time.time()
-        train_rec = train_within_budget(cfg)
-        if not train_rec.get("skipped"):
+        member_recs = train_members(cfg)
+        train_rec = member_recs[0] if len(member_recs) == 1 else {**member_recs[0], "members": member_recs}
+        if not all(r.get("skipped") for r in member_recs):
             stage_seconds["train"] = stage_seconds.get("train", 0.0) + time.time() - t0
             invocation["stages_run"].append("train")
         else:
             _log("train: already done, skipped")
-        ckpt = train_rec["checkpoints"][checkpoint]
-        if ckpt is None:
+        if len(member_recs) > 1:
+            invocation["members_peak_rss_mb"] = [r.get("peak_rss_mb") for r in member_recs]
+        ckpts = [r["checkpoints"][checkpoint] for r in member_recs]
+        if any(c is None for c in ckpts):
             raise JobError(f"--checkpoint best: the run wrote no best.pt (no validation metric); use --checkpoint last")
-        eval_key = {"config": config_fingerprint(cfg), "step": train_rec["step"], "protocol": EVALUATION_PROTOCOL,
-                    "train_seconds": train_rec["train_seconds"], "checkpoint": checkpoint, "post_process": post_process}
+        ckpt = ckpts[0] if len(ckpts) == 1 else ckpts
+        steps = [r["step"] for r in member_recs]
+        seconds = [r["train_seconds"] for r in member_recs]
+        eval_key = {"config": config_fingerprint(cfg), "step": steps[0] if len(steps) == 1 else steps,
+                    "protocol": EVALUATION_PROTOCOL, "train_seconds": seconds[0] if len(seconds) == 1 else seconds,
+                    "checkpoint": checkpoint, "post_process": post_process}
         evaluation = stage("evaluate", eval_key, lambda: _evaluate(cfg, ckpt, post_process))
         figures = stage("figures", {**eval_key, "n_examples": n_examples},
                         lambda: make_figures(cfg, evaluation, train_rec, out, n_examples))
@@ -264,10 +278,16 @@ def run_demo(out_dir: str | os.PathLike = "runs/demo", data: str = "auto", confi
         invocation["wall_s"] = time.time() - t_start
         peak = {k: max(float((inv.get("peak_rss_mb") or {}).get(k, 0.0)) for inv in state.data["invocations"])
                 for k in ("self", "children")}
+        # members train at once: their peaks add up, with this process's beside them
+        together = max(float((inv.get("peak_rss_mb") or {}).get("self", 0.0))
+                       + sum(float(m or 0.0) for m in inv.get("members_peak_rss_mb") or [])
+                       for inv in state.data["invocations"])
+        if cfg.runtime.members > 1:
+            peak["with_members"] = together
         results = {
             "command": command or "vdepth demo", "kind": kind, "config_path": str(config_path), "overrides": overrides,
             "config": dataclasses.asdict(cfg), "data": prep, "train": {k: v for k, v in train_rec.items() if k != "config"},
-            "evaluation": evaluation, "figures": figures, "hardware": hardware(str(eval_device(cfg)), cfg.runtime.num_threads),
+            "evaluation": evaluation, "figures": figures, "hardware": hardware(str(eval_device(cfg)), member_configs(cfg)[0].runtime.num_threads),
             "wall_time_s": sum(float(inv.get("wall_s", 0.0)) for inv in state.data["invocations"]),
             "invocations": state.data["invocations"], "stage_seconds": dict(stage_seconds),
             "peak_rss_mb": peak, "memory_under_limit": max(peak.values()) < MEMORY_LIMIT_MB,

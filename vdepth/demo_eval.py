@@ -31,8 +31,9 @@ def _slim(r: dict) -> dict:
             "by_drive": {n: {"n_frames": t["n_frames"], "mean": t["mean"]} for n, t in r["by_drive"].items()}}
 
 
-def evaluate_run(cfg, checkpoint: str, post_process: str) -> dict:
-    """The demo's evaluation of ``checkpoint`` (module docstring); JSON-ready."""
+def evaluate_run(cfg, checkpoint, post_process: str) -> dict:
+    """The demo's evaluation of ``checkpoint`` (a path, or a list of paths: an ensemble, :mod:`vdepth.ensemble`;
+    module docstring); JSON-ready."""
     import torch
 
     from .inference import POST_PROCESS_MODES
@@ -69,7 +70,7 @@ def _eval_names(cfg):
     return evaluation_drives(cfg)
 
 
-def held_out_in_domain(cfg, checkpoint: str, untrained_net, post_process: str) -> dict | None:
+def held_out_in_domain(cfg, checkpoint, untrained_net, post_process: str) -> dict | None:
     """The held-out end of each training drive (``data.holdout_frames``, frames no training snippet
     touched): against LiDAR where the drive has scans (with the constant and the row oracle over those
     frames), else against SGBM on the full-size stereo pair. None without held-out frames."""
@@ -109,7 +110,7 @@ def held_out_in_domain(cfg, checkpoint: str, untrained_net, post_process: str) -
     return out
 
 
-def eigen_present(cfg, checkpoint: str, post_process: str, split: str = "eigen") -> dict:
+def eigen_present(cfg, checkpoint, post_process: str, split: str = "eigen") -> dict:
     """The frames of the Eigen test split (``$VDEPTH_SPLITS_DIR/eigen_test_files.txt``) present under the
     run's root on drives it did not train on: ``{"n_frames", "split_total", "present_on_training_drives",
     "by_drive", "mean"}``, or ``{"error"}`` when the split file or its frames are not there."""
@@ -140,19 +141,16 @@ def eigen_present(cfg, checkpoint: str, post_process: str, split: str = "eigen")
             "by_drive": tables_by_drive(res), "frames": [(f["drive"], f["frame"]) for f in res["frames"]]}
 
 
-def pose_by_drive(cfg, checkpoint: str) -> dict:
+def pose_by_drive(cfg, checkpoint) -> dict:
     """:func:`vdepth.evaluate.evaluate_pose_by_drive` of the checkpoint's pose network on every drive of
     the run's root with ground-truth poses (5-frame snippets); ``{}`` without a pose network."""
-    from .checkpoint import inference_state, load_checkpoint
+    from .checkpoint import load_pose_net
     from .evaluate import evaluate_pose_by_drive
-    from .models import build_models
     from .training.datasets import holdout_frames_by_drive
 
-    state = inference_state(load_checkpoint(checkpoint), "pose_net")
-    _, pose_net = build_models(cfg)
-    if state is None or pose_net is None:
+    pose_net = load_pose_net(checkpoint)
+    if pose_net is None:
         return {}
-    pose_net.load_state_dict(state)
     try:
         res = evaluate_pose_by_drive(pose_net.to(eval_device(cfg)).eval(), data_root(cfg), height=cfg.data.height,
                                      width=cfg.data.width, snippet_length=5)

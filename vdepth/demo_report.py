@@ -156,9 +156,19 @@ def pose_section(poses: dict) -> list[str]:
     return L
 
 
+def _checkpoint_words(checkpoint, tr: dict) -> str:
+    """Which weights the numbers are of: one checkpoint and its step, or an ensemble's members."""
+    if isinstance(checkpoint, list):
+        steps = ", ".join(str(m["step"]) for m in tr.get("members", []))
+        return (f"the ensemble of {len(checkpoint)} members' `{Path(checkpoint[0]).name}` (steps {steps}), their "
+                f"metric depths averaged (`vdepth.ensemble`)")
+    return f"checkpoint `{Path(checkpoint).name}` (step {tr['step']})"
+
+
 def write_report(out: Path, results: dict) -> str:
     """``out/report.md`` from the demo's results (atomic); returns the text."""
     ev, tr, prep, hw = results["evaluation"], results["train"], results["data"], results["hardware"]
+    members = tr.get("members") or [tr]
     mean = ev["model"]["mean"]
     pp = ev["model"]["post_process"]
     L = ["# vdepth demo report", ""]
@@ -169,8 +179,7 @@ def write_report(out: Path, results: dict) -> str:
     L += ["```", results["command"], "```", ""]
     L += ["## Metrics", "",
           f"Against {prep['gt_source']}; depth capped to [1e-3, 80] m, Garg crop, disparity resized to the ground "
-          f"truth's resolution; flip post-processing `{pp}`; checkpoint `{Path(ev['model']['checkpoint']).name}` "
-          f"(step {tr['step']}).", ""]
+          f"truth's resolution; flip post-processing `{pp}`; {_checkpoint_words(ev['model']['checkpoint'], tr)}.", ""]
     if prep["kind"] == "synthetic":
         L += [f"{ev['model']['n_frames']} frames of {', '.join(ev['model']['drives'])}:", "",
               *_table([("**model, metric (no scaling)**", mean["metric"]), ("model, median-scaled", mean["median_scaled"]),
@@ -209,10 +218,12 @@ def write_report(out: Path, results: dict) -> str:
           f"{results['config']['optim']['batch_size']}, lr {results['config']['optim']['lr']}, DepthNet base channels "
           f"{results['config']['model']['base_channels']}, SSIM weight {results['config']['loss']['ssim_weight']}.",
           _beyond_paper_line(results["config"]),
-          f"- Stopped: `{tr['status']}` after {tr['step']} steps ({tr['epoch']} epochs) and "
-          f"{fmt(tr['train_seconds'] / 60, 1)} minutes of training"
-          + (f" (resumed from step {tr['resumed_from_step']})" if tr.get("resumed_from_step") else "")
-          + (f"; {tr['nonfinite_steps']} non-finite steps skipped" if tr.get("nonfinite_steps") else "") + ".", ""]
+          *[f"- {'Member ' + str(k) + ' (seed ' + str(results['config']['runtime']['seed'] + k) + '): s' if len(members) > 1 else 'S'}"
+            f"topped: `{m['status']}` after {m['step']} steps ({m['epoch']} epochs) and "
+            f"{fmt(m['train_seconds'] / 60, 1)} minutes of training"
+            + (f" (resumed from step {m['resumed_from_step']})" if m.get("resumed_from_step") else "")
+            + (f"; {m['nonfinite_steps']} non-finite steps skipped" if m.get("nonfinite_steps") else "") + "."
+            for k, m in enumerate(members)], ""]
     figs = results["figures"]["figures"]
     captions = {"depth_panels": "Input, predicted metric depth, ground truth (LiDAR points grown for display, or exact "
                                 "depth) and the Abs Rel error (green 0, red >= 0.5), one colour scale per row.",
@@ -234,7 +245,9 @@ def write_report(out: Path, results: dict) -> str:
           f"- Wall time: {fmt(results['wall_time_s'] / 60, 1)} minutes over {len(results['invocations'])} "
           f"invocation(s) of the command (stages: "
           + ", ".join(f"{k} {fmt(v, 0)} s" for k, v in results["stage_seconds"].items()) + ").",
-          f"- Peak resident memory: {fmt(mem['self'], 0)} MiB (largest child process {fmt(mem['children'], 0)} MiB); "
+          f"- Peak resident memory: {fmt(mem['self'], 0)} MiB (largest child process {fmt(mem['children'], 0)} MiB"
+          + (f"; with the members training at once {fmt(mem['with_members'], 0)} MiB" if "with_members" in mem else "")
+          + "); "
           f"{'under' if results['memory_under_limit'] else 'OVER'} the 3 GB limit.",
           "- All numbers in `results.json` beside this file.", ""]
     text = "\n".join(L)

@@ -336,7 +336,9 @@ def format_table(mean: dict, markdown: bool = False) -> str:
 
 def add_cli_arguments(parser: argparse.ArgumentParser) -> None:
     """Arguments of ``vdepth evaluate``."""
-    parser.add_argument("--checkpoint", required=True, help="checkpoint (.pt) written by vdepth train")
+    parser.add_argument("--checkpoint", required=True, nargs="+", metavar="PT",
+                        help="checkpoint (.pt) written by vdepth train; several: their ensemble, depths (and poses) "
+                             "averaged (vdepth.ensemble), e.g. runs/demo/train/last.pt runs/demo/train_member1/last.pt")
     parser.add_argument("--data", default=None, help="KITTI-layout root (real KITTI raw or the synthetic world); required unless --make3d")
     parser.add_argument("--make3d", default=None, metavar="DIR",
                         help="instead of KITTI: the cross-dataset test on the Make3D pairs in DIR (vdepth.make3d_eval)")
@@ -397,21 +399,19 @@ def _check_cli_values(args: argparse.Namespace) -> None:
 def _pose_net_for(args: argparse.Namespace, config):
     """``--pose``: the checkpoint's pose network, or an :class:`~vdepth.errors.InputError` when it has none
     or no drive under ``--data`` has ground-truth poses (checked before any depth is evaluated)."""
-    from .checkpoint import inference_state, load_checkpoint, load_weights
+    from .checkpoint import load_pose_net
     from .data.kitti import find_drives
     from .data.poses import pose_source
     from .errors import InputError
-    from .models import build_models
 
-    state = inference_state(load_checkpoint(args.checkpoint), "pose_net")
-    _, pose_net = build_models(config)
-    if state is None or pose_net is None:
-        raise InputError("--pose: the checkpoint has no pose network")
+    pose_net = load_pose_net(args.checkpoint)
+    if pose_net is None:
+        raise InputError("--pose: the checkpoint has no pose network" if not isinstance(args.checkpoint, list)
+                         else "--pose: a checkpoint of the ensemble has no pose network")
     if not any(pose_source(d) is not None and (args.drives is None or d.name in args.drives)
                for d in find_drives(args.data)):
         raise InputError(f"--pose: no drive under {args.data} has ground-truth poses (poses_02.txt, "
                          f"odometry_poses.txt or oxts/)")
-    load_weights(pose_net, state, args.checkpoint, "pose_net")
     return pose_net
 
 
@@ -433,6 +433,10 @@ def _check_cli_combination(args: argparse.Namespace) -> None:
 def run_cli(args: argparse.Namespace) -> int:
     """``vdepth evaluate``: print a table of the metrics and optionally write them as JSON. A bad input
     raises one of the project's errors (:mod:`vdepth.errors`): ``vdepth`` reports it as one line, exit 2."""
+    from .checkpoint import checkpoint_label
+
+    if isinstance(args.checkpoint, list):  # one path, or an ensemble's paths
+        args.checkpoint = args.checkpoint[0] if len(args.checkpoint) == 1 else args.checkpoint
     _check_cli_combination(args)
     _check_cli_values(args)  # before the checkpoint is loaded
     net, config, height, width = load_for_inference(args.checkpoint, args.device, args.height, args.width)
@@ -453,7 +457,7 @@ def run_cli(args: argparse.Namespace) -> int:
                              max_frames=args.max_frames, crop=None if args.crop == "none" else args.crop,
                              min_depth=args.min_depth, max_depth=args.max_depth, progress=True,
                              split_present=args.split_present)
-    result["settings"]["checkpoint"] = str(args.checkpoint)
+    result["settings"]["checkpoint"] = checkpoint_label(args.checkpoint)
     s = result["settings"]
     from .per_drive import format_drive_tables, tables_by_drive
 

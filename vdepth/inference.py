@@ -23,7 +23,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from .checkpoint import load_depth_net
+from .checkpoint import checkpoint_paths, load_depth_net
 from .errors import CheckpointError, DeviceError, InputError
 from .geometry import check_shape, invert_pose, pose_vec2mat
 from .nets import disparity_to_depth_m
@@ -203,12 +203,15 @@ def load_for_inference(checkpoint, device=None, height=None, width=None):
     ``height``/``width`` default to the training size in the checkpoint's config. Returns
     ``(net, config, height, width)``; a missing or unreadable checkpoint, or no size anywhere, raises
     ``ValueError`` with a message naming the file. Shared by ``vdepth evaluate`` and ``vdepth predict``.
+    Several checkpoints (a list or tuple): their ensemble (:mod:`vdepth.ensemble`) and the first one's config.
     """
-    ckpt = Path(checkpoint)
-    if ckpt.is_dir():
-        raise CheckpointError(f"checkpoint {ckpt} is a folder; name the .pt file (e.g. {ckpt / 'last.pt'})")
-    if not ckpt.is_file():
-        raise CheckpointError(f"checkpoint {ckpt} not found")
+    paths = checkpoint_paths(checkpoint)
+    for path in paths:
+        if path.is_dir():
+            raise CheckpointError(f"checkpoint {path} is a folder; name the .pt file (e.g. {path / 'last.pt'})")
+        if not path.is_file():
+            raise CheckpointError(f"checkpoint {path} not found")
+    ckpt = paths if len(paths) > 1 else paths[0]
     for name, value in (("--height", height), ("--width", width)):
         if value is not None and not int(value) >= 1:  # 0 is not "the default"
             raise InputError(f"{name}: expected an integer >= 1, got {value}")
@@ -223,5 +226,5 @@ def load_for_inference(checkpoint, device=None, height=None, width=None):
     cfg_h, cfg_w = config_input_size(config)
     height, width = height or cfg_h, width or cfg_w
     if not height or not width:
-        raise CheckpointError(f"{ckpt}: the checkpoint's config has no height/width; pass --height and --width")
+        raise CheckpointError(f"{paths[0]}: the checkpoint's config has no height/width; pass --height and --width")
     return net, config, int(height), int(width)

@@ -34,6 +34,7 @@ import torch.nn.functional as F
 
 from .data.make3d import find_make3d_pairs, read_make3d_depth, read_make3d_image
 from .atomic import write_json_atomic
+from .checkpoint import checkpoint_label
 from .errors import DataError, InputError
 from .image import resize_image
 from .inference import DEFAULT_POST_PROCESS, predict_disparity
@@ -167,7 +168,7 @@ def run_make3d_cli(args: argparse.Namespace, depth_net: torch.nn.Module, height:
                          f"(Make3D is scored median-scaled on its central crop below {MAKE3D_MAX_DEPTH:g} m)")
     result = evaluate_make3d(depth_net, args.make3d, height, width, post_process=args.post_process, progress=True)
     examples = result.pop("examples")
-    result["settings"]["checkpoint"] = str(args.checkpoint)
+    result["settings"]["checkpoint"] = checkpoint_label(args.checkpoint)
     s = result["settings"]
     print(f"{s['n_images']} Make3D images of {s['root']}; central {s['band_aspect']:g}:1 band (laser rows "
           f"{s['grid_rows'][0]}..{s['grid_rows'][1]}, image rows {s['image_rows'][0]}..{s['image_rows'][1]}); input "

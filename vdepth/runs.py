@@ -411,16 +411,15 @@ def eval_device(cfg):
     return torch.device("cuda" if want in ("auto", "cuda") and torch.cuda.is_available() else "cpu")
 
 
-def evaluate_checkpoint(cfg, checkpoint: str | os.PathLike, post_process: str, depth_net=None,
+def evaluate_checkpoint(cfg, checkpoint, post_process: str, depth_net=None,
                         with_pose: bool = True, row_oracle: bool = True) -> dict:
     """Depth metrics of a checkpoint (or of ``depth_net``) on the run's held-out drives
     (:func:`evaluation_drives`), metric and median-scaled side by side with the constant-depth
     predictor (:func:`vdepth.evaluate.evaluate_drives`), plus the pose network's ATE on 5-frame
     snippets where the drives have exact poses (the synthetic world), and ``by_drive``: one table per drive
     (:func:`vdepth.per_drive.tables_by_drive`, with the drive's row oracle when ``row_oracle``). JSON-ready."""
-    from .checkpoint import inference_state, load_checkpoint, load_depth_net
+    from .checkpoint import checkpoint_label, load_depth_net, load_pose_net
     from .evaluate import evaluate_drives, evaluate_pose
-    from .models import build_models
     from .per_drive import tables_by_drive
 
     t0 = time.time()
@@ -434,16 +433,14 @@ def evaluate_checkpoint(cfg, checkpoint: str | os.PathLike, post_process: str, d
                               post_process=post_process, median_scaling="both")
     except (OSError, ValueError) as e:
         raise JobError(f"evaluation on {drives} under {root}: {e}") from None
-    out = {"checkpoint": str(checkpoint) if checkpoint else None, "root": root, "drives": drives,
+    out = {"checkpoint": checkpoint_label(checkpoint), "root": root, "drives": drives,
            "post_process": post_process, "n_frames": res["settings"]["n_frames"], "mean": res["mean"],
            "median_ratio": res.get("median_ratio"), "by_drive": tables_by_drive(res, row_oracle=row_oracle),
            "frames": [{"drive": f["drive"], "frame": f["frame"], "abs_rel_metric": f["metric"]["abs_rel"],
                        "abs_rel_median_scaled": f["median_scaled"]["abs_rel"]} for f in res["frames"]],
            "pose": None}
-    state = inference_state(load_checkpoint(checkpoint), "pose_net") if with_pose and checkpoint else None
-    _, pose_net = build_models(cfg)
-    if state is not None and pose_net is not None:
-        pose_net.load_state_dict(state)
+    pose_net = load_pose_net(checkpoint) if with_pose and checkpoint else None
+    if pose_net is not None:
         try:
             p = evaluate_pose(pose_net.to(device), root, drives=drives, height=cfg.data.height,
                               width=cfg.data.width, snippet_length=5)

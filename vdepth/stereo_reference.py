@@ -13,6 +13,7 @@ from typing import Sequence
 
 import numpy as np
 
+from .checkpoint import checkpoint_label
 from .errors import DataError, InputError
 
 from .data.sgbm import sgbm_depth, sgbm_disparity  # re-exported: the matcher lives in the data layer
@@ -98,7 +99,7 @@ def run_against_sgbm(args, net, height: int, width: int) -> dict:
         raise InputError(f"{args.data}: drive(s) {unknown or '(none with a right camera)'} not found; "
                          f"found {sorted(by_name)}")
     out = {"reference": "sgbm", "drives": {},
-           "settings": {"checkpoint": str(args.checkpoint), "height": height, "width": width,
+           "settings": {"checkpoint": checkpoint_label(args.checkpoint), "height": height, "width": width,
                         "post_process": args.post_process, "crop": "garg", "frames": args.frames}}
     for name in names:
         drive = by_name[name]
