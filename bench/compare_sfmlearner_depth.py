@@ -295,12 +295,13 @@ def score_anchor(disp_net, root, drives, *, min_depth: float = 1e-3, max_depth: 
     return out
 
 
-def score_ours(checkpoint, root, drives) -> dict[str, dict]:
-    """``{drive: {"metric", "median_scaled", "n_frames"}}`` of a vdepth checkpoint, as ``vdepth evaluate``."""
+def score_ours(checkpoint: list, root, drives) -> dict[str, dict]:
+    """``{drive: {"metric", "median_scaled", "n_frames"}}`` of a vdepth checkpoint (a list of one path, or an
+    ensemble's paths), as ``vdepth evaluate``."""
     from vdepth.checkpoint import load_depth_net
     from vdepth.evaluate import evaluate_drives
 
-    net, cfg = load_depth_net(checkpoint)
+    net, cfg = load_depth_net(checkpoint if len(checkpoint) > 1 else checkpoint[0])  # several: their ensemble
     net.eval()
     out = {}
     for name in drives:
@@ -327,7 +328,7 @@ def result_lines(anchor_scores: dict, ours_scores: dict | None, train_info: dict
                        threads=train_info.get("threads"))
         if ours_scores and name in ours_scores:
             o = ours_scores[name]
-            rec.update(ours=str(ours), ours_n_frames=o["n_frames"], ours_hw=[o["height"], o["width"]],
+            rec.update(ours=ours[0] if len(ours) == 1 else list(ours), ours_n_frames=o["n_frames"], ours_hw=[o["height"], o["width"]],
                        ours_median_scaled=_short(o["median_scaled"]), ours_metric=_short(o["metric"]))
         lines.append(rec)
     return lines
@@ -341,7 +342,9 @@ def main(argv=None) -> int:
     p.add_argument("--config", default=str(ROOT / "configs" / "kitti_subset_cpu.toml"),
                    help="the vdepth preset whose training frames and evaluation drives are used")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
-    p.add_argument("--ours", help="a vdepth checkpoint scored on the same frames (optional)")
+    p.add_argument("--ours", nargs="+", metavar="PT",
+                   help="a vdepth checkpoint scored on the same frames (optional); several: their ensemble, depths "
+                        "averaged (vdepth.ensemble), e.g. the demo's runs/demo/train/last.pt runs/demo/train_member1/last.pt")
     p.add_argument("--eval-drives", nargs="+", help="default: the preset's data.eval_drives")
     p.add_argument("--epoch-size", type=int, default=50, help="the anchor's steps per epoch (one checkpoint each)")
     p.add_argument("--threads", type=int, default=1)

@@ -1,8 +1,10 @@
 #!/usr/bin/env python
 """The README's picture: one real KITTI frame, its predicted depth and its LiDAR ground truth.
 
-    python docs/make_figure.py --checkpoint runs/demo/train/last.pt --data $VDEPTH_KITTI_ROOT \
-        --drive 2011_09_30_drive_0016_sync --frame 22 --out docs/kitti_depth.png
+    python docs/make_figure.py --checkpoint runs/demo/train/last.pt runs/demo/train_member1/last.pt \
+        --data $VDEPTH_KITTI_ROOT --drive 2011_09_30_drive_0016_sync --frame 22 --out docs/kitti_depth.png
+
+(the demo's two members, evaluated as one as ``vdepth demo`` does; one checkpoint works too).
 
 The disparity is converted to metres with the calibration of the drive's own date folder (eq. 1,
 ``z = f b / d``), at the ground truth's resolution, as ``vdepth evaluate`` does. Both depth panels
@@ -32,7 +34,10 @@ MIN_DEPTH_M, MAX_DEPTH_M = 1e-3, 80.0
 
 def parse_args(argv=None) -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--checkpoint", required=True, help="checkpoint (.pt) written by vdepth train or vdepth demo")
+    p.add_argument("--checkpoint", required=True, nargs="+", metavar="PT",
+                   help="checkpoint (.pt) written by vdepth train or vdepth demo; several: their ensemble, depths "
+                        "averaged, as vdepth demo evaluates its members (runs/demo/train/last.pt "
+                        "runs/demo/train_member1/last.pt)")
     p.add_argument("--data", default=os.environ.get("VDEPTH_KITTI_ROOT"),
                    help="KITTI raw root (default: $VDEPTH_KITTI_ROOT)")
     p.add_argument("--drive", default="2011_09_30_drive_0016_sync", help="drive with Velodyne scans")
@@ -113,7 +118,8 @@ def main(argv=None) -> int:
     # focal length in pixels at the ground truth's resolution, from this date's calibration
     focal_px = float(calib.K(2)[0, 0]) * gt.shape[1] / float(calib.image_size_hw[1])
     try:
-        pred = predict_depth_m(args.checkpoint, image, gt.shape, focal_px, float(calib.baseline_m), args.post_process)
+        checkpoint = args.checkpoint[0] if len(args.checkpoint) == 1 else args.checkpoint
+        pred = predict_depth_m(checkpoint, image, gt.shape, focal_px, float(calib.baseline_m), args.post_process)
     except ValueError as exc:  # a missing or unreadable checkpoint, named in the message
         raise SystemExit(f"make_figure: {exc}") from None
     m = image_depth_metrics(gt, pred, MIN_DEPTH_M, MAX_DEPTH_M, crop="garg", median_scaling=False)

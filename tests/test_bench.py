@@ -234,3 +234,33 @@ def test_compare_sfmlearner_depth_stops_the_anchor_on_time_and_scores_it(tmp_pat
     (anchor / "train.py").unlink()
     bad = subprocess.run(cmd, capture_output=True, text=True, timeout=60)
     assert bad.returncode == 2 and "train.py not found" in bad.stderr
+
+
+def test_compare_sfmlearner_depth_scores_one_checkpoint_or_an_ensemble_of_ours(tmp_path):
+    import dataclasses
+
+    import torch
+    from vdepth import train
+    from vdepth.checkpoint import load_depth_net
+    from vdepth.evaluate import evaluate_drives
+
+    bench = _load_depth_bench()
+    root, _ = _tiny_protocol(tmp_path)
+    paths = []
+    for seed in (1, 2):
+        cfg = train.load_config(None, [f"data.root={root}", "data.height=16", "data.width=32", "model.base_channels=4",
+                                       "model.n_levels=4", f"runtime.out_dir={tmp_path}/r{seed}"])
+        torch.manual_seed(seed)
+        net = train.build_models(cfg)[0]
+        for p in net.parameters():
+            p.data.add_(0.05 * torch.randn_like(p))
+        paths.append(str(tmp_path / f"m{seed}.pt"))
+        torch.save({"config": dataclasses.asdict(cfg), "depth_net": net.state_dict()}, paths[-1])
+    drive = "2011_09_26_drive_0016_sync"
+    one, both = bench.score_ours(paths[:1], root, [drive]), bench.score_ours(paths, root, [drive])
+    ens = evaluate_drives(load_depth_net(paths)[0], root, [drive], height=16, width=32, median_scaling="both")
+    assert both[drive]["metric"]["abs_rel"] == pytest.approx(ens["mean"]["metric"]["abs_rel"], rel=1e-9)
+    assert one[drive]["metric"]["abs_rel"] != pytest.approx(both[drive]["metric"]["abs_rel"], rel=1e-3)
+    anchor = {drive: {"n_frames": 3, "median_scaled": {"abs_rel": 0.3}}}
+    assert bench.result_lines(anchor, both, None, paths)[0]["ours"] == paths
+    assert bench.result_lines(anchor, one, None, paths[:1])[0]["ours"] == paths[0]

@@ -216,3 +216,17 @@ def test_sigterm_stops_every_member_and_a_rerun_resumes_them(tree, tmp_path):
     assert max(steps) < 60  # stopped by the signal, not by the step cap
     recs = train_members(train.load_config(None, sets))  # the same command again: each member resumes
     assert [r["resumed_from_step"] for r in recs] == steps and [r["step"] for r in recs] == [60, 60]
+
+
+def test_an_ensemble_is_evaluated_only_and_never_puts_its_members_in_training_mode():
+    from vdepth.inference import predict_disparity
+
+    a, b = _net(1), _net(2)
+    ens = DepthEnsemble([a, b])
+    assert not ens.training and not a.training and not b.training
+    predict_disparity(ens, torch.rand(1, 3, 32, 64))  # saves and restores the wrapper's flag
+    assert not a.training and not b.training
+    with pytest.raises(RuntimeError, match="evaluated as one, not trained"):
+        ens.train()
+    with pytest.raises(RuntimeError, match="not trained"):
+        PoseEnsemble([_ConstPose(0.1), _ConstPose(0.2)]).train(True)

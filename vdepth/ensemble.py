@@ -6,7 +6,8 @@ their depths lowers that variance, and since Abs Rel, Sq Rel and RMSE are convex
 depth, the average scores at most the mean of its members on every frame (Jensen; the 80 m cap of
 the evaluation aside). With the disparity ``d`` a fraction of the width and ``z = f b / (d W)``
 (eq. 1), one camera's depths average exactly when the disparities are combined by their harmonic
-mean, so :class:`DepthEnsemble` returns the harmonic mean at every scale, for both disparities,
+mean, so :class:`DepthEnsemble` returns the harmonic mean at every scale, for both disparities (at the
+network's resolution; evaluation then resizes that disparity to the ground truth's as for one network),
 and anything that runs a :class:`vdepth.nets.DepthNet` (flip post-processing, ``vdepth evaluate``,
 ``vdepth predict``) runs the ensemble unchanged. :class:`PoseEnsemble` does the same for the pose
 networks (sec. III-C): the mean of the members' 6-DoF vectors (translations in metres, small rotation
@@ -47,6 +48,14 @@ class DepthEnsemble(nn.Module):
         if len(members) < 2:
             raise ValueError(f"DepthEnsemble: expected at least 2 members, got {len(members)}")
         self.members = nn.ModuleList(members)
+        self.eval()  # evaluated as one, never trained: its members are put in evaluation mode too
+
+    def train(self, mode: bool = True):
+        """Evaluation mode only (``eval()``, or ``train(False)``); training mode is refused, so that
+        restoring a wrapper's flag (as ``predict_disparity`` does) cannot put the members in training mode."""
+        if mode:
+            raise RuntimeError("DepthEnsemble: an ensemble is evaluated as one, not trained; train its members")
+        return super().train(False)
 
     def forward(self, img: torch.Tensor) -> DepthOutput:
         outs = [m(img) for m in self.members]
@@ -68,6 +77,14 @@ class PoseEnsemble(nn.Module):
         if len(members) < 2:
             raise ValueError(f"PoseEnsemble: expected at least 2 members, got {len(members)}")
         self.members = nn.ModuleList(members)
+        self.eval()  # evaluated as one, never trained: its members are put in evaluation mode too
+
+    def train(self, mode: bool = True):
+        """Evaluation mode only (``eval()``, or ``train(False)``); training mode is refused, so that
+        restoring a wrapper's flag (as ``predict_disparity`` does) cannot put the members in training mode."""
+        if mode:
+            raise RuntimeError("PoseEnsemble: an ensemble is evaluated as one, not trained; train its members")
+        return super().train(False)
 
     def forward(self, tgt: torch.Tensor, srcs: torch.Tensor) -> PoseMaskOutput:
         outs = [m(tgt, srcs) for m in self.members]
