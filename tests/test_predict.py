@@ -177,3 +177,32 @@ def test_cli_without_calibration_needs_focal_and_baseline(tmp_path, checkpoint, 
     assert run([img, "--checkpoint", checkpoint, "--out", tmp_path / "o", "--focal", 50, "--baseline", 0.54]) == 0
     assert run([img, "--checkpoint", checkpoint, "--out", tmp_path / "o2", "--no-depth"]) == 0
     assert os.listdir(tmp_path / "o2") == ["x_disp.png"]
+
+
+def test_cli_several_checkpoints_predict_their_ensemble(tmp_path, checkpoint, capsys):
+    from vdepth.ensemble import DepthEnsemble
+    from vdepth.train import load_depth_net
+
+    second = tmp_path / "ckpt2.pt"
+    saved = torch.load(checkpoint, weights_only=True)
+    torch.manual_seed(1)
+    other = DepthNet(base_channels=4, n_levels=4)
+    for prm in other.parameters():
+        prm.data.add_(0.05 * torch.randn_like(prm))
+    torch.save({**saved, "depth_net": other.state_dict()}, second)
+    img = _write_image(tmp_path / "in" / "frame.png", 30, 50)
+    out = tmp_path / "out"
+    assert run([img, "--checkpoint", checkpoint, second, "--out", out, "--post-process", "none"]) == 0
+    ens = DepthEnsemble([load_depth_net(checkpoint)[0], load_depth_net(second)[0]])
+    _, ref = P.predict_frame(ens, P.read_image(img), 16, 48, camera=P.Camera(FX / CAL_W, BASELINE), post_process="none")
+    _, one = P.predict_frame(load_depth_net(checkpoint)[0], P.read_image(img), 16, 48,
+                             camera=P.Camera(FX / CAL_W, BASELINE), post_process="none")
+    depth = np.load(out / "frame_depth.npy")
+    assert np.allclose(depth, ref, rtol=1e-5) and not np.allclose(depth, one, rtol=1e-3)
+    # members trained with other cameras are refused, naming both files
+    torch.save({**saved, "depth_net": other.state_dict(), "camera": {"focal_over_width": 0.9, "baseline_m": 0.3}}, second)
+    assert run([img, "--checkpoint", checkpoint, second, "--out", out]) == 2
+    err = capsys.readouterr().err
+    assert "different cameras" in err and str(second) in err
+    assert run([img, "--checkpoint", checkpoint, second, "--out", out, "--backend", "onnxruntime"]) == 2
+    assert "one checkpoint" in capsys.readouterr().err

@@ -329,7 +329,10 @@ def predict_path(depth_net: torch.nn.Module, input_path, out_dir, *, height: int
 def add_cli_arguments(parser: argparse.ArgumentParser) -> None:
     """Arguments of ``vdepth predict``."""
     parser.add_argument("input", help="an image, a folder of images, or a video file")
-    parser.add_argument("--checkpoint", required=True, help="checkpoint (.pt) written by vdepth train")
+    parser.add_argument("--checkpoint", required=True, nargs="+", metavar="PT",
+                        help="checkpoint (.pt) written by vdepth train; several (one training camera): their "
+                             "ensemble, depths averaged (vdepth.ensemble), e.g. the KITTI demo's "
+                             "runs/demo/train/last.pt runs/demo/train_member1/last.pt")
     parser.add_argument("--out", required=True, help="output folder")
     parser.add_argument("--focal", type=float, default=None,
                         help="focal length in pixels AT THE INPUT'S RESOLUTION (default: the checkpoint's training "
@@ -376,8 +379,12 @@ def _onnx_backend(net, height: int, width: int, onnx_path):
 def run_cli(args: argparse.Namespace) -> int:
     """``vdepth predict``: returns 0 on success. A bad input raises one of the project's errors
     (:mod:`vdepth.errors`), which ``vdepth`` reports as one line and exit status 2."""
-    ckpt = Path(args.checkpoint)
+    paths = [Path(p) for p in args.checkpoint] if isinstance(args.checkpoint, list) else [Path(args.checkpoint)]
+    ckpt = paths[0] if len(paths) == 1 else paths
     check_cli_values(args)
+    if len(paths) > 1 and args.backend == "onnxruntime":
+        raise InputError("--backend onnxruntime: one checkpoint (vdepth export writes one network); an ensemble "
+                         "of several runs on the torch backend")
     list_inputs(args.input)
     if problem := writable_folder(args.out):
         raise OutputError(problem)
@@ -390,7 +397,14 @@ def run_cli(args: argparse.Namespace) -> int:
     if not args.no_depth and (args.focal is None or args.baseline is None):
         from .checkpoint import load_checkpoint
 
-        camera = camera_from_config(config, load_checkpoint(ckpt))
+        loaded = [load_checkpoint(p) for p in paths]  # each member's own training camera
+        cameras = [camera_from_config(config if k == 0 else c.get("config"), c) for k, c in enumerate(loaded)]
+        camera = cameras[0]
+        if camera is not None and any(c is None or (c.focal_over_width, c.baseline_m) !=
+                                      (camera.focal_over_width, camera.baseline_m) for c in cameras[1:]):
+            raise InputError("--checkpoint: the ensemble's members were trained with different cameras ("
+                             + ", ".join(f"{p}: {'none' if c is None else f'f/W {c.focal_over_width:.4f}, b {c.baseline_m:.4f} m'}"
+                                         for p, c in zip(paths, cameras)) + "); pass --focal and --baseline")
         if camera is None:
             raise InputError("metric depth needs the focal length and baseline, and the checkpoint has no "
                              "calibration: pass --focal (pixels at the input resolution) and --baseline (metres), "
