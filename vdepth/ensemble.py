@@ -38,24 +38,27 @@ def harmonic_mean(disparities: Sequence[torch.Tensor], min_disp: float = 1e-12) 
     return len(disparities) / inv_sum
 
 
-class DepthEnsemble(nn.Module):
-    """Depth networks whose depths are averaged (module docstring). Same call and output as
-    :class:`vdepth.nets.DepthNet`: ``DepthOutput`` with, at each scale, the harmonic mean of the
-    members' disparities. Members must give the same scales for the same input."""
+class _Ensemble(nn.Module):
+    """Members held as one module, in evaluation mode only: training mode is refused, so that restoring
+    a wrapper's flag (as ``predict_disparity`` does) cannot put the members in training mode."""
 
     def __init__(self, members: Sequence[nn.Module]):
         super().__init__()
         if len(members) < 2:
-            raise ValueError(f"DepthEnsemble: expected at least 2 members, got {len(members)}")
+            raise ValueError(f"{type(self).__name__}: expected at least 2 members, got {len(members)}")
         self.members = nn.ModuleList(members)
         self.eval()  # evaluated as one, never trained: its members are put in evaluation mode too
 
     def train(self, mode: bool = True):
-        """Evaluation mode only (``eval()``, or ``train(False)``); training mode is refused, so that
-        restoring a wrapper's flag (as ``predict_disparity`` does) cannot put the members in training mode."""
         if mode:
-            raise RuntimeError("DepthEnsemble: an ensemble is evaluated as one, not trained; train its members")
+            raise RuntimeError(f"{type(self).__name__}: an ensemble is evaluated as one, not trained; train its members")
         return super().train(False)
+
+
+class DepthEnsemble(_Ensemble):
+    """Depth networks whose depths are averaged (module docstring). Same call and output as
+    :class:`vdepth.nets.DepthNet`: ``DepthOutput`` with, at each scale, the harmonic mean of the
+    members' disparities. Members must give the same scales for the same input."""
 
     def forward(self, img: torch.Tensor) -> DepthOutput:
         outs = [m(img) for m in self.members]
@@ -67,24 +70,10 @@ class DepthEnsemble(nn.Module):
         return DepthOutput(left, right)
 
 
-class PoseEnsemble(nn.Module):
+class PoseEnsemble(_Ensemble):
     """Pose networks as one: the mean of the members' pose vectors ``B x (N-1) x 6`` and, when every
     member predicts them, of their masks at each scale. Same call and output as
     :class:`vdepth.nets.PoseMaskNet`."""
-
-    def __init__(self, members: Sequence[nn.Module]):
-        super().__init__()
-        if len(members) < 2:
-            raise ValueError(f"PoseEnsemble: expected at least 2 members, got {len(members)}")
-        self.members = nn.ModuleList(members)
-        self.eval()  # evaluated as one, never trained: its members are put in evaluation mode too
-
-    def train(self, mode: bool = True):
-        """Evaluation mode only (``eval()``, or ``train(False)``); training mode is refused, so that
-        restoring a wrapper's flag (as ``predict_disparity`` does) cannot put the members in training mode."""
-        if mode:
-            raise RuntimeError("PoseEnsemble: an ensemble is evaluated as one, not trained; train its members")
-        return super().train(False)
 
     def forward(self, tgt: torch.Tensor, srcs: torch.Tensor) -> PoseMaskOutput:
         outs = [m(tgt, srcs) for m in self.members]
