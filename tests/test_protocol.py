@@ -205,6 +205,17 @@ def test_demo_follows_the_protocol_on_a_tiny_kitti_tree(kitti_demo, tree):
     assert "0.195 | 1.754 | 6.505 | 0.271 | 0.717 | 0.898 | 0.961" in paper
 
 
+def test_a_rerun_of_the_two_member_demo_finds_every_stage_done(kitti_demo, tree, monkeypatch):
+    from vdepth import demo
+
+    out, first = kitti_demo
+    monkeypatch.setenv("VDEPTH_KITTI_ROOT", str(tree))
+    monkeypatch.setattr(E, "evaluate_drives", lambda *a, **k: pytest.fail("a finished demo was evaluated again"))
+    again = demo.run_demo(out, data="kitti", overrides=TINY_RUN, command="vdepth demo (kitti test)")
+    assert again["invocations"][-1]["stages_run"] == [] and again["evaluation"] == first["evaluation"]
+    assert [m["skipped"] for m in again["train"]["members"]] == [True, True]
+
+
 # ------------------------------------------------------------------------------------ crossval
 
 @pytest.fixture(scope="module")

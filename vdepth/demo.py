@@ -221,7 +221,7 @@ def run_demo(out_dir: str | os.PathLike = "runs/demo", data: str = "auto", confi
     out = Path(out_dir)
     kind, config_path = choose_data(data, config)
     cfg = load_config_for(out, config_path, kind, overrides, budget_minutes)
-    start_run_folder(out, [cfg], overwrite)  # a folder of another config fails before anything is written
+    start_run_folder(out, member_configs(cfg), overwrite)  # a folder of another config fails before anything is written
     out.mkdir(parents=True, exist_ok=True)
     state = StageState(out)
     invocation = {"started": datetime.datetime.now().isoformat(timespec="seconds"), "command": command,
