@@ -301,7 +301,7 @@ def score_ours(checkpoint: list, root, drives) -> dict[str, dict]:
     from vdepth.checkpoint import load_depth_net
     from vdepth.evaluate import evaluate_drives
 
-    net, cfg = load_depth_net(checkpoint if len(checkpoint) > 1 else checkpoint[0])  # several: their ensemble
+    net, cfg = load_depth_net(checkpoint)  # several: their ensemble
     net.eval()
     out = {}
     for name in drives:
@@ -328,7 +328,9 @@ def result_lines(anchor_scores: dict, ours_scores: dict | None, train_info: dict
                        threads=train_info.get("threads"))
         if ours_scores and name in ours_scores:
             o = ours_scores[name]
-            rec.update(ours=ours[0] if len(ours) == 1 else list(ours), ours_n_frames=o["n_frames"], ours_hw=[o["height"], o["width"]],
+            from vdepth.checkpoint import checkpoint_label
+
+            rec.update(ours=checkpoint_label(ours), ours_n_frames=o["n_frames"], ours_hw=[o["height"], o["width"]],
                        ours_median_scaled=_short(o["median_scaled"]), ours_metric=_short(o["metric"]))
         lines.append(rec)
     return lines

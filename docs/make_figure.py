@@ -118,8 +118,7 @@ def main(argv=None) -> int:
     # focal length in pixels at the ground truth's resolution, from this date's calibration
     focal_px = float(calib.K(2)[0, 0]) * gt.shape[1] / float(calib.image_size_hw[1])
     try:
-        checkpoint = args.checkpoint[0] if len(args.checkpoint) == 1 else args.checkpoint
-        pred = predict_depth_m(checkpoint, image, gt.shape, focal_px, float(calib.baseline_m), args.post_process)
+        pred = predict_depth_m(args.checkpoint, image, gt.shape, focal_px, float(calib.baseline_m), args.post_process)
     except ValueError as exc:  # a missing or unreadable checkpoint, named in the message
         raise SystemExit(f"make_figure: {exc}") from None
     m = image_depth_metrics(gt, pred, MIN_DEPTH_M, MAX_DEPTH_M, crop="garg", median_scaling=False)

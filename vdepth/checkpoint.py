@@ -159,10 +159,12 @@ def checkpoint_paths(path) -> list[Path]:
 
 
 def checkpoint_label(checkpoint):
-    """A checkpoint as JSON: its path as a string, an ensemble's as a list of strings, None as None."""
+    """A checkpoint as JSON: its path as a string (also from a list of one, as a command line gives it),
+    an ensemble's as a list of strings, None as None."""
     if not checkpoint:
         return None
-    return [str(p) for p in checkpoint] if isinstance(checkpoint, (list, tuple)) else str(checkpoint)
+    paths = checkpoint_paths(checkpoint)
+    return str(paths[0]) if len(paths) == 1 else [str(p) for p in paths]
 
 
 def _check_same_input(paths: list[Path], configs: list[Config]) -> None:

@@ -399,14 +399,14 @@ def _check_cli_values(args: argparse.Namespace) -> None:
 def _pose_net_for(args: argparse.Namespace, config):
     """``--pose``: the checkpoint's pose network, or an :class:`~vdepth.errors.InputError` when it has none
     or no drive under ``--data`` has ground-truth poses (checked before any depth is evaluated)."""
-    from .checkpoint import load_pose_net
+    from .checkpoint import checkpoint_paths, load_pose_net
     from .data.kitti import find_drives
     from .data.poses import pose_source
     from .errors import InputError
 
     pose_net = load_pose_net(args.checkpoint)
     if pose_net is None:
-        raise InputError("--pose: the checkpoint has no pose network" if not isinstance(args.checkpoint, list)
+        raise InputError("--pose: the checkpoint has no pose network" if len(checkpoint_paths(args.checkpoint)) == 1
                          else "--pose: a checkpoint of the ensemble has no pose network")
     if not any(pose_source(d) is not None and (args.drives is None or d.name in args.drives)
                for d in find_drives(args.data)):
@@ -435,8 +435,6 @@ def run_cli(args: argparse.Namespace) -> int:
     raises one of the project's errors (:mod:`vdepth.errors`): ``vdepth`` reports it as one line, exit 2."""
     from .checkpoint import checkpoint_label
 
-    if isinstance(args.checkpoint, list):  # one path, or an ensemble's paths
-        args.checkpoint = args.checkpoint[0] if len(args.checkpoint) == 1 else args.checkpoint
     _check_cli_combination(args)
     _check_cli_values(args)  # before the checkpoint is loaded
     net, config, height, width = load_for_inference(args.checkpoint, args.device, args.height, args.width)

@@ -30,6 +30,7 @@ import torch
 import torch.nn.functional as F
 
 from .atomic import atomic_path, atomic_write_bytes
+from .checkpoint import checkpoint_paths
 from .errors import InputError, OutputError, check_positive, writable_folder
 from .image import resize_image, truncation_problem
 from .inference import DEFAULT_POST_PROCESS, POST_PROCESS_MODES, load_for_inference, predict_disparity
@@ -379,8 +380,7 @@ def _onnx_backend(net, height: int, width: int, onnx_path):
 def run_cli(args: argparse.Namespace) -> int:
     """``vdepth predict``: returns 0 on success. A bad input raises one of the project's errors
     (:mod:`vdepth.errors`), which ``vdepth`` reports as one line and exit status 2."""
-    paths = [Path(p) for p in args.checkpoint] if isinstance(args.checkpoint, list) else [Path(args.checkpoint)]
-    ckpt = paths[0] if len(paths) == 1 else paths
+    paths = checkpoint_paths(args.checkpoint)  # one, or an ensemble's members
     check_cli_values(args)
     if len(paths) > 1 and args.backend == "onnxruntime":
         raise InputError("--backend onnxruntime: one checkpoint (vdepth export writes one network); an ensemble "
@@ -388,7 +388,7 @@ def run_cli(args: argparse.Namespace) -> int:
     list_inputs(args.input)
     if problem := writable_folder(args.out):
         raise OutputError(problem)
-    net, config, height, width = load_for_inference(ckpt, args.device, args.height, args.width)
+    net, config, height, width = load_for_inference(paths, args.device, args.height, args.width)
     if args.backend == "onnxruntime":
         net = _onnx_backend(net, height, width, args.onnx)
     elif args.onnx is not None:
