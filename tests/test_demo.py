@@ -204,6 +204,31 @@ def test_a_spent_budget_is_not_trained_again(tmp_path, monkeypatch):
     assert json.loads((out / runs.FIT_RECORD).read_text())["budget_s"] == pytest.approx(0.6)
 
 
+def test_budget_minutes_lifts_the_presets_step_cap_unless_a_set_names_one(tmp_path, monkeypatch):
+    monkeypatch.setenv("VDEPTH_KITTI_ROOT", str(tmp_path))
+    preset = REPO / "configs" / "kitti_subset_cpu.toml"
+    cap = train.load_config(preset).optim.max_steps
+    assert cap is not None and cap > 0  # the KITTI preset trains a fixed number of steps
+    assert runs.load_job_config(preset, "kitti", [], tmp_path / "a").optim.max_steps == cap
+    longer = runs.load_job_config(preset, "kitti", [], tmp_path / "b", budget_minutes=30)
+    assert longer.optim.max_steps is None and longer.optim.time_budget_s == pytest.approx(1800.0)
+    named = runs.load_job_config(preset, "kitti", ["optim.max_steps=123"], tmp_path / "c", budget_minutes=30)
+    assert named.optim.max_steps == 123
+
+
+def test_a_finished_run_continues_when_its_step_cap_is_raised(tmp_path):
+    def config(steps):
+        return runs.load_job_config(REPO / "configs" / "synthetic_cpu.toml", "synthetic", TINY + [f"optim.max_steps={steps}"],
+                                    tmp_path / "t", synthetic_dir=tmp_path / "w")
+
+    synthetic.make_world(tmp_path / "w", n_drives=2, n_frames=8, height=64, width=128)
+    first = runs.train_within_budget(config(2))
+    assert first["step"] == 2 and first["status"] == "max_steps" and first["max_steps"] == 2
+    assert runs.train_within_budget(config(2))["skipped"]  # the same cap: finished, not trained again
+    more = runs.train_within_budget(config(3))
+    assert not more["skipped"] and more["resumed_from_step"] == 2 and more["step"] == 3
+
+
 # ------------------------------------------------------------------------------------ errors and the CLI
 
 def test_kitti_without_its_environment_variable_is_a_clear_error(tmp_path, capsys):

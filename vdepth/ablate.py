@@ -18,7 +18,8 @@ whichever way it comes out, for each evaluation drive on its own (beside the dri
 oracle), pooled only as an extra line.
 
 **Equal wall clock and equal steps.** Every variant trains for the same budget (``--budget-minutes``),
-so cheaper variants take more steps; each keeps a weights-only snapshot every ``--snapshot-every``
+with no step cap (a preset's ``optim.max_steps`` is lifted unless ``--set`` names one), so cheaper
+variants take more steps; each keeps a weights-only snapshot every ``--snapshot-every``
 steps (``runtime.snapshot_every``). Each comparison (the paper's four; DispNetS against the ResNets) is
 then scored again at the largest snapshot step every one of its variants reached: equal steps.
 
@@ -39,7 +40,7 @@ from pathlib import Path
 from .atomic import atomic_write_text
 from .inference import DEFAULT_POST_PROCESS, POST_PROCESS_MODES
 from .runs import (Interrupted, JobError, beats, verdict, choose_data, command_line, config_fingerprint, evaluate_checkpoint, fmt, hardware,
-                   peak_rss_mb, eval_device, evaluation_drives, load_job_config, train_within_budget,
+                   peak_rss_mb, sets_field, eval_device, evaluation_drives, load_job_config, train_within_budget,
                    start_run_folder, write_json_atomic)
 
 __all__ = ["Variant", "VARIANTS", "DEFAULT_VARIANTS", "COMPARISONS", "run_ablation", "write_ablation",
@@ -301,6 +302,8 @@ def run_ablation(out_dir: str | None = None, data: str = "auto", config: str | N
     kind, config_path = choose_data(data, config)
     out = Path(out_dir or f"runs/ablate_{kind}")
     snap = [f"runtime.snapshot_every={snapshot_every}"] if snapshot_every else []
+    if not sets_field(overrides, "optim.max_steps"):  # equal wall clock: no variant stops at the preset's step cap
+        snap.append("optim.max_steps=none")
     configs = {n: load_job_config(config_path, kind, snap + overrides + list(VARIANTS[n].overrides), out / n,
                                   budget_minutes, synthetic_dir=out / "synthetic_world") for n in variants}
     first = configs[variants[0]]
@@ -342,7 +345,7 @@ def run_ablation(out_dir: str | None = None, data: str = "auto", config: str | N
 
 def _key(cfg, post_process: str) -> dict:
     return json.loads(json.dumps({"config": config_fingerprint(cfg), "budget_s": cfg.optim.time_budget_s,
-                                  "post_process": post_process}, default=str))
+                                  "max_steps": cfg.optim.max_steps, "post_process": post_process}, default=str))
 
 
 # --------------------------------------------------------------------------------------------

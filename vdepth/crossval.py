@@ -178,7 +178,7 @@ def run_crossval(out_dir: str | None = None, data: str = "auto", config: str | N
     results: dict[str, dict] = {}
     for test, (train, cfg) in fold_cfgs.items():
         key = json.loads(json.dumps({"config": config_fingerprint(cfg), "budget_s": cfg.optim.time_budget_s,
-                                     "post_process": post_process}, default=str))
+                                     "max_steps": cfg.optim.max_steps, "post_process": post_process}, default=str))
         path = out / f"test_{test}" / RESULT_FILE
         if path.is_file():
             saved = json.loads(path.read_text())

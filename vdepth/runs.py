@@ -30,7 +30,7 @@ from .run_folder import FIT_RECORD, RUN_MARKERS, clear_run_folder, remove_overwr
 
 __all__ = [
     "PRESETS", "JobError", "Interrupted", "configs_dir", "choose_data", "load_job_config", "evaluation_drives",
-    "data_root", "config_fingerprint", "train_within_budget", "check_resumable", "start_run_folder", "clear_run_folder",
+    "data_root", "config_fingerprint", "sets_field", "train_within_budget", "check_resumable", "start_run_folder", "clear_run_folder",
     "RUN_MARKERS", "StageState", "hardware", "peak_rss_mb",
     "write_json_atomic", "command_line", "beats", "verdict", "LEVEL_RELATIVE", "fmt", "eval_device", "evaluate_checkpoint",
 ]
@@ -136,11 +136,19 @@ def choose_data(data: str = "auto", config: str | os.PathLike | None = None) -> 
     return kind, path
 
 
+def sets_field(overrides: list[str], field: str) -> bool:
+    """Whether one of the ``--set`` ``overrides`` (``section.field=value``) sets ``field``."""
+    return any(o.split("=", 1)[0].strip() == field for o in overrides)
+
+
 def load_job_config(config_path: str | os.PathLike, kind: str, overrides: list[str], out_dir: str | os.PathLike,
                     budget_minutes: float | None = None, synthetic_dir: str | os.PathLike | None = None):
     """The :class:`vdepth.train.Config` of one run: the preset, then ``overrides``, then the run's
     folder (``runtime.out_dir``), the budget (``--budget-minutes``) and, for the synthetic world,
-    where it is written (``synthetic_dir``, unless the config names one). Errors become :class:`JobError`."""
+    where it is written (``synthetic_dir``, unless the config names one). Errors become :class:`JobError`.
+
+    ``--budget-minutes`` bounds the run by time alone: it lifts the preset's step cap (``optim.max_steps``)
+    unless ``overrides`` set one."""
     from .config import ConfigError, load_config
 
     sets = list(overrides) + [f"runtime.out_dir={out_dir}"]
@@ -148,6 +156,8 @@ def load_job_config(config_path: str | os.PathLike, kind: str, overrides: list[s
         if not 0 < budget_minutes < float("inf"):
             raise JobError(f"--budget-minutes: expected a positive number of minutes (finite), got {budget_minutes}")
         sets.append(f"optim.time_budget_s={60.0 * float(budget_minutes)}")
+        if not sets_field(overrides, "optim.max_steps"):
+            sets.append("optim.max_steps=none")
     try:
         cfg = load_config(config_path, sets)
         if cfg.data.root == "synthetic" and not cfg.data.synthetic_dir and synthetic_dir is not None:
@@ -196,9 +206,11 @@ def evaluation_drives(cfg) -> tuple[str, list[str]]:
 # --------------------------------------------------------------------------------------------
 
 def config_fingerprint(cfg) -> dict:
-    """The config as a dict without the fields a resumed run may change (the time budget, the progress bar)."""
+    """The config as a dict without the fields a resumed run may change: its budget (``optim.time_budget_s``,
+    ``optim.max_steps``: a larger one continues a finished run) and the progress bar."""
     d = dataclasses.asdict(cfg)
     d["optim"].pop("time_budget_s", None)
+    d["optim"].pop("max_steps", None)
     d["runtime"].pop("progress", None)
     return d
 
@@ -270,7 +282,8 @@ def train_within_budget(cfg) -> dict:
     fingerprint = config_fingerprint(cfg)
     if record_path.is_file() and last.is_file():
         rec = json.loads(record_path.read_text())
-        if rec.get("config") == fingerprint and rec.get("budget_s") == budget:
+        if (rec.get("config") == fingerprint and rec.get("budget_s") == budget
+                and rec.get("max_steps") == cfg.optim.max_steps):
             return {**rec, "skipped": True}
     run_cfg, resume, resumed_from, spent = cfg, None, 0, 0.0
     if last.is_file():
@@ -301,7 +314,8 @@ def _write_record(cfg, out: Path, status: str, resumed_from: int, final_metrics:
 
     ckpt = load_checkpoint(out / "last.pt")
     best = out / "best.pt"
-    rec = {"config": config_fingerprint(cfg), "budget_s": cfg.optim.time_budget_s, "status": status,
+    rec = {"config": config_fingerprint(cfg), "budget_s": cfg.optim.time_budget_s, "max_steps": cfg.optim.max_steps,
+           "status": status,
            "step": int(ckpt["step"]), "epoch": int(ckpt["epoch"]), "train_seconds": float(ckpt.get("elapsed_s", 0.0)),
            "nonfinite_steps": int(ckpt.get("nonfinite_steps", 0)),
            "final_metrics": final_metrics if final_metrics is not None else _last_val(out / "train_log.jsonl"),
