@@ -33,9 +33,12 @@ The anchor is a checkout of ClementPinard/SfmLearner-Pytorch; nothing of it live
 
 One ``"bench": "compare_sfmlearner_depth"`` line per drive goes to stdout and to
 ``OUT/results.jsonl``; ``OUT/anchor_train.json`` holds the run (steps, minutes, load average, command).
-The anchor's train.py needs packages vdepth does not (``tensorboardX path imageio blessings progressbar2``):
-install them into a folder of their own (``pip install --target DIR ...``) and pass ``--anchor-pythonpath DIR``;
-it is put on the PYTHONPATH of the anchor's process only.
+The anchor's train.py needs packages vdepth does not (``tensorboardX path imageio blessings progressbar2
+scikit-image``): install them into a folder of their own (``pip install --target DIR ...``, then delete the
+``numpy`` and ``PIL`` it brought, so the anchor uses the environment's) and pass ``--anchor-pythonpath DIR``;
+it is put on the PYTHONPATH of the anchor's process only, after a ``sitecustomize.py`` this script writes
+into the run folder: with matplotlib 3.9 or newer it puts back ``matplotlib.cm.get_cmap``, which the
+anchor's ``utils.py`` calls (its code runs unmodified).
 """
 from __future__ import annotations
 
@@ -175,6 +178,28 @@ def _try_load(path: Path):
         return None
 
 
+# The anchor's utils.py calls matplotlib.cm.get_cmap, which matplotlib 3.9 removed: a sitecustomize on the
+# anchor's PYTHONPATH (its process only) puts it back, so its own code runs unmodified.
+MATPLOTLIB_SHIM = """\
+try:
+    import matplotlib.cm
+    if not hasattr(matplotlib.cm, "get_cmap"):
+        def get_cmap(name=None, lut=None):
+            cmap = matplotlib.colormaps[name or matplotlib.rcParams["image.cmap"]]
+            return cmap if lut is None else cmap.resampled(lut)
+        matplotlib.cm.get_cmap = get_cmap
+except ImportError:
+    pass
+"""
+
+
+def write_matplotlib_shim(folder: Path) -> Path:
+    """``folder/sitecustomize.py`` restoring ``matplotlib.cm.get_cmap`` where it is gone; returns ``folder``."""
+    folder.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(folder / "sitecustomize.py", MATPLOTLIB_SHIM)
+    return folder
+
+
 def train_anchor(anchor: Path, data_dir: Path, run_dir: Path, minutes: float, *, epoch_size: int = 50,
                  threads: int = 1, pythonpath: str | None = None, poll_s: float = 2.0) -> dict:
     """Run the anchor's ``train.py`` on ``data_dir`` for ``minutes`` of wall clock (module docstring)."""
@@ -183,7 +208,8 @@ def train_anchor(anchor: Path, data_dir: Path, run_dir: Path, minutes: float, *,
            "--epoch-size", str(epoch_size), "-j", "0"]
     env = dict(os.environ, OMP_NUM_THREADS=str(threads), MKL_NUM_THREADS=str(threads),
                LINES="40", COLUMNS="160")  # its progress bars ask the terminal's size; none here
-    env["PYTHONPATH"] = os.pathsep.join(p for p in (pythonpath, str(anchor)) if p)
+    shim = write_matplotlib_shim(run_dir / "shim")
+    env["PYTHONPATH"] = os.pathsep.join(p for p in (str(shim), pythonpath, str(anchor)) if p)
     log = open(run_dir / "train_stdout.log", "w")
     kept = run_dir / "dispnet_latest_complete.pth.tar"
     kept_epoch, seen_mtime = None, None

@@ -3,6 +3,7 @@ against a miniature of the anchor's API (the real anchor is not part of this rep
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -172,6 +173,15 @@ def _load_depth_bench():
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
     return module
+
+
+def test_compare_sfmlearner_depth_shim_gives_the_anchor_matplotlibs_get_cmap(tmp_path):
+    shim = _load_depth_bench().write_matplotlib_shim(tmp_path / "shim")
+    code = ("import matplotlib.cm as cm; c = cm.get_cmap('magma', 8); "
+            "print(c.name, c.N, cm.get_cmap('magma') is not None)")
+    env = dict(os.environ, PYTHONPATH=str(shim), MPLBACKEND="Agg")
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True).stdout
+    assert out.split() == ["magma", "8", "True"]
 
 
 def test_compare_sfmlearner_depth_exports_the_anchors_layout(tmp_path):

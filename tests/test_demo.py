@@ -58,6 +58,7 @@ def test_report_has_every_section_and_figure(finished):
                     "## Figures", "## Run"):
         assert section in report, section
     assert "vdepth demo (test)" in report  # the command
+    assert "for 2 steps per network (within a" in report  # TINY's optim.max_steps and the preset's time limit
     cpu = next(ln.split(":", 1)[1].strip() for ln in Path("/proc/cpuinfo").read_text().splitlines()
                if ln.startswith("model name"))
     assert cpu in report and f"torch {torch.__version__}" in report and "device cpu" in report
@@ -214,6 +215,14 @@ def test_budget_minutes_lifts_the_presets_step_cap_unless_a_set_names_one(tmp_pa
     assert longer.optim.max_steps is None and longer.optim.time_budget_s == pytest.approx(1800.0)
     named = runs.load_job_config(preset, "kitti", ["optim.max_steps=123"], tmp_path / "c", budget_minutes=30)
     assert named.optim.max_steps == 123
+
+
+def test_budget_label_names_the_step_cap_and_the_time_limit():
+    optim = train.load_config(None).optim
+    assert runs.budget_label(dataclasses.replace(optim, max_steps=750, time_budget_s=840.0)) == "750 steps (at most 14.0 min)"
+    assert runs.budget_label(dataclasses.replace(optim, max_steps=None, time_budget_s=90.0)) == "1.5 min"
+    assert runs.budget_label(dataclasses.replace(optim, max_steps=5, time_budget_s=None)) == "5 steps"
+    assert runs.budget_label(dataclasses.replace(optim, max_steps=None, time_budget_s=None)) == "no time limit"
 
 
 def test_a_finished_run_continues_when_its_step_cap_is_raised(tmp_path):

@@ -24,9 +24,9 @@ from pathlib import Path
 
 from .atomic import atomic_write_text
 from .inference import DEFAULT_POST_PROCESS, POST_PROCESS_MODES
-from .runs import (Interrupted, JobError, choose_data, command_line, config_fingerprint, data_root, eval_device,
-                   evaluation_drives, fmt, hardware, load_job_config, start_run_folder, train_within_budget, verdict,
-                   write_json_atomic)
+from .runs import (Interrupted, JobError, budget_label, choose_data, command_line, config_fingerprint, data_root,
+                   eval_device, evaluation_drives, fmt, hardware, load_job_config, start_run_folder, train_within_budget,
+                   verdict, write_json_atomic)
 
 __all__ = ["folds", "run_crossval", "write_crossval", "add_cli_arguments", "run_cli"]
 
@@ -163,9 +163,9 @@ def run_crossval(out_dir: str | None = None, data: str = "auto", config: str | N
         raise JobError(f"--extra: {sorted(set(drives) & set(extra))} are also rotated drives (--drives)")
     settings = {"command": command or "vdepth crossval", "kind": kind, "config_path": str(config_path),
                 "overrides": list(overrides or []), "drives": drives, "extra": extra, "post_process": post_process,
-                "seed": base.runtime.seed, "budget_s": base.optim.time_budget_s, "holdout_frames": base.data.holdout_frames,
-                "budget_label": "no time limit" if base.optim.time_budget_s is None
-                else f"{base.optim.time_budget_s / 60:.1f} min of training per fold",
+                "seed": base.runtime.seed, "budget_s": base.optim.time_budget_s, "max_steps": base.optim.max_steps,
+                "holdout_frames": base.data.holdout_frames,
+                "budget_label": budget_label(base.optim) + " of training per fold",
                 "data_label": "the synthetic world" if kind == "synthetic" else "the real KITTI subset",
                 "hardware": hardware(str(eval_device(base)), base.runtime.num_threads)}
     fold_cfgs = {}

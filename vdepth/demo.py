@@ -45,7 +45,7 @@ from .demo_eval import EVALUATION_PROTOCOL, evaluate_run
 from .demo_report import TARGETS, write_report
 from .inference import DEFAULT_POST_PROCESS, POST_PROCESS_MODES
 from .members import member_configs, train_members
-from .runs import (MEMORY_LIMIT_MB, Interrupted, JobError, StageState, choose_data, command_line, config_fingerprint,
+from .runs import (MEMORY_LIMIT_MB, Interrupted, JobError, StageState, budget_label, choose_data, command_line, config_fingerprint,
                    data_root, eval_device, evaluation_drives, hardware, peak_rss_mb, start_run_folder,
                    write_json_atomic)
 
@@ -245,9 +245,7 @@ def run_demo(out_dir: str | os.PathLike = "runs/demo", data: str = "auto", confi
     try:
         prep = stage("prepare", {"kind": kind, "root": data_root(cfg), "data": dataclasses.asdict(cfg.data),
                                  "seed": cfg.runtime.seed}, lambda: prepare_data(cfg, kind))
-        _log(f"train: {config_path.name}, budget "
-             f"{'none' if cfg.optim.time_budget_s is None else f'{cfg.optim.time_budget_s / 60:.1f} min'}, "
-             f"device {eval_device(cfg)} ...")
+        _log(f"train: {config_path.name}, budget {budget_label(cfg.optim)}, device {eval_device(cfg)} ...")
         if cfg.runtime.members > 1:
             _log(f"train: {cfg.runtime.members} members side by side (seeds {cfg.runtime.seed}.."
                  f"{cfg.runtime.seed + cfg.runtime.members - 1}), evaluated as one (vdepth.ensemble)")

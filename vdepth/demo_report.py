@@ -165,6 +165,12 @@ def _checkpoint_words(checkpoint, tr: dict) -> str:
     return f"checkpoint `{Path(checkpoint).name}` (step {tr['step']})"
 
 
+def _budget_words(tr: dict) -> str:
+    """How long training was allowed: its step cap (``optim.max_steps``) and its time budget."""
+    limit = "without a time limit" if tr["budget_s"] is None else f"within a {fmt(tr['budget_s'] / 60, 1)}-minute budget"
+    return limit if tr.get("max_steps") is None else f"for {tr['max_steps']} steps per network ({limit})"
+
+
 def write_report(out: Path, results: dict) -> str:
     """``out/report.md`` from the demo's results (atomic); returns the text."""
     ev, tr, prep, hw = results["evaluation"], results["train"], results["data"], results["hardware"]
@@ -174,8 +180,7 @@ def write_report(out: Path, results: dict) -> str:
     L = ["# vdepth demo report", ""]
     L += [f"Unsupervised depth from ego-motion and disparity consensus (eq. 11), trained on "
           f"{'the synthetic world' if prep['kind'] == 'synthetic' else 'the real KITTI subset'} "
-          + ("without a time limit" if tr["budget_s"] is None else f"within a {fmt(tr['budget_s'] / 60, 1)}-minute budget")
-          + " and evaluated on held-out frames.", ""]
+          + _budget_words(tr) + " and evaluated on held-out frames.", ""]
     L += ["```", results["command"], "```", ""]
     L += ["## Metrics", "",
           f"Against {prep['gt_source']}; depth capped to [1e-3, 80] m, Garg crop, disparity resized to the ground "

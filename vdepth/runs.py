@@ -30,7 +30,7 @@ from .run_folder import FIT_RECORD, RUN_MARKERS, clear_run_folder, remove_overwr
 
 __all__ = [
     "PRESETS", "JobError", "Interrupted", "configs_dir", "choose_data", "load_job_config", "evaluation_drives",
-    "data_root", "config_fingerprint", "sets_field", "train_within_budget", "check_resumable", "start_run_folder", "clear_run_folder",
+    "data_root", "config_fingerprint", "sets_field", "budget_label", "train_within_budget", "check_resumable", "start_run_folder", "clear_run_folder",
     "RUN_MARKERS", "StageState", "hardware", "peak_rss_mb",
     "write_json_atomic", "command_line", "beats", "verdict", "LEVEL_RELATIVE", "fmt", "eval_device", "evaluate_checkpoint",
 ]
@@ -134,6 +134,14 @@ def choose_data(data: str = "auto", config: str | os.PathLike | None = None) -> 
     if data != "auto" and data != kind:
         raise JobError(f"--data {data} contradicts --config {path} (its data.root = {root!r} is {kind} data)")
     return kind, path
+
+
+def budget_label(optim) -> str:
+    """A run's budget in words: ``"750 steps (at most 14.0 min)"``, ``"14.0 min"``, ``"no time limit"``."""
+    limit = None if optim.time_budget_s is None else f"{optim.time_budget_s / 60:.1f} min"
+    if optim.max_steps is None:
+        return limit or "no time limit"
+    return f"{optim.max_steps} steps" + (f" (at most {limit})" if limit else "")
 
 
 def sets_field(overrides: list[str], field: str) -> bool:
