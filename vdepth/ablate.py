@@ -359,7 +359,8 @@ def add_cli_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--data", choices=["auto", "kitti", "synthetic"], default="auto",
                         help="auto (default): the KITTI subset when VDEPTH_KITTI_ROOT is set, else the synthetic world")
     parser.add_argument("--budget-minutes", type=float, default=None,
-                        help="training budget of EACH variant in minutes (default: the config's optim.time_budget_s)")
+                        help="training budget of EACH variant in minutes (default: the config's optim.time_budget_s); "
+                             "variants train without the config's step cap unless --set names optim.max_steps")
     parser.add_argument("--out", default=None, help="output folder (default runs/ablate_<kind>); rerun to resume")
     parser.add_argument("--overwrite", action="store_true",
                         help="delete the previous run in --out and start afresh (default: a rerun resumes it)")

@@ -201,7 +201,8 @@ def add_cli_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--data", choices=["auto", "kitti", "synthetic"], default="auto",
                         help="auto (default): the KITTI subset when VDEPTH_KITTI_ROOT is set, else the synthetic world")
     parser.add_argument("--budget-minutes", type=float, default=None,
-                        help="training budget of EACH fold in minutes (default: the config's optim.time_budget_s)")
+                        help="training budget of EACH fold in minutes (default: the config's optim.time_budget_s "
+                             "and step cap); lifts the config's optim.max_steps unless --set names one")
     parser.add_argument("--out", default=None, help="output folder (default runs/crossval); rerun to resume")
     parser.add_argument("--overwrite", action="store_true",
                         help="delete the previous run in --out and start afresh (default: a rerun resumes it)")

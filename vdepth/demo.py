@@ -320,8 +320,9 @@ def add_cli_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--overwrite", action="store_true",
                         help="delete the previous run in --out and start afresh (default: a rerun resumes it)")
     parser.add_argument("--budget-minutes", type=float, default=None,
-                        help="training budget in minutes (default: the preset's optim.time_budget_s); a larger "
-                             "budget on a finished demo continues its training")
+                        help="training budget in minutes (default: the preset's optim.time_budget_s and step cap); "
+                             "lifts the preset's optim.max_steps unless --set names one; a larger budget on a "
+                             "finished demo continues its training")
     parser.add_argument("--data", choices=["auto", "kitti", "synthetic"], default="auto",
                         help="auto (default): the KITTI subset when VDEPTH_KITTI_ROOT is set, else the synthetic world")
     parser.add_argument("--config", default=None,
