@@ -30,7 +30,8 @@ from .run_folder import FIT_RECORD, RUN_MARKERS, clear_run_folder, remove_overwr
 
 __all__ = [
     "PRESETS", "JobError", "Interrupted", "configs_dir", "choose_data", "load_job_config", "evaluation_drives",
-    "data_root", "config_fingerprint", "sets_field", "budget_label", "train_within_budget", "check_resumable", "start_run_folder", "clear_run_folder",
+    "data_root", "config_fingerprint", "sets_field", "budget_label", "train_within_budget", "check_resumable",
+    "start_run_folder", "clear_run_folder",
     "RUN_MARKERS", "StageState", "hardware", "peak_rss_mb",
     "write_json_atomic", "command_line", "beats", "verdict", "LEVEL_RELATIVE", "fmt", "eval_device", "evaluate_checkpoint",
 ]
