@@ -215,6 +215,8 @@ def test_budget_minutes_lifts_the_presets_step_cap_unless_a_set_names_one(tmp_pa
     assert longer.optim.max_steps is None and longer.optim.time_budget_s == pytest.approx(1800.0)
     named = runs.load_job_config(preset, "kitti", ["optim.max_steps=123"], tmp_path / "c", budget_minutes=30)
     assert named.optim.max_steps == 123
+    bare = runs.load_job_config(preset, "kitti", ["max_steps=77"], tmp_path / "d", budget_minutes=30)
+    assert bare.optim.max_steps == 77  # a --set without its section name wins too
 
 
 def test_budget_label_names_the_step_cap_and_the_time_limit():

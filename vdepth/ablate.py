@@ -40,7 +40,7 @@ from pathlib import Path
 from .atomic import atomic_write_text
 from .inference import DEFAULT_POST_PROCESS, POST_PROCESS_MODES
 from .runs import (Interrupted, JobError, beats, verdict, choose_data, command_line, config_fingerprint, evaluate_checkpoint, fmt, hardware,
-                   peak_rss_mb, sets_field, eval_device, evaluation_drives, load_job_config, train_within_budget,
+                   peak_rss_mb, eval_device, evaluation_drives, load_job_config, train_within_budget,
                    start_run_folder, write_json_atomic)
 
 __all__ = ["Variant", "VARIANTS", "DEFAULT_VARIANTS", "COMPARISONS", "run_ablation", "write_ablation",
@@ -301,9 +301,8 @@ def run_ablation(out_dir: str | None = None, data: str = "auto", config: str | N
     overrides = list(overrides or [])
     kind, config_path = choose_data(data, config)
     out = Path(out_dir or f"runs/ablate_{kind}")
-    snap = [f"runtime.snapshot_every={snapshot_every}"] if snapshot_every else []
-    if not sets_field(overrides, "optim.max_steps"):  # equal wall clock: no variant stops at the preset's step cap
-        snap.append("optim.max_steps=none")
+    # equal wall clock: no variant stops at the preset's step cap (before the overrides, so a --set cap wins)
+    snap = ["optim.max_steps=none"] + ([f"runtime.snapshot_every={snapshot_every}"] if snapshot_every else [])
     configs = {n: load_job_config(config_path, kind, snap + overrides + list(VARIANTS[n].overrides), out / n,
                                   budget_minutes, synthetic_dir=out / "synthetic_world") for n in variants}
     first = configs[variants[0]]

@@ -30,7 +30,7 @@ from .run_folder import FIT_RECORD, RUN_MARKERS, clear_run_folder, remove_overwr
 
 __all__ = [
     "PRESETS", "JobError", "Interrupted", "configs_dir", "choose_data", "load_job_config", "evaluation_drives",
-    "data_root", "config_fingerprint", "sets_field", "budget_label", "train_within_budget", "check_resumable",
+    "data_root", "config_fingerprint", "budget_label", "train_within_budget", "check_resumable",
     "start_run_folder", "clear_run_folder",
     "RUN_MARKERS", "StageState", "hardware", "peak_rss_mb",
     "write_json_atomic", "command_line", "beats", "verdict", "LEVEL_RELATIVE", "fmt", "eval_device", "evaluate_checkpoint",
@@ -145,11 +145,6 @@ def budget_label(optim) -> str:
     return f"{optim.max_steps} steps" + (f" (at most {limit})" if limit else "")
 
 
-def sets_field(overrides: list[str], field: str) -> bool:
-    """Whether one of the ``--set`` ``overrides`` (``section.field=value``) sets ``field``."""
-    return any(o.split("=", 1)[0].strip() == field for o in overrides)
-
-
 def load_job_config(config_path: str | os.PathLike, kind: str, overrides: list[str], out_dir: str | os.PathLike,
                     budget_minutes: float | None = None, synthetic_dir: str | os.PathLike | None = None):
     """The :class:`vdepth.train.Config` of one run: the preset, then ``overrides``, then the run's
@@ -160,13 +155,12 @@ def load_job_config(config_path: str | os.PathLike, kind: str, overrides: list[s
     unless ``overrides`` set one."""
     from .config import ConfigError, load_config
 
-    sets = list(overrides) + [f"runtime.out_dir={out_dir}"]
+    lift_cap = [] if budget_minutes is None else ["optim.max_steps=none"]  # before overrides: a --set cap wins
+    sets = lift_cap + list(overrides) + [f"runtime.out_dir={out_dir}"]
     if budget_minutes is not None:
         if not 0 < budget_minutes < float("inf"):
             raise JobError(f"--budget-minutes: expected a positive number of minutes (finite), got {budget_minutes}")
         sets.append(f"optim.time_budget_s={60.0 * float(budget_minutes)}")
-        if not sets_field(overrides, "optim.max_steps"):
-            sets.append("optim.max_steps=none")
     try:
         cfg = load_config(config_path, sets)
         if cfg.data.root == "synthetic" and not cfg.data.synthetic_dir and synthetic_dir is not None:
