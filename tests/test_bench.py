@@ -220,15 +220,16 @@ def test_compare_sfmlearner_depth_stops_the_anchor_on_time_and_scores_it(tmp_pat
 
     root, sets = _tiny_protocol(tmp_path)
     anchor = _fake_depth_anchor(tmp_path)
-    cmd = [sys.executable, str(BENCH / "compare_sfmlearner_depth.py"), "--anchor", str(anchor), "--minutes", "0.08",
+    # 15 s: the fake's start alone (torch, and matplotlib through the shim) took over 5 s on a busy 2-core CI machine
+    cmd = [sys.executable, str(BENCH / "compare_sfmlearner_depth.py"), "--anchor", str(anchor), "--minutes", "0.25",
            "--epoch-size", "3", "--out", str(tmp_path / "out")] + [a for s in sets for a in ("--set", s)]
     run = subprocess.run(cmd, capture_output=True, text=True, timeout=180)
     assert run.returncode == 0, run.stderr
     records = [json.loads(line) for line in run.stdout.splitlines() if line.startswith("{")]
     trained = next(r for r in records if r["bench"] == "compare_sfmlearner_depth_train")
-    assert trained["stopped_by"] == "SIGINT" and 4.5 < trained["wall_s_to_stopped"] < 30
+    assert trained["stopped_by"] == "SIGINT" and 14.5 < trained["wall_s_to_stopped"] < 60
     assert 1 <= trained["checkpoint_epoch"] < 999 and trained["checkpoint_steps"] == 3 * trained["checkpoint_epoch"]
-    assert trained["checkpoint_written_s"] <= 0.08 * 60
+    assert trained["checkpoint_written_s"] <= 0.25 * 60
     assert trained["steps_logged"] >= trained["checkpoint_steps"]
     (line,) = [r for r in records if r["bench"] == "compare_sfmlearner_depth"]
     assert line["drive"] == "2011_09_26_drive_0016_sync" and line["n_frames"] == 3
