@@ -13,7 +13,7 @@ from tiny_kitti import DATE, R_VELO, make_tiny_kitti, write_calib
 from vdepth.data.kitti import CalibError, find_drives, get_drive, read_calib
 from vdepth.data.poses import (EARTH_RADIUS_M, OXTS_FIELDS, T_cam2_cam0, drive_poses, odometry_to_cam2,
                                oxts_to_imu_poses, pose_source, read_oxts, read_timestamps)
-from vdepth.nets import PoseMaskOutput
+from vdepth.nets import DepthOutput, PoseMaskOutput
 
 KITTI_ROOT = os.environ.get("VDEPTH_KITTI_ROOT")
 needs_kitti = pytest.mark.skipif(not KITTI_ROOT, reason="VDEPTH_KITTI_ROOT not set (real KITTI subset)")
@@ -206,11 +206,47 @@ def test_evaluate_pose_on_real_drives_with_odometry_and_oxts():
     assert held["n"] == 4 and held["frame_step"] == 2 and 2.0 < held["scale_ratio"]["median"] < 2.5
 
 
+class _RoadPlaneDepthNet(nn.Module):
+    """Metric depth of a flat road 1.65 m below the camera (KITTI's camera height) below the horizon row, 80 m
+    above it, as a disparity fraction of width for camera ``K`` (at the network's size) and ``baseline_m``."""
+
+    def __init__(self, K, baseline_m: float, height_m: float = 1.65):
+        super().__init__()
+        self.fx, self.fy, self.cy, self.b, self.h = float(K[0, 0]), float(K[1, 1]), float(K[1, 2]), baseline_m, height_m
+
+    def forward(self, images):
+        B, _, H, W = images.shape
+        v = torch.arange(H, dtype=images.dtype).view(1, 1, H, 1) - self.cy
+        z = torch.where(v > 1, self.fy * self.h / v.clamp(min=1e-3), torch.tensor(80.0)).clamp(max=80.0).expand(B, 1, H, W)
+        disp = self.fx * self.b / (z * W)
+        return DepthOutput([disp], [disp])
+
+
+@needs_kitti
+def test_depth_consensus_rescales_a_one_speed_pose_net_towards_the_truth():
+    """A pose network that says 1 m a frame, a depth that knows only the road (metres from the camera
+    height): the road's motion in the images says the car goes faster (0009: 1.09 m, 0016: 1.39 m a frame);
+    on 0016, 39% off, the unscaled ATE after the rescaling is well below the network's own."""
+    from vdepth.data.kitti import drive_camera
+    from vdepth.evaluate import evaluate_pose
+
+    drives = {d.name: d for d in find_drives(KITTI_ROOT)}
+    for name, lo, hi in (("2011_09_26_drive_0009_sync", 1.0, 1.25), ("2011_09_30_drive_0016_sync", 1.3, 1.8)):
+        cam = drive_camera(drives[name], 64, 208)
+        res = evaluate_pose(_ForwardPoseNet(), KITTI_ROOT, [name], height=64, width=208, max_snippets=5,
+                            depth_net=_RoadPlaneDepthNet(cam.K, cam.baseline_m))
+        c = res["consensus"]
+        assert res["n"] == 5 and lo < c["factor"]["median"] < hi, (name, c["factor"])
+    assert c["mean_unscaled"] < 0.85 * res["mean_unscaled"], (c["mean_unscaled"], res["mean_unscaled"])
+    assert abs(np.log(c["scale_ratio"]["median"])) < abs(np.log(res["scale_ratio"]["median"]))
+
+
 @needs_kitti
 def test_demo_scores_the_pose_on_held_out_frames_consecutive_and_two_apart():
     """``vdepth demo``'s pose on a training drive's held-out frames (0009: 39-50), at frame steps 1 and 2,
     and its report rows: a one-speed pose network is metric-ish at step 1 and off by 2x at step 2."""
     from vdepth.config import load_config
+    from vdepth.data.kitti import drive_camera
     from vdepth.demo_eval import _held_out_pose
     from vdepth.demo_report import pose_section
 
@@ -227,7 +263,17 @@ def test_demo_scores_the_pose_on_held_out_frames_consecutive_and_two_apart():
     rows = [ln for ln in pose_section({"2011_09_26_drive_0009_sync": {**one, "n": 10, "trained_on": True, "held_out": held}})
             if "held-out frames from 39" in ln]
     assert len(rows) == 2 and "consecutive" in rows[0] and "2 apart" in rows[1]
-    assert rows[1].split("|")[3].strip() == "4" and rows[1].rstrip(" |").endswith(f"{two['scale_ratio']['median']:.3f}")
+    cells = [c.strip() for c in rows[1].split("|")]
+    assert cells[3] == "4" and cells[6] == f"{two['scale_ratio']['median']:.3f}" and cells[7:9] == ["-", "-"]
+    # with a depth network the rows gain the depth-consensus columns (vdepth.pose_scale)
+    cam = drive_camera({d.name: d for d in find_drives(KITTI_ROOT)}["2011_09_26_drive_0009_sync"], 32, 104)
+    held = _held_out_pose(cfg, _ForwardPoseNet(), "2011_09_26_drive_0009_sync", held_frames[-5:],
+                          _RoadPlaneDepthNet(cam.K, cam.baseline_m))
+    c = held["by_step"]["1"]["consensus"]
+    assert held["by_step"]["1"]["n"] == 1 and set(c) == {"mean_unscaled", "std_unscaled", "scale_ratio", "factor"}
+    (row,) = [ln for ln in pose_section({"d": {**one, "n": 10, "held_out": held}}) if "held-out" in ln]
+    assert [x.strip() for x in row.split("|")][7:9] == [f"{c['mean_unscaled']:.4f} +- {c['std_unscaled']:.4f}",
+                                                        f"{c['scale_ratio']['median']:.3f}"]
 
 
 @needs_kitti

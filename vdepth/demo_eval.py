@@ -11,7 +11,8 @@ the evaluation drives (``data.eval_drives``) are never seen by training. The sta
 * **Eigen**: the frames of the 697-frame Eigen test split present here, on drives not trained on
   (``--split-present`` of ``vdepth evaluate``), for the paper's Table 2;
 * **pose**: the ATE of 5-frame snippets on each drive with ground-truth poses (odometry, oxts), scale-aligned
-  and unscaled, with the scale ratio; on a training drive's held-out frames also with frames two apart.
+  and unscaled, with the scale ratio, and unscaled after the depth-consensus rescaling (:mod:`vdepth.pose_scale`);
+  on a training drive's held-out frames also with frames two apart.
 """
 from __future__ import annotations
 
@@ -23,7 +24,7 @@ __all__ = ["EVALUATION_PROTOCOL", "evaluate_run", "held_out_in_domain", "eigen_p
 
 # Bumped when the evaluation stage computes something new, so that a finished demo re-evaluates
 # (and re-draws) on its next run instead of reusing results of the older protocol.
-EVALUATION_PROTOCOL = 4  # 3: per-drive tables with the row oracle, in-domain LiDAR/SGBM, Eigen present subset, pose per drive; 4: + held-out pose at frame steps 1 and 2
+EVALUATION_PROTOCOL = 5  # 3: per-drive tables with the row oracle, in-domain LiDAR/SGBM, Eigen present subset, pose per drive; 4: + held-out pose at frame steps 1 and 2; 5: + the depth-consensus pose scale
 
 
 def _slim(r: dict) -> dict:
@@ -144,16 +145,18 @@ def eigen_present(cfg, checkpoint, post_process: str, split: str = "eigen") -> d
 def pose_by_drive(cfg, checkpoint) -> dict:
     """:func:`vdepth.evaluate.evaluate_pose_by_drive` of the checkpoint's pose network on every drive of
     the run's root with ground-truth poses (5-frame snippets); ``{}`` without a pose network."""
-    from .checkpoint import load_pose_net
+    from .checkpoint import load_depth_net, load_pose_net
     from .evaluate import evaluate_pose_by_drive
     from .training.datasets import holdout_frames_by_drive
 
     pose_net = load_pose_net(checkpoint)
     if pose_net is None:
         return {}
+    pose_net = pose_net.to(eval_device(cfg)).eval()
+    depth_net = load_depth_net(checkpoint)[0].to(eval_device(cfg)).eval()
     try:
-        res = evaluate_pose_by_drive(pose_net.to(eval_device(cfg)).eval(), data_root(cfg), height=cfg.data.height,
-                                     width=cfg.data.width, snippet_length=5)
+        res = evaluate_pose_by_drive(pose_net, data_root(cfg), height=cfg.data.height, width=cfg.data.width,
+                                     snippet_length=5, depth_net=depth_net)
     except (OSError, ValueError) as e:
         raise JobError(f"pose evaluation under {data_root(cfg)}: {e}") from None
     trained = set(_training_drive_names(cfg))
@@ -161,19 +164,23 @@ def pose_by_drive(cfg, checkpoint) -> dict:
     held = holdout_frames_by_drive(cfg) if cfg.data.holdout_frames else {}
     for n in out:
         if n in held:
-            out[n]["held_out"] = _held_out_pose(cfg, pose_net, n, held[n])
+            out[n]["held_out"] = _held_out_pose(cfg, pose_net, n, held[n], depth_net)
     return out
 
 
 _POSE_KEYS = ("mean", "std", "n", "snippet_length", "mean_unscaled", "std_unscaled", "scale_ratio", "pose_sources")
+_CONSENSUS_KEYS = ("mean_unscaled", "std_unscaled", "scale_ratio", "factor")
 HELD_OUT_FRAME_STEPS = (1, 2)  #: frames 1 and 2 apart: the second doubles the motion the pose network must read
 
 
 def _pose_fields(p: dict) -> dict:
-    return {k: p[k] for k in _POSE_KEYS}
+    out = {k: p[k] for k in _POSE_KEYS}
+    if "consensus" in p:  # vdepth.pose_scale: the translations rescaled to agree with the metric depth
+        out["consensus"] = {k: p["consensus"][k] for k in _CONSENSUS_KEYS}
+    return out
 
 
-def _held_out_pose(cfg, pose_net, name: str, held_frames: list[str]) -> dict:
+def _held_out_pose(cfg, pose_net, name: str, held_frames: list[str], depth_net=None) -> dict:
     """ATE of every 5-frame snippet from the first of a training drive's held-out frames
     (``held_frames``, :func:`vdepth.training.datasets.holdout_frames_by_drive`) to the drive's end,
     of consecutive frames and of frames two apart: ``{"first_frame", "by_step": {step: result}}``. At two
@@ -189,7 +196,7 @@ def _held_out_pose(cfg, pose_net, name: str, held_frames: list[str]) -> dict:
         try:
             by_step[str(step)] = _pose_fields(evaluate_pose(
                 pose_net, data_root(cfg), drives=[name], height=cfg.data.height, width=cfg.data.width,
-                snippet_length=5, stride=1, frame_step=step, first_frame=first))
+                snippet_length=5, stride=1, frame_step=step, first_frame=first, depth_net=depth_net))
         except ValueError:  # too few held-out frames for a snippet this wide
             continue
     return {"first_frame": drive.frames[first], "by_step": by_step}

@@ -141,19 +141,26 @@ def pose_section(poses: dict) -> list[str]:
         return []
     L = ["### Pose", "", "Absolute trajectory error of 5-frame snippets (metres; SfMLearner's protocol) against "
           "each drive's ground-truth poses: scale-aligned, and unscaled (the network's own metric scale) with the "
-          "scale ratio median(gt . pred / pred . pred) (1.0 = metric).", "",
-          "| drive | poses | snippets | ATE scale-aligned | ATE unscaled | scale ratio |", "|---|---|---|---|---|---|"]
+          "scale ratio median(gt . pred / pred . pred) (1.0 = metric). Depth consensus: unscaled again after each "
+          "snippet's translations are multiplied by the factor with which the metric depth reconstructs its frames "
+          "from their neighbours best (`vdepth.pose_scale`; images only, no ground truth), and the ratio left.", "",
+          "| drive | poses | snippets | ATE scale-aligned | ATE unscaled | scale ratio | ATE unscaled, depth consensus "
+          "| scale ratio after |", "|---|---|---|---|---|---|---|---|"]
     for name, p in poses.items():
-        L.append(f"| {name}{' (a training drive)' if p.get('trained_on') else ''} | {', '.join(p['pose_sources'].values())} | "
-                 f"{p['n']} | {p['mean']:.4f} +- {p['std']:.4f} | {p['mean_unscaled']:.4f} +- {p['std_unscaled']:.4f} | "
-                 f"{p['scale_ratio']['median']:.3f} |")
+        L.append(f"| {name}{' (a training drive)' if p.get('trained_on') else ''} | {_pose_cells(p)} |")
         for step, q in (p.get("held_out") or {}).get("by_step", {}).items():
             L.append(f"| {name}, held-out frames from {int(p['held_out']['first_frame'])}, "
-                     f"{'consecutive' if step == '1' else f'{step} apart'} | {', '.join(q['pose_sources'].values())} | "
-                     f"{q['n']} | {q['mean']:.4f} +- {q['std']:.4f} | {q['mean_unscaled']:.4f} +- "
-                     f"{q['std_unscaled']:.4f} | {q['scale_ratio']['median']:.3f} |")
+                     f"{'consecutive' if step == '1' else f'{step} apart'} | {_pose_cells(q)} |")
     L.append("")
     return L
+
+
+def _pose_cells(p: dict) -> str:
+    """The cells of one pose row after the drive's name (``-`` where no depth consensus was computed)."""
+    c = p.get("consensus")
+    after = (f"{c['mean_unscaled']:.4f} +- {c['std_unscaled']:.4f} | {c['scale_ratio']['median']:.3f}" if c else "- | -")
+    return (f"{', '.join(p['pose_sources'].values())} | {p['n']} | {p['mean']:.4f} +- {p['std']:.4f} | "
+            f"{p['mean_unscaled']:.4f} +- {p['std_unscaled']:.4f} | {p['scale_ratio']['median']:.3f} | {after}")
 
 
 def _checkpoint_words(checkpoint, tr: dict) -> str:

@@ -261,7 +261,7 @@ def read_poses(path) -> np.ndarray:
 
 def evaluate_pose(pose_net: torch.nn.Module, root, drives: Sequence[str] | None = None, *, height: int, width: int,
                   snippet_length: int = 5, stride: int | None = None, max_snippets: int | None = None,
-                  frame_step: int = 1, first_frame: int = 0) -> dict:
+                  frame_step: int = 1, first_frame: int = 0, depth_net: torch.nn.Module | None = None) -> dict:
     """ATE (:func:`mean_pose_ate`: scale-aligned, unscaled and the scale ratio) of a pose network on
     ``snippet_length``-frame snippets of drives with ground-truth poses
     (:func:`vdepth.data.poses.drive_poses`: the synthetic world's ``poses_02.txt``, KITTI odometry
@@ -269,9 +269,15 @@ def evaluate_pose(pose_net: torch.nn.Module, root, drives: Sequence[str] | None 
     (default: ``snippet_length``, non-overlapping), from the drive's ``first_frame``-th frame on; the
     frames of a snippet are ``frame_step`` apart (2: twice the motion per frame pair). Returns
     :func:`mean_pose_ate`'s dict, ``drives``, ``pose_sources``, ``snippet_length`` and ``frame_step``.
+    With a ``depth_net`` also ``consensus``: the unscaled ATE (``mean_unscaled``, ``std_unscaled``,
+    ``per_snippet_unscaled``) and ``scale_ratio`` after each snippet's translations are multiplied by
+    its depth-consensus factor (:func:`vdepth.pose_scale.consensus_scale`, the snippet's metric depth at
+    ``height x width`` with each drive's own calibration), and those factors (``factor``: a summary).
     """
     from .data import kitti
     from .data.poses import drive_poses, pose_source
+    from .nets import disparity_to_depth_m
+    from .pose_scale import consensus_scale, rescale_translations
 
     found = kitti.find_drives(root)
     chosen = [d for d in found if pose_source(d) is not None and (drives is None or d.name in drives)]
@@ -283,15 +289,24 @@ def evaluate_pose(pose_net: torch.nn.Module, root, drives: Sequence[str] | None 
         raise DataError(f"evaluate_pose: frame_step must be >= 1 and first_frame >= 0, got {frame_step}, {first_frame}")
     stride = stride or snippet_length
     span = (snippet_length - 1) * frame_step
-    preds, gts = [], []
+    preds, gts, rescaled, factors = [], [], [], []
     for d in chosen:
         T_world_cam = drive_poses(d)
+        camera = kitti.drive_camera(d, height, width) if depth_net is not None else None
         for start in range(first_frame, len(d.frames) - span, stride):
             idx = list(range(start, start + span + 1, frame_step))
             imgs = image_tensor([resize_image(kitti.load_image(kitti.left_path(d, d.frames[i])), height, width)
                                  for i in idx], device, dtype)
-            preds.append(predict_snippet_trajectory(pose_net, imgs).cpu().numpy())
+            trajectory = predict_snippet_trajectory(pose_net, imgs)
+            preds.append(trajectory.cpu().numpy())
             gts.append(T_world_cam[idx])
+            if camera is not None:
+                disp = predict_disparity(depth_net, imgs.to(*net_device_dtype(depth_net)))
+                depth_m = disparity_to_depth_m(disp, camera.focal_px, camera.baseline_m).to(imgs)
+                K = torch.as_tensor(camera.K, dtype=imgs.dtype, device=imgs.device)
+                factor, _ = consensus_scale(imgs, depth_m, trajectory.to(imgs.device), K)
+                factors.append(factor)
+                rescaled.append(rescale_translations(trajectory, factor).cpu().numpy())
             if max_snippets is not None and len(preds) >= max_snippets:
                 break
         if max_snippets is not None and len(preds) >= max_snippets:
@@ -300,6 +315,10 @@ def evaluate_pose(pose_net: torch.nn.Module, root, drives: Sequence[str] | None 
         raise DataError(f"evaluate_pose: no {snippet_length}-frame snippet in {[d.name for d in chosen]} "
                         f"({', '.join(str(len(d.frames)) for d in chosen)} frames)")
     out = mean_pose_ate(preds, gts)
+    if depth_net is not None:
+        after = mean_pose_ate(rescaled, gts)
+        out["consensus"] = {k: after[k] for k in ("mean_unscaled", "std_unscaled", "per_snippet_unscaled", "scale_ratio")}
+        out["consensus"]["factor"] = summary(factors)
     out["drives"] = [d.name for d in chosen]
     out["pose_sources"] = {d.name: pose_source(d) for d in chosen}
     out["snippet_length"] = snippet_length
@@ -320,9 +339,13 @@ def evaluate_pose_by_drive(pose_net: torch.nn.Module, root, drives: Sequence[str
 def pose_line(name: str, p: dict) -> str:
     """One line of a pose result: both ATEs (metres) and the scale ratio median(gt/pred)."""
     apart = f" of frames {p['frame_step']} apart" if p.get("frame_step", 1) > 1 else ""
-    return (f"{name} ({', '.join(p['pose_sources'].values())}): ATE over {p['n']} {p['snippet_length']}-frame snippets{apart} "
+    line = (f"{name} ({', '.join(p['pose_sources'].values())}): ATE over {p['n']} {p['snippet_length']}-frame snippets{apart} "
             f"scale-aligned {p['mean']:.4f} +- {p['std']:.4f} m, unscaled {p['mean_unscaled']:.4f} "
             f"+- {p['std_unscaled']:.4f} m, scale ratio {p['scale_ratio']['median']:.3f} (1.0 = metric)")
+    if c := p.get("consensus"):
+        line += (f"; depth consensus (factor {c['factor']['median']:.3f}): unscaled {c['mean_unscaled']:.4f} "
+                 f"+- {c['std_unscaled']:.4f} m, scale ratio {c['scale_ratio']['median']:.3f}")
+    return line
 
 
 # --------------------------------------------------------------------------------------------
@@ -362,7 +385,8 @@ def add_cli_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--max-depth", type=float, default=80.0)
     parser.add_argument("--max-frames", type=int, default=None, help="evaluate at most this many frames (evenly spaced)")
     parser.add_argument("--pose", action="store_true",
-                        help="also report the pose network's ATE on 5-frame snippets of drives with ground-truth poses (synthetic poses_02.txt, KITTI odometry poses, oxts)")
+                        help="also report the pose network's ATE on 5-frame snippets of drives with ground-truth poses (synthetic poses_02.txt, KITTI odometry poses, oxts), "
+                             "unscaled also after the depth-consensus rescaling (vdepth.pose_scale)")
     parser.add_argument("--pose-frame-step", type=int, default=1, metavar="N",
                         help="with --pose: the frames of a snippet are N apart (2: twice the motion per frame pair; "
                              "a pose network that learned one speed shows a scale ratio near N)")
@@ -475,13 +499,13 @@ def run_cli(args: argparse.Namespace) -> int:
         step = args.pose_frame_step
         result["pose_by_drive"] = evaluate_pose_by_drive(pose_net, args.data, drives=args.drives, height=int(height),
                                                          width=int(width), snippet_length=5, max_snippets=args.max_frames,
-                                                         frame_step=step)
+                                                         frame_step=step, depth_net=net)
         for name, p in result["pose_by_drive"].items():
             print("pose " + pose_line(name, p))
         if len(result["pose_by_drive"]) > 1:
             result["pose"] = evaluate_pose(pose_net, args.data, drives=list(result["pose_by_drive"]), height=int(height),
                                            width=int(width), snippet_length=5, max_snippets=args.max_frames,
-                                           frame_step=step)
+                                           frame_step=step, depth_net=net)
             print("pose, pooled (extra line): " + pose_line("all", result["pose"]))
         else:
             result["pose"] = next(iter(result["pose_by_drive"].values()))

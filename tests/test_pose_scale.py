@@ -1,0 +1,73 @@
+"""The depth-consensus pose scale (vdepth.pose_scale) on a scene whose motion and depth are known exactly."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+import torch.nn.functional as F
+
+from vdepth.geometry import pose_vec2mat
+from vdepth.pose_scale import DEFAULT_SCALES, consensus_scale, rescale_translations, snippet_reconstruction_error
+
+H, W, FOCAL_PX, DEPTH_M, STEP_M = 24, 48, 40.0, 8.0, 0.6  # a plane 8 m ahead; the camera slides 0.6 m right per frame
+SHIFT_PX = FOCAL_PX * STEP_M / DEPTH_M  # 3 px: the scene moves left by this much per frame
+
+
+def _sliding_snippet(n: int = 5, seed: int = 0):
+    """``n`` frames of a smooth random texture on a fronto-parallel plane, the camera moving along +x:
+    frame i is the texture seen ``i * SHIFT_PX`` further right; its exact depth, K and trajectory ``T_0_i``."""
+    g = torch.Generator().manual_seed(seed)
+    wide = F.interpolate(torch.rand(1, 3, H // 3, (W + int(SHIFT_PX) * n + 8) // 3, generator=g),
+                         size=(H, W + int(SHIFT_PX) * n + 8), mode="bicubic", align_corners=False)
+    frames = torch.stack([wide[0, :, :, int(i * SHIFT_PX): int(i * SHIFT_PX) + W] for i in range(n)])
+    K = torch.tensor([[FOCAL_PX, 0.0, (W - 1) / 2], [0.0, FOCAL_PX, (H - 1) / 2], [0.0, 0.0, 1.0]])
+    T_0_i = torch.eye(4, dtype=torch.float64).repeat(n, 1, 1)
+    T_0_i[:, 0, 3] = STEP_M * torch.arange(n, dtype=torch.float64)  # camera i sits i * 0.6 m right of camera 0
+    return frames, torch.full((n, 1, H, W), DEPTH_M), K, T_0_i
+
+
+def test_the_true_motion_reconstructs_best():
+    frames, depth, K, T = _sliding_snippet()
+    errors = {s: snippet_reconstruction_error(frames, depth, T, K, s) for s in (0.8, 1.0, 1.25)}
+    assert errors[1.0] < 0.2 * min(errors[0.8], errors[1.25])
+
+
+@pytest.mark.parametrize("predicted_fraction", [0.6, 1.0, 1.5])
+def test_consensus_scale_undoes_a_wrong_translation_scale(predicted_fraction):
+    """A pose network that says ``predicted_fraction`` of the true motion: the factor is its inverse."""
+    frames, depth, K, T = _sliding_snippet()
+    factor, errors = consensus_scale(frames, depth, rescale_translations(T, predicted_fraction), K)
+    assert factor == pytest.approx(1.0 / predicted_fraction, rel=0.02)
+    assert errors.shape == (len(DEFAULT_SCALES),) and np.isfinite(errors).all()
+
+
+def test_consensus_scale_follows_the_depth():
+    """The depth's scale is what it hands on: depth said twice as far, the motion must be twice as long."""
+    frames, depth, K, T = _sliding_snippet(seed=3)
+    factor, _ = consensus_scale(frames, 2.0 * depth, T, K)
+    assert factor == pytest.approx(2.0, rel=0.02)
+
+
+def test_rescaled_trajectory_is_the_chain_of_rescaled_motions():
+    g = torch.Generator().manual_seed(1)
+    motions = pose_vec2mat(0.3 * torch.randn(4, 6, generator=g, dtype=torch.float64))  # T_i_{i+1}
+    chain = [torch.eye(4, dtype=torch.float64)]
+    chain_scaled = [torch.eye(4, dtype=torch.float64)]
+    for M in motions:
+        chain.append(chain[-1] @ M)
+        chain_scaled.append(chain_scaled[-1] @ rescale_translations(M, 1.7))
+    torch.testing.assert_close(rescale_translations(torch.stack(chain), 1.7), torch.stack(chain_scaled))
+
+
+def test_bad_inputs_are_refused():
+    frames, depth, K, T = _sliding_snippet(n=5)
+    with pytest.raises(ValueError, match="at least 3 frames"):
+        snippet_reconstruction_error(frames[:2], depth[:2], T[:2], K)
+    with pytest.raises(ValueError, match="depth_m"):
+        snippet_reconstruction_error(frames, depth[:, :, :-1], T, K)
+    with pytest.raises(ValueError, match="positive"):
+        consensus_scale(frames, depth, T, K, scales=[1.0, -2.0])
+    far = T.clone()
+    far[:, 0, 3] *= 1e4  # every neighbour's pixels land outside the target at every candidate
+    with pytest.raises(ValueError, match="no pixel"):
+        consensus_scale(frames, depth, far, K, scales=[1.0, 2.0])

@@ -1,0 +1,96 @@
+"""Depth-consensus pose scale (beyond the paper): the metric depth hands its scale to the pose.
+
+The stereo term (eq. 2-3) makes the depth network metric; the temporal term (eq. 4-9) ties the pose
+network's translations to that depth during training. On a drive neither network saw, the two can
+drift apart: depth may keep its metres while the pose network misjudges the speed. At test time
+the same reconstruction (eq. 4-7) measures the disagreement: with the target frame's metric depth,
+each neighbour is warped into the target with the predicted motion, its translation multiplied by a
+factor ``s``; the ``s`` whose reconstruction fits best (SSIM + L1 per pixel, eq. 8 without the mask,
+each target pixel scored by its better-fitting neighbour, monodepth2's rule for occlusions) is the
+scale the depth agrees with. The trajectory is the network's, translations times ``s``. It uses the
+images alone (no ground truth), so it can be run anywhere a snippet and a depth network exist.
+
+One factor per snippet: ATE (:func:`vdepth.metrics.pose_ate`) aligns one scale per snippet, so the
+unscaled ATE after this rescaling shows how far the depth's scale is from the truth.
+:func:`vdepth.evaluate.evaluate_pose` reports it beside the network's own when given a depth network.
+"""
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from .geometry import check_shape, invert_pose
+from .losses import photometric_error
+from .warp import inverse_warp
+
+__all__ = ["DEFAULT_SCALES", "SSIM_WEIGHT", "snippet_reconstruction_error", "consensus_scale", "rescale_translations"]
+
+#: candidate factors: 0.5x to 2x, log-spaced 2.5% apart (a parabola refines the best one)
+DEFAULT_SCALES = tuple(float(s) for s in np.exp(np.linspace(np.log(0.5), np.log(2.0), 57)))
+SSIM_WEIGHT = 0.85  #: the photometric error's SSIM share (eq. 8; monodepth's 0.85)
+
+
+def rescale_translations(T: torch.Tensor, scale: float) -> torch.Tensor:
+    """``... x 4 x 4`` poses with their translations multiplied by ``scale``. For a snippet trajectory
+    ``T_0_i`` chained from frame-to-frame motions this equals chaining the rescaled motions."""
+    out = T.clone()
+    out[..., :3, 3] *= scale
+    return out
+
+
+def snippet_reconstruction_error(frames: torch.Tensor, depth_m: torch.Tensor, T_0_i: torch.Tensor, K: torch.Tensor,
+                                 scale: float = 1.0, ssim_weight: float = SSIM_WEIGHT) -> float:
+    """Mean photometric error of reconstructing each inner frame of a snippet from its two neighbours.
+
+    ``frames``: ``N x 3 x H x W`` (N >= 3); ``depth_m``: ``N x 1 x H x W`` metres; ``T_0_i``: ``N x 4 x 4``
+    camera i -> camera 0 (:func:`vdepth.inference.predict_snippet_trajectory`); ``K``: ``3 x 3`` intrinsics
+    at ``H x W``. Motions ``T_src_tgt = T_0_src^-1 T_0_tgt`` get their translations times ``scale``; each
+    target pixel keeps the smaller error of its two neighbours (pixels no neighbour sees are left out);
+    the result is the mean over inner frames of their pixel means.
+    """
+    N = frames.shape[0]
+    check_shape("frames", frames, (N, 3, "H", "W"))
+    check_shape("depth_m", depth_m, (N, 1, frames.shape[2], frames.shape[3]))
+    check_shape("T_0_i", T_0_i, (N, 4, 4))
+    if N < 3:
+        raise ValueError(f"snippet_reconstruction_error: a snippet needs at least 3 frames, got {N}")
+    centres = list(range(1, N - 1))
+    tgt_idx = [c for c in centres for _ in (0, 1)]
+    src_idx = [s for c in centres for s in (c - 1, c + 1)]
+    T = T_0_i.double()
+    T_src_tgt = invert_pose(T[src_idx]) @ T[tgt_idx]
+    T_src_tgt = rescale_translations(T_src_tgt, scale).to(frames.dtype)
+    Kb = K.to(frames.dtype).expand(len(tgt_idx), 3, 3)
+    warped, valid = inverse_warp(frames[src_idx], depth_m[tgt_idx], T_src_tgt, Kb)
+    err = photometric_error(frames[tgt_idx], warped, ssim_weight)
+    err = torch.where(valid > 0, err, torch.full_like(err, float("inf"))).view(len(centres), 2, *err.shape[1:])
+    best = err.min(dim=1).values
+    seen = torch.isfinite(best)
+    means = [best[k][seen[k]].mean() for k in range(len(centres)) if seen[k].any()]
+    if not means:
+        return float("inf")
+    return float(torch.stack(means).mean())
+
+
+@torch.no_grad()
+def consensus_scale(frames: torch.Tensor, depth_m: torch.Tensor, T_0_i: torch.Tensor, K: torch.Tensor,
+                    scales=DEFAULT_SCALES, ssim_weight: float = SSIM_WEIGHT) -> tuple[float, np.ndarray]:
+    """The translation factor whose reconstruction (:func:`snippet_reconstruction_error`) fits best:
+    the minimum over ``scales``, refined by a parabola through it and its neighbours in log-scale.
+    Returns ``(scale, errors)``, ``errors`` one per candidate."""
+    scales = np.asarray(scales, dtype=np.float64)
+    if scales.ndim != 1 or scales.size == 0 or not np.all(scales > 0):
+        raise ValueError(f"consensus_scale: scales must be positive numbers, got {scales}")
+    errors = np.array([snippet_reconstruction_error(frames, depth_m, T_0_i, K, float(s), ssim_weight) for s in scales])
+    if not np.isfinite(errors).any():
+        raise ValueError("consensus_scale: no pixel of any inner frame is seen by a neighbour at any scale")
+    k = int(np.nanargmin(np.where(np.isfinite(errors), errors, np.nan)))
+    best = float(scales[k])
+    if 0 < k < len(scales) - 1 and np.all(np.isfinite(errors[k - 1:k + 2])):
+        x, y = np.log(scales[k - 1:k + 2]), errors[k - 1:k + 2]
+        denom = (x[0] - x[1]) * (x[0] - x[2]) * (x[1] - x[2])
+        a = (x[2] * (y[1] - y[0]) + x[1] * (y[0] - y[2]) + x[0] * (y[2] - y[1])) / denom
+        b = (x[2] ** 2 * (y[0] - y[1]) + x[1] ** 2 * (y[2] - y[0]) + x[0] ** 2 * (y[1] - y[2])) / denom
+        if a > 0:
+            best = float(np.exp(np.clip(-b / (2 * a), x[0], x[2])))
+    return best, errors
