@@ -293,8 +293,13 @@ def test_evaluate_cli_pose_frame_step(tmp_path, capsys):
     base = ["evaluate", "--checkpoint", str(ckpt), "--data", KITTI_ROOT, "--drives", "2011_09_26_drive_0009_sync",
             "--max-frames", "2", "--device", "cpu", "--pose"]
     assert cli.main(base + ["--pose-frame-step", "2", "--out", str(tmp_path / "r.json")]) == 0
-    assert "ATE over 2 5-frame snippets of frames 2 apart" in capsys.readouterr().out
+    out = capsys.readouterr().out
+    assert "ATE over 2 5-frame snippets of frames 2 apart" in out
     res = json.loads((tmp_path / "r.json").read_text())
     assert res["pose"]["frame_step"] == 2 and res["pose"]["n"] == 2
+    # beside the network's own unscaled ATE, the one after the depth-consensus rescaling (vdepth.pose_scale)
+    c = res["pose"]["consensus"]
+    assert len(c["per_snippet_unscaled"]) == 2 and 0.5 <= c["factor"]["min"] <= c["factor"]["max"] <= 2.0
+    assert f"depth consensus (factor {c['factor']['median']:.3f}): unscaled {c['mean_unscaled']:.4f}" in out
     assert cli.main(base + ["--pose-frame-step", "0"]) == 2
     assert "--pose-frame-step" in capsys.readouterr().err
