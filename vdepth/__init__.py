@@ -6,7 +6,7 @@ The package is built in layers; a module imports only from its own layer and the
     8  run_folder, runs, demo, demo_report,       jobs a user starts (vdepth demo | ablate | ...)
        ablate, cli
     7  inference, evaluate, predict,              using a trained model: prediction, sec. IV-B evaluation,
-       stereo_reference                           images and videos, the SGBM reference
+       stereo_reference, pose_scale, pose_eval    images and videos, the SGBM reference, the pose's ATE
     6  train, training/                           the loop (fit) and its parts: datasets, DDP, the step,
                                                   the weight average, validation, the log and progress bar
     5  config, models, checkpoint                 a run's description and its files

@@ -143,10 +143,10 @@ def eigen_present(cfg, checkpoint, post_process: str, split: str = "eigen") -> d
 
 
 def pose_by_drive(cfg, checkpoint) -> dict:
-    """:func:`vdepth.evaluate.evaluate_pose_by_drive` of the checkpoint's pose network on every drive of
+    """:func:`vdepth.pose_eval.evaluate_pose_by_drive` of the checkpoint's pose network on every drive of
     the run's root with ground-truth poses (5-frame snippets); ``{}`` without a pose network."""
     from .checkpoint import load_depth_net, load_pose_net
-    from .evaluate import evaluate_pose_by_drive
+    from .pose_eval import evaluate_pose_by_drive
     from .training.datasets import holdout_frames_by_drive
 
     pose_net = load_pose_net(checkpoint)
@@ -187,7 +187,7 @@ def _held_out_pose(cfg, pose_net, name: str, held_frames: list[str], depth_net=N
     apart the car moves twice as far per frame pair; a pose network that learned one speed shows it
     there as a scale ratio near 2."""
     from .data.kitti import find_drives
-    from .evaluate import evaluate_pose
+    from .pose_eval import evaluate_pose
 
     drive = {d.name: d for d in find_drives(data_root(cfg))}[name]
     first = drive.frames.index(held_frames[0])

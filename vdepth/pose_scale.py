@@ -12,7 +12,7 @@ images alone (no ground truth), so it can be run anywhere a snippet and a depth 
 
 One factor per snippet: ATE (:func:`vdepth.metrics.pose_ate`) aligns one scale per snippet, so the
 unscaled ATE after this rescaling shows how far the depth's scale is from the truth.
-:func:`vdepth.evaluate.evaluate_pose` reports it beside the network's own when given a depth network.
+:func:`vdepth.pose_eval.evaluate_pose` reports it beside the network's own when given a depth network.
 """
 from __future__ import annotations
 

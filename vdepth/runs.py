@@ -436,7 +436,8 @@ def evaluate_checkpoint(cfg, checkpoint, post_process: str, depth_net=None,
     snippets where the drives have exact poses (the synthetic world), and ``by_drive``: one table per drive
     (:func:`vdepth.per_drive.tables_by_drive`, with the drive's row oracle when ``row_oracle``). JSON-ready."""
     from .checkpoint import checkpoint_label, load_depth_net, load_pose_net
-    from .evaluate import evaluate_drives, evaluate_pose
+    from .evaluate import evaluate_drives
+    from .pose_eval import evaluate_pose
     from .per_drive import tables_by_drive
 
     t0 = time.time()

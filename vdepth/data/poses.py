@@ -29,7 +29,7 @@ Sources, in the order :func:`drive_poses` looks for them:
    ``T_cam2_imu = T_cam2_cam0 R_rect_00 T_cam0_velo T_velo_imu``:
    ``T_world_cam2_i = T_cam2_imu T_imu0_imui inv(T_cam2_imu)``.
 
-The ground truth of ``vdepth.evaluate.evaluate_pose`` (ATE on snippets, Zhou et al. 2017).
+The ground truth of ``vdepth.pose_eval.evaluate_pose`` (ATE on snippets, Zhou et al. 2017).
 """
 from __future__ import annotations
 

@@ -1,0 +1,127 @@
+"""Pose evaluation: the ATE of a pose network's snippet trajectories against a drive's ground-truth
+poses (SfMLearner's protocol; the paper reports no pose numbers), and beside it the depth-consensus
+rescaling (:mod:`vdepth.pose_scale`).
+
+:func:`evaluate_pose` runs the pose network over 5-frame snippets and scores them with
+:func:`vdepth.metrics.mean_pose_ate` (scale-aligned, unscaled, the scale ratio); the poses come from
+:func:`vdepth.data.poses.drive_poses` (the synthetic world's ``poses_02.txt``, KITTI odometry poses or
+oxts). ``vdepth evaluate --pose`` and ``vdepth demo``'s pose table call it; re-exported by
+:mod:`vdepth.evaluate`. Taught in ``06_evaluation``.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+import torch
+
+from .errors import DataError
+from .image import resize_image
+from .inference import image_tensor, net_device_dtype, predict_disparity, predict_snippet_trajectory
+from .metrics import mean_pose_ate, summary
+
+__all__ = ["read_poses", "evaluate_pose", "evaluate_pose_by_drive", "pose_line"]
+
+
+def read_poses(path) -> np.ndarray:
+    """``N x 4 x 4`` camera poses ``T_world_cam`` from a KITTI-odometry pose file (12 floats a line)."""
+    path = Path(path)
+    try:
+        rows = np.loadtxt(path, dtype=np.float64, ndmin=2)
+    except (OSError, ValueError) as exc:
+        raise DataError(f"{path}: cannot read poses ({exc}); expected lines of 12 floats (row-major 3 x 4 T_world_cam)") from exc
+    if rows.shape[1] != 12:
+        raise DataError(f"{path}: expected 12 floats per line (row-major 3 x 4 T_world_cam), got {rows.shape[1]}")
+    T = np.tile(np.eye(4), (rows.shape[0], 1, 1))
+    T[:, :3, :4] = rows.reshape(-1, 3, 4)
+    return T
+
+
+def evaluate_pose(pose_net: torch.nn.Module, root, drives: Sequence[str] | None = None, *, height: int, width: int,
+                  snippet_length: int = 5, stride: int | None = None, max_snippets: int | None = None,
+                  frame_step: int = 1, first_frame: int = 0, depth_net: torch.nn.Module | None = None) -> dict:
+    """ATE (:func:`mean_pose_ate`: scale-aligned, unscaled and the scale ratio) of a pose network on
+    ``snippet_length``-frame snippets of drives with ground-truth poses
+    (:func:`vdepth.data.poses.drive_poses`: the synthetic world's ``poses_02.txt``, KITTI odometry
+    poses or oxts GPS/IMU records, as camera-2 poses). Snippets start every ``stride`` frames
+    (default: ``snippet_length``, non-overlapping), from the drive's ``first_frame``-th frame on; the
+    frames of a snippet are ``frame_step`` apart (2: twice the motion per frame pair). Returns
+    :func:`mean_pose_ate`'s dict, ``drives``, ``pose_sources``, ``snippet_length`` and ``frame_step``.
+    With a ``depth_net`` also ``consensus``: the unscaled ATE (``mean_unscaled``, ``std_unscaled``,
+    ``per_snippet_unscaled``) and ``scale_ratio`` after each snippet's translations are multiplied by
+    its depth-consensus factor (:func:`vdepth.pose_scale.consensus_scale`, the snippet's metric depth at
+    ``height x width`` with each drive's own calibration), and those factors (``factor``: a summary).
+    """
+    from .data import kitti
+    from .data.poses import drive_poses, pose_source
+    from .nets import disparity_to_depth_m
+    from .pose_scale import consensus_scale, rescale_translations
+
+    found = kitti.find_drives(root)
+    chosen = [d for d in found if pose_source(d) is not None and (drives is None or d.name in drives)]
+    if not chosen:
+        raise FileNotFoundError(f"evaluate_pose: no drive under {root} has ground-truth poses (poses_02.txt, "
+                                f"odometry_poses.txt or oxts/)" + (f" among {list(drives)}" if drives else ""))
+    device, dtype = net_device_dtype(pose_net)
+    if int(frame_step) < 1 or int(first_frame) < 0:
+        raise DataError(f"evaluate_pose: frame_step must be >= 1 and first_frame >= 0, got {frame_step}, {first_frame}")
+    stride = stride or snippet_length
+    span = (snippet_length - 1) * frame_step
+    preds, gts, rescaled, factors = [], [], [], []
+    for d in chosen:
+        T_world_cam = drive_poses(d)
+        camera = kitti.drive_camera(d, height, width) if depth_net is not None else None
+        for start in range(first_frame, len(d.frames) - span, stride):
+            idx = list(range(start, start + span + 1, frame_step))
+            imgs = image_tensor([resize_image(kitti.load_image(kitti.left_path(d, d.frames[i])), height, width)
+                                 for i in idx], device, dtype)
+            trajectory = predict_snippet_trajectory(pose_net, imgs)
+            preds.append(trajectory.cpu().numpy())
+            gts.append(T_world_cam[idx])
+            if camera is not None:
+                disp = predict_disparity(depth_net, imgs.to(*net_device_dtype(depth_net)))
+                depth_m = disparity_to_depth_m(disp, camera.focal_px, camera.baseline_m).to(imgs)
+                K = torch.as_tensor(camera.K, dtype=imgs.dtype, device=imgs.device)
+                factor, _ = consensus_scale(imgs, depth_m, trajectory.to(imgs.device), K)
+                factors.append(factor)
+                rescaled.append(rescale_translations(trajectory, factor).cpu().numpy())
+            if max_snippets is not None and len(preds) >= max_snippets:
+                break
+        if max_snippets is not None and len(preds) >= max_snippets:
+            break
+    if not preds:
+        raise DataError(f"evaluate_pose: no {snippet_length}-frame snippet in {[d.name for d in chosen]} "
+                        f"({', '.join(str(len(d.frames)) for d in chosen)} frames)")
+    out = mean_pose_ate(preds, gts)
+    if depth_net is not None:
+        after = mean_pose_ate(rescaled, gts)
+        out["consensus"] = {k: after[k] for k in ("mean_unscaled", "std_unscaled", "per_snippet_unscaled", "scale_ratio")}
+        out["consensus"]["factor"] = summary(factors)
+    out["drives"] = [d.name for d in chosen]
+    out["pose_sources"] = {d.name: pose_source(d) for d in chosen}
+    out["snippet_length"] = snippet_length
+    out["frame_step"] = int(frame_step)
+    return out
+
+
+def evaluate_pose_by_drive(pose_net: torch.nn.Module, root, drives: Sequence[str] | None = None, **kwargs) -> dict:
+    """:func:`evaluate_pose` on each drive with ground-truth poses alone (``{drive: result}``, each with
+    both ATEs and the scale ratio); ``{}`` when none has poses."""
+    from .data import kitti
+    from .data.poses import pose_source
+
+    names = [d.name for d in kitti.find_drives(root) if pose_source(d) is not None and (drives is None or d.name in drives)]
+    return {n: evaluate_pose(pose_net, root, drives=[n], **kwargs) for n in names}
+
+
+def pose_line(name: str, p: dict) -> str:
+    """One line of a pose result: both ATEs (metres) and the scale ratio median(gt/pred)."""
+    apart = f" of frames {p['frame_step']} apart" if p.get("frame_step", 1) > 1 else ""
+    line = (f"{name} ({', '.join(p['pose_sources'].values())}): ATE over {p['n']} {p['snippet_length']}-frame snippets{apart} "
+            f"scale-aligned {p['mean']:.4f} +- {p['std']:.4f} m, unscaled {p['mean_unscaled']:.4f} "
+            f"+- {p['std_unscaled']:.4f} m, scale ratio {p['scale_ratio']['median']:.3f} (1.0 = metric)")
+    if c := p.get("consensus"):
+        line += (f"; depth consensus (factor {c['factor']['median']:.3f}): unscaled {c['mean_unscaled']:.4f} "
+                 f"+- {c['std_unscaled']:.4f} m, scale ratio {c['scale_ratio']['median']:.3f}")
+    return line
