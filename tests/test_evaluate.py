@@ -488,6 +488,14 @@ def test_evaluate_pose_on_a_world_with_poses(tmp_path):
     assert np.allclose(E.read_poses(d / "poses_02.txt"), T)
     res = E.evaluate_pose(OraclePoseNet(T), tmp_path, height=16, width=48, snippet_length=5, stride=1)
     assert res["n"] == 3 and res["mean"] < 1e-5
+    # with a depth network: uniform grey frames place no factor inside the range, so the consensus keeps the exact poses
+    from vdepth.config import config_from_dict
+    from vdepth.models import build_depth_net
+
+    depth_net = build_depth_net(config_from_dict({"model": {"base_channels": 4, "n_levels": 4}})).eval()
+    res = E.evaluate_pose(OraclePoseNet(T), tmp_path, height=16, width=48, snippet_length=5, stride=1, depth_net=depth_net)
+    assert res["consensus"]["factor"]["min"] == res["consensus"]["factor"]["max"] == 1.0
+    assert res["consensus"]["mean_unscaled"] == pytest.approx(res["mean_unscaled"], abs=1e-12)
     (d / "poses_02.txt").write_text("1 2 3\n")
     with pytest.raises(ValueError, match="12 floats"):
         E.read_poses(d / "poses_02.txt")

@@ -7,7 +7,7 @@ import torch
 import torch.nn.functional as F
 
 from vdepth.geometry import pose_vec2mat
-from vdepth.pose_scale import DEFAULT_SCALES, consensus_scale, rescale_translations, snippet_reconstruction_error
+from vdepth.pose_scale import DEFAULT_SCALES, FLAT_ATOL, consensus_scale, rescale_translations, snippet_reconstruction_error
 
 H, W, FOCAL_PX, DEPTH_M, STEP_M = 24, 48, 40.0, 8.0, 0.6  # a plane 8 m ahead; the camera slides 0.6 m right per frame
 SHIFT_PX = FOCAL_PX * STEP_M / DEPTH_M  # 3 px: the scene moves left by this much per frame
@@ -42,10 +42,23 @@ def test_consensus_scale_undoes_a_wrong_translation_scale(predicted_fraction):
 
 
 def test_consensus_scale_follows_the_depth():
-    """The depth's scale is what it hands on: depth said twice as far, the motion must be twice as long."""
+    """The depth's scale is what it hands on: depth said 1.5x as far, the motion must be 1.5x as long."""
     frames, depth, K, T = _sliding_snippet(seed=3)
-    factor, _ = consensus_scale(frames, 2.0 * depth, T, K)
-    assert factor == pytest.approx(2.0, rel=0.02)
+    factor, _ = consensus_scale(frames, 1.5 * depth, T, K)
+    assert factor == pytest.approx(1.5, rel=0.02)
+    # a motion off by more than the range (3x): the minimum sits at its end, and the factor stays 1
+    assert consensus_scale(frames, depth, rescale_translations(T, 1 / 3), K)[0] == 1.0
+
+
+def test_a_scene_that_cannot_tell_keeps_the_networks_scale():
+    """A uniform grey scene reconstructs equally well at every factor: the factor is 1, not a grid end."""
+    frames, depth, K, T = _sliding_snippet()
+    factor, errors = consensus_scale(torch.full_like(frames, 0.4), depth, rescale_translations(T, 0.6), K)
+    assert factor == 1.0 and np.ptp(errors) < FLAT_ATOL
+    # a camera standing still: every factor scales a zero translation
+    still = T.clone()
+    still[:, :3, 3] = 0.0
+    assert consensus_scale(frames, depth, still, K)[0] == 1.0
 
 
 def test_rescaled_trajectory_is_the_chain_of_rescaled_motions():

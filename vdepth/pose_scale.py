@@ -7,8 +7,9 @@ the same reconstruction (eq. 4-7) measures the disagreement: with the target fra
 each neighbour is warped into the target with the predicted motion, its translation multiplied by a
 factor ``s``; the ``s`` whose reconstruction fits best (SSIM + L1 per pixel, eq. 8 without the mask,
 each target pixel scored by its better-fitting neighbour, monodepth2's rule for occlusions) is the
-scale the depth agrees with. The trajectory is the network's, translations times ``s``. It uses the
-images alone (no ground truth), so it can be run anywhere a snippet and a depth network exist.
+scale the depth agrees with (1 where the images cannot tell: flat errors, or a minimum at an end of
+the searched range). The trajectory is the network's, translations times ``s``. It uses the images alone
+(no ground truth), so it can be run anywhere a snippet and a depth network exist.
 
 One factor per snippet: ATE (:func:`vdepth.metrics.pose_ate`) aligns one scale per snippet, so the
 unscaled ATE after this rescaling shows how far the depth's scale is from the truth.
@@ -23,7 +24,7 @@ from .geometry import check_shape, invert_pose
 from .losses import photometric_error
 from .warp import inverse_warp
 
-__all__ = ["DEFAULT_SCALES", "SSIM_WEIGHT", "snippet_reconstruction_error", "consensus_scale", "rescale_translations"]
+__all__ = ["DEFAULT_SCALES", "SSIM_WEIGHT", "FLAT_RTOL", "FLAT_ATOL", "snippet_reconstruction_error", "consensus_scale", "rescale_translations"]
 
 #: candidate factors: 0.5x to 2x, log-spaced 2.5% apart (a parabola refines the best one)
 DEFAULT_SCALES = tuple(float(s) for s in np.exp(np.linspace(np.log(0.5), np.log(2.0), 57)))
@@ -72,21 +73,33 @@ def snippet_reconstruction_error(frames: torch.Tensor, depth_m: torch.Tensor, T_
     return float(torch.stack(means).mean())
 
 
+#: errors that vary over the candidates by less than FLAT_RTOL of their minimum, or than FLAT_ATOL (in
+#: units of the photometric error, a fraction of the intensity range), say nothing: the factor is 1
+FLAT_RTOL, FLAT_ATOL = 1e-3, 1e-4
+
+
 @torch.no_grad()
 def consensus_scale(frames: torch.Tensor, depth_m: torch.Tensor, T_0_i: torch.Tensor, K: torch.Tensor,
                     scales=DEFAULT_SCALES, ssim_weight: float = SSIM_WEIGHT) -> tuple[float, np.ndarray]:
     """The translation factor whose reconstruction (:func:`snippet_reconstruction_error`) fits best:
     the minimum over ``scales``, refined by a parabola through it and its neighbours in log-scale.
-    Returns ``(scale, errors)``, ``errors`` one per candidate."""
+    Where the errors are flat (within ``FLAT_RTOL`` / ``FLAT_ATOL``: a textureless scene, a camera standing still)
+    or smallest at either end of ``scales`` (the images do not place the scale inside the range), the
+    factor is 1: the network's own scale. Returns ``(scale, errors)``, ``errors`` one per candidate."""
     scales = np.asarray(scales, dtype=np.float64)
     if scales.ndim != 1 or scales.size == 0 or not np.all(scales > 0):
         raise ValueError(f"consensus_scale: scales must be positive numbers, got {scales}")
     errors = np.array([snippet_reconstruction_error(frames, depth_m, T_0_i, K, float(s), ssim_weight) for s in scales])
     if not np.isfinite(errors).any():
         raise ValueError("consensus_scale: no pixel of any inner frame is seen by a neighbour at any scale")
+    finite = errors[np.isfinite(errors)]
+    if finite.max() - finite.min() <= max(FLAT_RTOL * abs(float(finite.min())), FLAT_ATOL):
+        return 1.0, errors
     k = int(np.nanargmin(np.where(np.isfinite(errors), errors, np.nan)))
+    if k in (0, len(scales) - 1):
+        return 1.0, errors
     best = float(scales[k])
-    if 0 < k < len(scales) - 1 and np.all(np.isfinite(errors[k - 1:k + 2])):
+    if np.all(np.isfinite(errors[k - 1:k + 2])):
         x, y = np.log(scales[k - 1:k + 2]), errors[k - 1:k + 2]
         denom = (x[0] - x[1]) * (x[0] - x[2]) * (x[1] - x[2])
         a = (x[2] * (y[1] - y[0]) + x[1] * (y[0] - y[2]) + x[0] * (y[2] - y[1])) / denom
