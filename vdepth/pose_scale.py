@@ -85,8 +85,9 @@ def consensus_scale(frames: torch.Tensor, depth_m: torch.Tensor, T_0_i: torch.Te
     the minimum over ``scales``, refined by a parabola through it and its neighbours in log-scale.
     Where the errors are flat (within ``FLAT_RTOL`` / ``FLAT_ATOL``: a textureless scene, a camera standing still)
     or smallest at either end of ``scales`` (the images do not place the scale inside the range), the
-    factor is 1: the network's own scale. Returns ``(scale, errors)``, ``errors`` one per candidate."""
-    scales = np.asarray(scales, dtype=np.float64)
+    factor is 1: the network's own scale. Returns ``(scale, errors)``, ``errors`` one per candidate in
+    ascending order of ``scales``."""
+    scales = np.sort(np.asarray(scales, dtype=np.float64))
     if scales.ndim != 1 or scales.size == 0 or not np.all(scales > 0):
         raise ValueError(f"consensus_scale: scales must be positive numbers, got {scales}")
     errors = np.array([snippet_reconstruction_error(frames, depth_m, T_0_i, K, float(s), ssim_weight) for s in scales])
