@@ -101,10 +101,8 @@ def consensus_scale(frames: torch.Tensor, depth_m: torch.Tensor, T_0_i: torch.Te
         return 1.0, errors
     best = float(scales[k])
     if np.all(np.isfinite(errors[k - 1:k + 2])):
-        x, y = np.log(scales[k - 1:k + 2]), errors[k - 1:k + 2]
-        denom = (x[0] - x[1]) * (x[0] - x[2]) * (x[1] - x[2])
-        a = (x[2] * (y[1] - y[0]) + x[1] * (y[0] - y[2]) + x[0] * (y[2] - y[1])) / denom
-        b = (x[2] ** 2 * (y[0] - y[1]) + x[1] ** 2 * (y[2] - y[0]) + x[0] ** 2 * (y[1] - y[2])) / denom
+        x = np.log(scales[k - 1:k + 2])
+        a, b, _ = np.polyfit(x, errors[k - 1:k + 2], 2)  # the parabola through the minimum and its neighbours
         if a > 0:
             best = float(np.exp(np.clip(-b / (2 * a), x[0], x[2])))
     return best, errors
