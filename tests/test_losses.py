@@ -18,7 +18,7 @@ import torch.nn.functional as F
 
 from vdepth import geometry
 from vdepth.losses import (LossConfig, lr_consistency, mask_regularization, photometric_error, smoothness, ssim,
-                           stereo_appearance, synthesis, temporal_photometric, total)
+                           stereo_appearance, synthesis, temporal_min_photometric, temporal_photometric, total)
 from vdepth.nets import DepthOutput, PoseMaskOutput
 from vdepth.warp import inverse_warp
 
@@ -669,6 +669,46 @@ def test_total_lr_units_width_divides_each_scale_by_its_width(scale_mode):
         LossConfig(lr_units="metres")
 
 
+def test_temporal_min_photometric_scores_each_pixel_by_its_best_source():
+    B, H, W = 2, 8, 12
+    tgt, a, b = rand(B, 3, H, W, seed=1), rand(B, 3, H, W, seed=2), rand(B, 3, H, W, seed=3)
+    e_a, e_b = (tgt - a).abs().mean(dim=1, keepdim=True), (tgt - b).abs().mean(dim=1, keepdim=True)
+    torch.testing.assert_close(temporal_min_photometric(tgt, [a, b]), 2 * torch.minimum(e_a, e_b).mean())
+    # Equal to eq. 7's sum when both sources have the same error, below it otherwise.
+    torch.testing.assert_close(temporal_min_photometric(tgt, [a, a]), temporal_photometric(tgt, [a, a]))
+    assert temporal_min_photometric(tgt, [a, b]) < temporal_photometric(tgt, [a, b])
+    # Eq. 9: the chosen source's mask weights its error, and only it receives a gradient.
+    mask = rand(B, 2, H, W, seed=4).requires_grad_()
+    value = temporal_min_photometric(tgt, [a, b], mask=mask)
+    chosen_a = (e_a < e_b).double()
+    torch.testing.assert_close(value, 2 * (chosen_a * mask[:, :1] * e_a + (1 - chosen_a) * mask[:, 1:] * e_b).mean())
+    value.backward()
+    assert (mask.grad[:, :1][chosen_a == 0] == 0).all() and (mask.grad[:, 1:][chosen_a == 1] == 0).all()
+    assert (mask.grad[:, :1][chosen_a == 1] > 0).all()
+
+
+def test_temporal_min_photometric_automask_drops_what_the_unwarped_sources_explain():
+    B, H, W = 2, 8, 12
+    tgt, noise = rand(B, 3, H, W, seed=1), rand(B, 3, H, W, seed=2)
+    # A still camera: the unwarped source is the target, so every pixel is left out.
+    warped = 0.5 * tgt + 0.5 * noise
+    assert temporal_min_photometric(tgt, [warped, warped], srcs=[tgt, tgt]).item() == 0.0
+    # Only where an unwarped source matches better than both warped ones.
+    src = tgt.clone()
+    src[..., :, W // 2:] = noise[..., :, W // 2:]  # the right half moved, the left half did not
+    left = torch.zeros(B, 1, H, W, dtype=tgt.dtype)
+    left[..., :, : W // 2] = 1
+    e = (tgt - warped).abs().mean(dim=1, keepdim=True)
+    torch.testing.assert_close(temporal_min_photometric(tgt, [warped, warped], srcs=[src, src]), 2 * ((1 - left) * e).mean())
+    # weight multiplies each pixel's score.
+    torch.testing.assert_close(temporal_min_photometric(tgt, [warped, warped], srcs=[src, src], weight=1 - left),
+                               2 * ((1 - left) * e).mean())
+    with pytest.raises(ValueError, match="unwarped"):
+        temporal_min_photometric(tgt, [warped, warped], srcs=[src])
+    with pytest.raises(ValueError, match="temporal_reduce"):
+        LossConfig(temporal_reduce="mean")
+
+
 # ================================================================================================
 # total() computes each term in fewer, larger calls: it must equal the term-by-term composition
 
@@ -715,8 +755,20 @@ def reference_total(batch, depth, pose, cfg):
             if cfg.use_mask and pose.masks is not None:
                 mask = _resize(pose.masks[r], (h, w))
                 t["reg"] = t["reg"] + mask_regularization(pose.masks[r], cfg.mask_reg_sources)
-            valid = None if tw is None else [_resize(tw, (h, w))] * len(warped)
-            t["vs"] = t["vs"] + temporal_photometric(img_l, warped, mask, valid, cfg.ssim_weight)
+            tw_r = None if tw is None else _resize(tw, (h, w))
+            unwarped = [img_s[:, s] for s in range(img_s.shape[1])]
+            if cfg.temporal_reduce == "min":
+                t["vs"] = t["vs"] + temporal_min_photometric(img_l, warped, mask, unwarped if cfg.automask else None,
+                                                             cfg.ssim_weight, tw_r)
+            else:
+                keep = tw_r
+                if cfg.automask:  # the auto-mask by hand: some warped source beats every unwarped one
+                    e_w = torch.stack([photometric_error(img_l, x, cfg.ssim_weight) for x in warped]).amin(dim=0)
+                    e_id = torch.stack([photometric_error(img_l, x, cfg.ssim_weight) for x in unwarped]).amin(dim=0)
+                    moved = (e_w < e_id).to(img_l.dtype)
+                    keep = moved if keep is None else keep * moved
+                valid = None if keep is None else [keep] * len(warped)
+                t["vs"] = t["vs"] + temporal_photometric(img_l, warped, mask, valid, cfg.ssim_weight)
         dl_r, dr_r = depth.disp_left[r], depth.disp_right[r]
         hw = tuple(dl_r.shape[-2:])
         sm = smoothness(dl_r, _resize(tgt, hw), cfg.smooth_order, cfg.smooth_edge_aware, cfg.smooth_normalize)
@@ -744,6 +796,8 @@ def _as_dtype(batch, depth, pose, dtype):
     {"scale_mode": "downscale", "ssim_weight": 0.85, "hint_weight": 1.0, "padding_mode": "zeros", "lr_units": "pixels"},
     {"use_stereo": False}, {"use_temporal": False, "ssim_weight": 0.85}, {"use_mask": False, "smooth_order": 1},
     {"mask_reg_sources": "sum", "lambda_e": 0.1},
+    {"temporal_reduce": "min"}, {"temporal_reduce": "min", "automask": True, "ssim_weight": 0.85, "scale_mode": "downscale"},
+    {"automask": True}, {"temporal_reduce": "min", "use_mask": False},
 ])
 def test_total_equals_the_term_by_term_composition(overrides):
     batch, depth, pose = make_inputs(B=2, H=24, W=40)

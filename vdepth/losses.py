@@ -16,7 +16,10 @@ literal reading.
 Photometric error: the paper uses L1 (``ssim_weight=0``); ``ssim_weight=alpha`` mixes in SSIM as
 monodepth does, ``alpha (1 - SSIM) / 2 + (1 - alpha) |a - b|``.
 Beyond the paper, :func:`hint_loss` (depth hints, Watson et al. 2019; ``LossConfig.hint_weight``)
-pulls the disparity towards SGBM's where that explains the pair better (``vdepth.data.hints``).
+pulls the disparity towards SGBM's where that explains the pair better (``vdepth.data.hints``), and
+:func:`temporal_min_photometric` (monodepth2's per-pixel minimum and auto-mask;
+``LossConfig.temporal_reduce``, ``LossConfig.automask``) scores each target pixel by the source that
+explains it best and drops the pixels that the unwarped sources explain better.
 
 Taught in ``01_stereo_geometry`` (eq. 2-3 and the hints), ``02_ego_motion_warping`` (eq. 7),
 ``03_explainability_masks`` (eq. 9, L_reg), ``04_smoothness`` (eq. 10) and ``05_training`` (eq. 11).
@@ -34,7 +37,7 @@ from .warp import inverse_warp, inverse_warp_sources, sample_grid, shift_horizon
 
 __all__ = [
     "photometric_error", "ssim", "stereo_errors", "stereo_appearance", "lr_consistency", "temporal_photometric",
-    "mask_regularization", "smoothness", "synthesis", "hint_loss", "LossConfig", "total",
+    "temporal_min_photometric", "mask_regularization", "smoothness", "synthesis", "hint_loss", "LossConfig", "total",
 ]
 
 
@@ -157,6 +160,49 @@ def temporal_photometric(tgt: torch.Tensor, warped_srcs: list[torch.Tensor], mas
     return loss
 
 
+def _pick_sources(err: torch.Tensor, weighted: torch.Tensor, identity: torch.Tensor | None) -> torch.Tensor:
+    """``B x 1 x H x W``: per pixel, ``weighted`` (``B x S x H x W``) at the source of least ``err``,
+    times ``S`` (so that equal errors score as eq. 7's sum), and 0 where ``identity`` (the unwarped
+    sources' errors) has a smaller minimum than ``err``: the auto-mask."""
+    best = err.detach().argmin(dim=1, keepdim=True)
+    picked = weighted.gather(1, best) * err.shape[1]
+    if identity is not None:
+        moved = err.detach().amin(dim=1, keepdim=True) < identity.detach().amin(dim=1, keepdim=True)
+        picked = picked * moved.to(picked.dtype)
+    return picked
+
+
+def temporal_min_photometric(tgt: torch.Tensor, warped_srcs: list[torch.Tensor], mask: torch.Tensor | None = None,
+                             srcs: list[torch.Tensor] | None = None, ssim_weight: float = 0.0,
+                             weight: torch.Tensor | None = None) -> torch.Tensor:
+    """Eq. 7 (eq. 9 with ``mask``) with monodepth2's per-pixel minimum (not in the paper):
+    ``S mean_p M_s*(p) e_s*(p)``, ``s*`` the source of least error ``e_s = |I_t - Î_s|`` at ``p``.
+
+    A pixel occluded in one neighbour is scored by the other instead of by both. With ``srcs`` (the
+    sources *unwarped*, in the order of ``warped_srcs``) it also applies the auto-mask: pixels where
+    some unwarped source matches the target better than every warped one (a car driving along at the
+    camera's speed, a still camera, a uniform wall) are left out. The choice of ``s*`` and the auto-mask
+    carry no gradient; the mask ``M`` of the chosen source does. ``weight`` (``B x 1 x H x W``)
+    multiplies each pixel's score (:func:`total`'s ``temporal_weight``). Equal to
+    :func:`temporal_photometric` when every source has the same error; :func:`total` computes it with
+    ``LossConfig.temporal_reduce = "min"``.
+    """
+    check_shape("tgt", tgt, ("B", 3, "H", "W"))
+    err = torch.cat([photometric_error(tgt, w, ssim_weight) for w in warped_srcs], dim=1)
+    weighted = err
+    if mask is not None:
+        check_shape("mask", mask, tuple(err.shape))
+        weighted = err * mask
+    identity = None
+    if srcs is not None:
+        if len(srcs) != len(warped_srcs):
+            raise ValueError(f"temporal_min_photometric: {len(srcs)} unwarped sources for {len(warped_srcs)} warped ones")
+        identity = torch.cat([photometric_error(tgt, s, ssim_weight) for s in srcs], dim=1)
+    picked = _pick_sources(err, weighted, identity)
+    return (picked if weight is None else picked * weight).mean()
+
+
+TEMPORAL_REDUCE = ("sum", "min")    # how eq. 7/9 combines the S sources (LossConfig.temporal_reduce)
 MASK_REG_SOURCES = ("mean", "sum")  # how L_reg combines the S sources (LossConfig.mask_reg_sources)
 
 
@@ -232,6 +278,8 @@ class LossConfig:
     hint_weight: float = 0.0        # depth hints from SGBM on the training pair (Watson et al. 2019; not in the paper), 0: off
     mask_reg_sources: str = "mean"  # L_reg over the S sources: "mean" (library; lambda_e = S x the paper's for the same threshold) or "sum" (eq. 9/11 as written: the paper's lambda_e as it is)
     lr_units: str = "width"         # L_lr's disparity unit: "width" (fractions of image width, monodepth's code, which lambda_c = 0.5 comes from) or "pixels"
+    temporal_reduce: str = "sum"    # eq. 7/9 over the sources: "sum" (the paper) or "min": each pixel scored by its best source, x S (monodepth2; not in the paper)
+    automask: bool = False          # leave out pixels an unwarped source explains better than every warped one (monodepth2's auto-mask; not in the paper)
 
     def __post_init__(self):
         if self.smooth_scale_rule not in ("constant", "inverse"):
@@ -240,6 +288,8 @@ class LossConfig:
             raise ValueError(f"LossConfig.scale_mode: expected 'upsample' or 'downscale', got {self.scale_mode!r}")
         if self.lr_units not in ("width", "pixels"):
             raise ValueError(f"LossConfig.lr_units: expected 'width' or 'pixels', got {self.lr_units!r}")
+        if self.temporal_reduce not in TEMPORAL_REDUCE:
+            raise ValueError(f"LossConfig.temporal_reduce: expected 'sum' or 'min', got {self.temporal_reduce!r}")
         if self.mask_reg_sources not in MASK_REG_SOURCES:
             raise ValueError(f"LossConfig.mask_reg_sources: expected 'mean' or 'sum', got {self.mask_reg_sources!r}")
         if not self.hint_weight >= 0:
@@ -350,13 +400,21 @@ def total(batch: dict, depth: DepthOutput, pose: PoseMaskOutput | None, cfg: Los
             depth_m = disparity_to_depth_m(dl, K_r[:, 0, 0], baseline)
             warped = inverse_warp_sources(image_at("srcs", (h, w)), depth_m, T_src_tgt, K_r, cfg.padding_mode)
             err = _temporal_errors(img_l, warped, cfg.ssim_weight)  # B x S x h x w, eq. 7
+            weighted = err
             if cfg.use_mask and pose.masks is not None:  # eq. 9
                 check_shape(f"pose.masks[{r}]", pose.masks[r], (B, warped.shape[1], "h", "w"))
-                err = err * _resize(pose.masks[r], (h, w))
+                weighted = err * _resize(pose.masks[r], (h, w))
                 terms["reg"] = terms["reg"] + mask_regularization(pose.masks[r], cfg.mask_reg_sources)
+            if cfg.temporal_reduce == "min" or cfg.automask:
+                identity = _temporal_errors(img_l, image_at("srcs", (h, w)), cfg.ssim_weight) if cfg.automask else None
+                if cfg.temporal_reduce == "min":  # temporal_min_photometric
+                    weighted = _pick_sources(err, weighted, identity)
+                elif identity is not None:
+                    weighted = weighted * _pick_sources(err, torch.ones_like(err), identity) / err.shape[1]
             if temporal_weight is not None:
-                err = err * _resize(temporal_weight, (h, w))
-            terms["vs"] = terms["vs"] + err.mean(dim=(0, 2, 3)).sum()
+                weighted = weighted * _resize(temporal_weight, (h, w))
+            terms["vs"] = terms["vs"] + (weighted.mean() if cfg.temporal_reduce == "min"
+                                         else weighted.mean(dim=(0, 2, 3)).sum())
         # Smoothness at the scale's own resolution (image resized to it), on the left disparity and
         # on the right one when the stereo branch trains it.
         dl_r, dr_r = depth.disp_left[r], depth.disp_right[r]
