@@ -14,6 +14,7 @@ import torch
 import torch.nn as nn
 
 from vdepth import evaluate as E
+from vdepth.errors import DataError
 from vdepth.geometry import invert_pose, mat2pose_vec, pose_vec2mat
 from vdepth.nets import DepthNet, DepthOutput, PoseMaskOutput
 
@@ -497,8 +498,10 @@ def test_evaluate_pose_on_a_world_with_poses(tmp_path):
     assert res["consensus"]["factor"]["min"] == res["consensus"]["factor"]["max"] == 1.0
     assert res["consensus"]["mean_unscaled"] == pytest.approx(res["mean_unscaled"], abs=1e-12)
     (d / "poses_02.txt").write_text("1 2 3\n")
-    with pytest.raises(ValueError, match="12 floats"):
+    with pytest.raises(DataError, match="poses_02.txt, line 1: expected 12 numbers"):
         E.read_poses(d / "poses_02.txt")
+    with pytest.raises(DataError, match="missing.txt"):
+        E.read_poses(d / "missing.txt")
 
 
 def test_evaluate_pose_with_frames_two_apart_from_a_first_frame(tmp_path):

@@ -10,7 +10,6 @@ oxts). ``vdepth evaluate --pose`` and ``vdepth demo``'s pose table call it; re-e
 """
 from __future__ import annotations
 
-from pathlib import Path
 from typing import Sequence
 
 import numpy as np
@@ -25,17 +24,14 @@ __all__ = ["read_poses", "evaluate_pose", "evaluate_pose_by_drive", "pose_line"]
 
 
 def read_poses(path) -> np.ndarray:
-    """``N x 4 x 4`` camera poses ``T_world_cam`` from a KITTI-odometry pose file (12 floats a line)."""
-    path = Path(path)
+    """``N x 4 x 4`` camera poses ``T_world_cam`` from a KITTI-odometry pose file (12 floats a line):
+    :func:`vdepth.synthetic.read_poses`, its errors as :class:`vdepth.errors.DataError`."""
+    from .synthetic import read_poses as read_pose_file
+
     try:
-        rows = np.loadtxt(path, dtype=np.float64, ndmin=2)
+        return read_pose_file(path)
     except (OSError, ValueError) as exc:
-        raise DataError(f"{path}: cannot read poses ({exc}); expected lines of 12 floats (row-major 3 x 4 T_world_cam)") from exc
-    if rows.shape[1] != 12:
-        raise DataError(f"{path}: expected 12 floats per line (row-major 3 x 4 T_world_cam), got {rows.shape[1]}")
-    T = np.tile(np.eye(4), (rows.shape[0], 1, 1))
-    T[:, :3, :4] = rows.reshape(-1, 3, 4)
-    return T
+        raise DataError(str(exc)) from exc
 
 
 def evaluate_pose(pose_net: torch.nn.Module, root, drives: Sequence[str] | None = None, *, height: int, width: int,
