@@ -26,7 +26,7 @@ LAYERS: list[tuple[str, list[str]]] = [
     ("sampling and networks", ["vdepth.warp", "vdepth.resnet", "vdepth.nets", "vdepth.inference_net", "vdepth.ensemble"]),
     ("losses", ["vdepth.losses"]),
     ("data", ["vdepth.data", "vdepth.data.augment", "vdepth.data.download", "vdepth.data.hints", "vdepth.data.kitti",
-              "vdepth.data.occluder", "vdepth.data.poses", "vdepth.data.prepare", "vdepth.data.sgbm", "vdepth.data.snippets",
+              "vdepth.data.linked_root", "vdepth.data.occluder", "vdepth.data.poses", "vdepth.data.prepare", "vdepth.data.sgbm", "vdepth.data.snippets",
               "vdepth.data.splits", "vdepth.data.mat5", "vdepth.data.make3d", "vdepth.data.cityscapes",
               # the synthetic world, as one module or as the package it is being split into
               "vdepth.synthetic", "vdepth.synthetic.*"]),

@@ -79,11 +79,14 @@ class DataConfig:
     synthetic_height: int = 128      # size the synthetic world is rendered at
     synthetic_width: int = 416       # (snippets are resized to height x width)
     synthetic_seed: int = 0          # seed of the synthetic world (independent of runtime.seed: other seeds, same world)
+    synthetic_mix: int = 0           # with a KITTI root: also train on this many drives of the synthetic world (the synthetic_*
+                                     # fields above; written once to synthetic_dir or <out_dir>/synthetic_world), each with its
+                                     # own calibration, beside train_drives (not in the paper; vdepth.data.linked_root)
 
     def __post_init__(self):
         _check("data", height=(self.height, 1), width=(self.width, 1), snippet_length=(self.snippet_length, 3),
                val_max_snippets=(self.val_max_snippets, 0), holdout_frames=(self.holdout_frames, 0),
-               synthetic_drives=(self.synthetic_drives, 1),
+               synthetic_drives=(self.synthetic_drives, 1), synthetic_mix=(self.synthetic_mix, 0),
                synthetic_frames=(self.synthetic_frames, 3))
         _check_choice("data.on_error", self.on_error, ("raise", "skip"))
         steps = list(self.frame_strides)
@@ -93,6 +96,10 @@ class DataConfig:
         _check_choice("data.dataset", self.dataset, ("kitti", "cityscapes"))
         if self.dataset == "cityscapes" and self.root == "synthetic":
             raise ValueError("data.dataset: 'cityscapes' needs data.root to be a Cityscapes root, got 'synthetic'")
+        if self.synthetic_mix and (self.root == "synthetic" or self.dataset != "kitti" or self.train_split):
+            raise ValueError(f"data.synthetic_mix: mixes the synthetic world into a KITTI run named by drives; expected "
+                             f"a KITTI data.root without data.train_split, got root={self.root!r}, "
+                             f"dataset={self.dataset!r}, train_split={self.train_split!r}")
         if not 0.0 <= self.val_fraction < 1.0:
             raise ValueError(f"data.val_fraction: expected a fraction in [0, 1), got {self.val_fraction}")
         if not 0.0 <= self.zoom_prob <= 1.0 or self.zoom_max < 1.0:

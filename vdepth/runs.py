@@ -163,7 +163,8 @@ def load_job_config(config_path: str | os.PathLike, kind: str, overrides: list[s
         sets.append(f"optim.time_budget_s={60.0 * float(budget_minutes)}")
     try:
         cfg = load_config(config_path, sets)
-        if cfg.data.root == "synthetic" and not cfg.data.synthetic_dir and synthetic_dir is not None:
+        if ((cfg.data.root == "synthetic" or cfg.data.synthetic_mix) and not cfg.data.synthetic_dir
+                and synthetic_dir is not None):
             cfg = load_config(config_path, sets + [f"data.synthetic_dir={synthetic_dir}"])
     except (ConfigError, ValueError) as e:
         raise JobError(str(e)) from None
@@ -181,7 +182,12 @@ def load_job_config(config_path: str | os.PathLike, kind: str, overrides: list[s
 
 
 def data_root(cfg) -> str:
-    """The KITTI-layout folder ``cfg`` trains on (the synthetic world's folder for root = "synthetic")."""
+    """The KITTI-layout folder ``cfg`` trains on (the synthetic world's folder for root = "synthetic"; with
+    ``data.synthetic_mix`` the folder linking both, made if missing: :func:`vdepth.training.datasets.training_root`)."""
+    if cfg.data.synthetic_mix:
+        from .training.datasets import training_root
+
+        return training_root(cfg)
     if cfg.data.root == "synthetic":
         return os.path.expanduser(os.path.expandvars(cfg.data.synthetic_dir or str(Path(cfg.runtime.out_dir) / "synthetic_world")))
     return os.path.expanduser(os.path.expandvars(cfg.data.root))

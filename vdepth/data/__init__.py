@@ -1,6 +1,7 @@
 """Data: the KITTI raw reader (:mod:`.kitti`), training snippets (:mod:`.snippets`), the augmentation of
 sec. IV-A (:mod:`.augment`, with the occluders of :mod:`.occluder`), the stereo depth hints of
-:mod:`.hints` (OpenCV's SGBM matcher, :mod:`.sgbm`), ground-truth camera trajectories (:mod:`.poses`), and the one-off preparation steps
+:mod:`.hints` (OpenCV's SGBM matcher, :mod:`.sgbm`), ground-truth camera trajectories (:mod:`.poses`), several roots read
+as one (:mod:`.linked_root`: ``data.synthetic_mix``), and the one-off preparation steps
 behind ``vdepth prepare`` (:mod:`.prepare`, :mod:`.download`). Taught in ``00_data_tour``."""
 from .augment import Augment, AugmentParams
 from .kitti import (DEFAULT_GT_CONVENTION, GT_CONVENTIONS, CalibError, Drive, DriveCamera, ImageReadError, KittiCalib,

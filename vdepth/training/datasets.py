@@ -27,7 +27,7 @@ from ..errors import DataError
 from ..config import Config, ConfigError, expand_path
 from .distributed import barrier, rank
 
-__all__ = ["build_datasets", "build_holdout_dataset", "holdout_frames_by_drive", "snippet_info", "set_epoch",
+__all__ = ["build_datasets", "build_holdout_dataset", "training_root", "mixed_drive_names", "holdout_frames_by_drive", "snippet_info", "set_epoch",
            "EpochIndexed", "EpochSampler", "Loaders", "make_loaders", "ignore_sigint"]
 
 
@@ -148,15 +148,16 @@ def _even_subset(ds, n: int):
     return Subset(ds, np.linspace(0, len(ds) - 1, n).round().astype(int).tolist())
 
 
-def _synthetic_root(cfg: Config) -> str:
-    """Write (once) and return the synthetic world of ``data.synthetic_*``."""
+def _synthetic_root(cfg: Config, n_drives: int | None = None) -> str:
+    """Write (once) and return the synthetic world of ``data.synthetic_*`` (``n_drives`` drives, default
+    ``data.synthetic_drives``)."""
     from .. import synthetic
 
     d = cfg.data
     root = Path(expand_path(d.synthetic_dir, "data.synthetic_dir") if d.synthetic_dir
                 else Path(cfg.runtime.out_dir) / "synthetic_world")
     marker = root / ".vdepth_world.json"
-    params = {"n_drives": d.synthetic_drives, "n_frames": d.synthetic_frames, "height": d.synthetic_height,
+    params = {"n_drives": n_drives or d.synthetic_drives, "n_frames": d.synthetic_frames, "height": d.synthetic_height,
               "width": d.synthetic_width, "seed": d.synthetic_seed}
     if rank() == 0:
         if not (marker.is_file() and json.loads(marker.read_text()) == params):
@@ -164,6 +165,33 @@ def _synthetic_root(cfg: Config) -> str:
             atomic_write_text(marker, json.dumps(params))
     barrier()
     return str(root)
+
+
+def training_root(cfg: Config) -> str:
+    """The KITTI-layout root a run reads: ``data.root``; the synthetic world for ``root = "synthetic"``;
+    with ``data.synthetic_mix``, ``<world>_with_kitti``: links to the date folders of both
+    (:func:`vdepth.data.linked_root.link_roots`), the world written first."""
+    from ..data.linked_root import link_roots
+
+    d = cfg.data
+    if d.root == "synthetic":
+        return _synthetic_root(cfg)
+    root = expand_path(d.root, "data.root")
+    if not d.synthetic_mix:
+        return root
+    world = _synthetic_root(cfg, d.synthetic_mix)
+    out = f"{world.rstrip('/')}_with_kitti"
+    if rank() == 0:
+        link_roots(out, [root, world])
+    barrier()
+    return out
+
+
+def mixed_drive_names(cfg: Config) -> list[str]:
+    """The synthetic drives ``data.synthetic_mix`` adds to the training drives (none without it)."""
+    from ..synthetic import drive_name
+
+    return [drive_name(i) for i in range(cfg.data.synthetic_mix)]
 
 
 def build_datasets(cfg: Config, train_gt: bool = False) -> tuple[Dataset, Dataset | None]:
@@ -191,7 +219,7 @@ def build_datasets(cfg: Config, train_gt: bool = False) -> tuple[Dataset, Datase
         train, val = cityscapes_datasets(expand_path(d.root, "data.root"), d, augment=augment,
                                          stereo_hints=stereo_hints, seed=cfg.runtime.seed)
         return train, None if val is None else _even_subset(val, d.val_max_snippets)
-    root = _synthetic_root(cfg) if d.root == "synthetic" else expand_path(d.root, "data.root")
+    root = training_root(cfg)
     drives = find_drives(root)
     by_name = {dr.name: dr for dr in drives}
     common = dict(height=d.height, width=d.width, snippet_length=d.snippet_length, cache=d.cache, on_error=d.on_error)
@@ -201,6 +229,8 @@ def build_datasets(cfg: Config, train_gt: bool = False) -> tuple[Dataset, Datase
     if d.train_split:
         split_drives, train_targets = _split_targets(d.train_split, "data.train_split")
         train_drives = train_drives or split_drives
+    if train_drives:  # data.synthetic_mix: the world's drives beside the named ones (unnamed: found below)
+        train_drives += [n for n in mixed_drive_names(cfg) if n not in train_drives]
     val_drives = list(d.val_drives)
     val_targets = None
     if d.val_split:
@@ -274,7 +304,7 @@ def build_holdout_dataset(cfg: Config) -> Dataset | None:
     whole = dataclasses.replace(d, holdout_frames=0, augment=False, train_fraction=1.0, val_fraction=0.0,
                                 frame_strides=[1])
     train, _ = build_datasets(dataclasses.replace(cfg, data=whole), train_gt=True)
-    root = _synthetic_root(cfg) if d.root == "synthetic" else expand_path(d.root, "data.root")
+    root = training_root(cfg)
     by_name = {dr.name: dr for dr in find_drives(root)}
     _, holdout = _split_holdout(train, by_name, d.holdout_frames)
     if not len(holdout):
