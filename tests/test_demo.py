@@ -280,6 +280,22 @@ def test_make_demo_runs_this_command():
 
 @pytest.mark.kitti
 @pytest.mark.skipif(not KITTI_ROOT, reason="needs the real KITTI subset (VDEPTH_KITTI_ROOT)")
+def test_prepare_names_the_synthetic_drives_mixed_in(tmp_path, monkeypatch):
+    """data.synthetic_mix: the demo writes the world beside the run and its report lists the world's drives
+    among the training drives; the evaluation drives stay the KITTI ones."""
+    monkeypatch.setenv("VDEPTH_KITTI_ROOT", KITTI_ROOT)
+    sets = ["data.synthetic_mix=1", "data.synthetic_frames=6", "data.synthetic_height=32", "data.synthetic_width=96"]
+    cfg = demo.load_config_for(tmp_path / "demo", REPO / "configs" / "kitti_subset_cpu.toml", "kitti", sets, None)
+    assert cfg.data.synthetic_dir == str(tmp_path / "demo" / "synthetic_world")
+    prep = demo.prepare_data(cfg, "kitti")
+    assert prep["train_drives"] == ["2011_09_26_drive_0001_sync", "2011_09_26_drive_0009_sync", "2000_01_01_drive_0000_sync"]
+    assert prep["train_frames"]["2000_01_01_drive_0000_sync"] == 6
+    assert prep["eval_gt_frames"] == {"2011_09_30_drive_0016_sync": 51, "2011_09_26_drive_sfnd_sync": 20}
+    assert prep["root"] == str(tmp_path / "demo" / "synthetic_world_with_kitti")
+
+
+@pytest.mark.kitti
+@pytest.mark.skipif(not KITTI_ROOT, reason="needs the real KITTI subset (VDEPTH_KITTI_ROOT)")
 def test_prepare_checks_the_kitti_subset(tmp_path, monkeypatch):
     monkeypatch.setenv("VDEPTH_KITTI_ROOT", KITTI_ROOT)
     kind, path = runs.choose_data("auto")

@@ -96,7 +96,10 @@ def prepare_data(cfg, kind: str) -> dict:
     if no_gt:
         raise JobError(f"{root}: evaluation drive(s) {no_gt} have no ground truth (no velodyne_points, no exact depth)")
     if cfg.data.train_drives:
+        from .training.datasets import mixed_drive_names  # data.synthetic_mix: the world's drives train too
+
         train_names = [t.strip("/").split("/")[-1] for t in cfg.data.train_drives]
+        train_names += [n for n in mixed_drive_names(cfg) if n not in train_names]
     else:
         train_names = [dr.name for dr in drives if dr.has_right and dr.name not in eval_names]
     bad = [n for n in train_names if n not in by_name or not by_name[n].has_right]
