@@ -160,16 +160,19 @@ def temporal_photometric(tgt: torch.Tensor, warped_srcs: list[torch.Tensor], mas
     return loss
 
 
+def _automask(err: torch.Tensor, identity: torch.Tensor) -> torch.Tensor:
+    """``B x 1 x H x W``, 1 where some warped source's error (``err``, ``B x S x H x W``) is below every
+    unwarped source's (``identity``), else 0; no gradient."""
+    moved = err.detach().amin(dim=1, keepdim=True) < identity.detach().amin(dim=1, keepdim=True)
+    return moved.to(err.dtype)
+
+
 def _pick_sources(err: torch.Tensor, weighted: torch.Tensor, identity: torch.Tensor | None) -> torch.Tensor:
     """``B x 1 x H x W``: per pixel, ``weighted`` (``B x S x H x W``) at the source of least ``err``,
-    times ``S`` (so that equal errors score as eq. 7's sum), and 0 where ``identity`` (the unwarped
-    sources' errors) has a smaller minimum than ``err``: the auto-mask."""
-    best = err.detach().argmin(dim=1, keepdim=True)
-    picked = weighted.gather(1, best) * err.shape[1]
-    if identity is not None:
-        moved = err.detach().amin(dim=1, keepdim=True) < identity.detach().amin(dim=1, keepdim=True)
-        picked = picked * moved.to(picked.dtype)
-    return picked
+    times ``S`` (so that equal errors score as eq. 7's sum), and 0 where :func:`_automask` of
+    ``identity`` (the unwarped sources' errors) is 0."""
+    picked = weighted.gather(1, err.detach().argmin(dim=1, keepdim=True)) * err.shape[1]
+    return picked if identity is None else picked * _automask(err, identity)
 
 
 def temporal_min_photometric(tgt: torch.Tensor, warped_srcs: list[torch.Tensor], mask: torch.Tensor | None = None,
@@ -409,8 +412,8 @@ def total(batch: dict, depth: DepthOutput, pose: PoseMaskOutput | None, cfg: Los
                 identity = _temporal_errors(img_l, image_at("srcs", (h, w)), cfg.ssim_weight) if cfg.automask else None
                 if cfg.temporal_reduce == "min":  # temporal_min_photometric
                     weighted = _pick_sources(err, weighted, identity)
-                elif identity is not None:
-                    weighted = weighted * _pick_sources(err, torch.ones_like(err), identity) / err.shape[1]
+                else:
+                    weighted = weighted * _automask(err, identity)
             if temporal_weight is not None:
                 weighted = weighted * _resize(temporal_weight, (h, w))
             terms["vs"] = terms["vs"] + (weighted.mean() if cfg.temporal_reduce == "min"
