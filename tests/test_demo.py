@@ -292,6 +292,8 @@ def test_prepare_names_the_synthetic_drives_mixed_in(tmp_path, monkeypatch):
     assert prep["train_frames"]["2000_01_01_drive_0000_sync"] == 6
     assert prep["eval_gt_frames"] == {"2011_09_30_drive_0016_sync": 51, "2011_09_26_drive_sfnd_sync": 20}
     assert prep["root"] == str(tmp_path / "demo" / "synthetic_world_with_kitti")
+    # the in-domain scoring takes the KITTI drives only; both ask the same function
+    assert runs.training_drive_names(cfg, with_mixed=False) == prep["train_drives"][:2]
 
 
 @pytest.mark.kitti

@@ -12,7 +12,8 @@ import torch
 from tiny_kitti import DATE, R_VELO, make_drive, make_tiny_kitti, tiny_P, write_calib
 from vdepth.data.kitti import (GT_CONVENTIONS, CalibError, ImageReadError, KittiCalib, check_split, drive_camera,
                                find_drives, frame_id, get_drive, left_path, load_gt_depth, load_image, read_calib,
-                               read_image_uint8, read_split, read_velodyne, right_path, velodyne_to_depth, write_split)
+                               is_date_folder, read_image_uint8, read_split, read_velodyne, right_path, velodyne_to_depth,
+                               write_split)
 from vdepth.data.snippets import SnippetDataset
 from vdepth.geometry import scale_intrinsics
 
@@ -99,6 +100,19 @@ def test_find_drives_any_id_and_extensions(tmp_path):
     assert get_drive(drives, "2011_09_26_drive_sfnd") is ds
     with pytest.raises(KeyError, match="0099"):
         get_drive(drives, "2011_09_26_drive_0099_sync")
+
+
+def test_is_date_folder(tmp_path):
+    """A date folder is a directory named YYYY_MM_DD: not a file of that name, not a drive or calibration folder."""
+    (tmp_path / DATE).mkdir()
+    (tmp_path / "2011_09_30").write_text("a file, not a folder")
+    (tmp_path / f"{DATE}_drive_0001_sync").mkdir()
+    (tmp_path / "2011_9_26").mkdir()
+    assert is_date_folder(tmp_path / DATE)
+    assert not is_date_folder(tmp_path / "2011_09_30")
+    assert not is_date_folder(tmp_path / f"{DATE}_drive_0001_sync")
+    assert not is_date_folder(tmp_path / "2011_9_26")
+    assert not is_date_folder(tmp_path / "2011_10_03")  # absent
 
 
 def test_find_drives_errors(tmp_path):

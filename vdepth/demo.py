@@ -46,7 +46,7 @@ from .demo_report import TARGETS, write_report
 from .inference import DEFAULT_POST_PROCESS, POST_PROCESS_MODES
 from .members import member_configs, train_members
 from .runs import (MEMORY_LIMIT_MB, Interrupted, JobError, StageState, budget_label, choose_data, command_line, config_fingerprint,
-                   data_root, eval_device, evaluation_drives, hardware, peak_rss_mb, start_run_folder,
+                   data_root, eval_device, evaluation_drives, hardware, peak_rss_mb, start_run_folder, training_drive_names,
                    write_json_atomic)
 
 __all__ = ["TARGETS", "run_demo", "prepare_data", "make_figures", "write_report", "add_cli_arguments", "run_cli"]
@@ -95,13 +95,7 @@ def prepare_data(cfg, kind: str) -> dict:
     no_gt = [n for n in eval_names if not by_name[n].has_gt]
     if no_gt:
         raise JobError(f"{root}: evaluation drive(s) {no_gt} have no ground truth (no velodyne_points, no exact depth)")
-    if cfg.data.train_drives:
-        from .training.datasets import mixed_drive_names  # data.synthetic_mix: the world's drives train too
-
-        train_names = [t.strip("/").split("/")[-1] for t in cfg.data.train_drives]
-        train_names += [n for n in mixed_drive_names(cfg) if n not in train_names]
-    else:
-        train_names = [dr.name for dr in drives if dr.has_right and dr.name not in eval_names]
+    train_names = training_drive_names(cfg)  # with data.synthetic_mix, the world's drives train too
     bad = [n for n in train_names if n not in by_name or not by_name[n].has_right]
     if bad or not train_names:
         raise JobError(f"{root}: training drive(s) {bad or '(none)'} missing or without a right camera (image_03); "

@@ -57,12 +57,9 @@ def evaluate_run(cfg, checkpoint, post_process: str) -> dict:
 
 
 def _training_drive_names(cfg) -> list[str]:
-    from .data.kitti import find_drives
+    from .runs import training_drive_names
 
-    if cfg.data.train_drives:
-        return [t.strip("/").split("/")[-1] for t in cfg.data.train_drives]
-    _, eval_names = _eval_names(cfg)
-    return [d.name for d in find_drives(data_root(cfg)) if d.has_right and d.name not in eval_names]
+    return training_drive_names(cfg, with_mixed=False)  # the KITTI drives: their held-out frames are scored
 
 
 def _eval_names(cfg):

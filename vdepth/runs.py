@@ -30,6 +30,7 @@ from .run_folder import FIT_RECORD, RUN_MARKERS, clear_run_folder, remove_overwr
 
 __all__ = [
     "PRESETS", "JobError", "Interrupted", "configs_dir", "choose_data", "load_job_config", "evaluation_drives",
+    "training_drive_names",
     "data_root", "config_fingerprint", "budget_label", "train_within_budget", "check_resumable",
     "start_run_folder", "clear_run_folder",
     "RUN_MARKERS", "StageState", "hardware", "peak_rss_mb",
@@ -208,6 +209,23 @@ def evaluation_drives(cfg) -> tuple[str, list[str]]:
         return root, [synthetic.drive_name(cfg.data.synthetic_drives - 1)]
     raise JobError("the config names no held-out drive to evaluate on: set data.val_drives "
                    "(e.g. --set 'data.val_drives=[\"2011_09_26_drive_sfnd_sync\"]')")
+
+
+def training_drive_names(cfg, with_mixed: bool = True) -> list[str]:
+    """Names of the drives ``cfg`` trains on: ``data.train_drives`` (and, ``with_mixed``, the synthetic
+    drives ``data.synthetic_mix`` adds), else every drive of :func:`data_root` with a right camera that
+    :func:`evaluation_drives` does not name."""
+    if cfg.data.train_drives:
+        names = [t.strip("/").split("/")[-1] for t in cfg.data.train_drives]
+        if with_mixed:
+            from .training.datasets import mixed_drive_names
+
+            names += [n for n in mixed_drive_names(cfg) if n not in names]
+        return names
+    from .data.kitti import find_drives
+
+    root, eval_names = evaluation_drives(cfg)
+    return [d.name for d in find_drives(root) if d.has_right and d.name not in eval_names]
 
 
 # --------------------------------------------------------------------------------------------

@@ -43,12 +43,18 @@ __all__ = [
     "find_drives", "get_drive", "frame_id", "left_path", "right_path", "camera_path", "load_image", "ImageReadError",
     "read_velodyne", "velodyne_to_depth", "load_gt_depth", "GT_CONVENTIONS", "DEFAULT_GT_CONVENTION", "SplitEntry",
     "read_split", "write_split", "check_split", "atomic_write_bytes", "atomic_write_text", "IMAGE_EXTENSIONS",
+    "is_date_folder",
 ]
 
 CAM_TO_CAM = "calib_cam_to_cam.txt"
 VELO_TO_CAM = "calib_velo_to_cam.txt"
 _DATE_RE = re.compile(r"^\d{4}_\d{2}_\d{2}$")
 _DRIVE_RE = re.compile(r"^(?P<date>\d{4}_\d{2}_\d{2})_drive_(?P<id>.+)_sync$")
+
+
+def is_date_folder(path: Path) -> bool:
+    """Whether ``path`` is a KITTI date folder (a directory named ``YYYY_MM_DD``, holding its drives and calibration)."""
+    return path.is_dir() and bool(_DATE_RE.match(path.name))
 
 # How a projected LiDAR point picks its pixel (see velodyne_to_depth). "monodepth2": the field's
 # protocol (monodepth2's generate_depth_map, which the Eigen-split numbers of the literature use);
@@ -299,7 +305,7 @@ def find_drives(root: str | os.PathLike) -> list[Drive]:
         raise FileNotFoundError(f"{root}: KITTI root folder not found")
     drives = []
     for date_entry in sorted(os.scandir(root), key=lambda e: e.name):
-        if not (date_entry.is_dir() and _DATE_RE.match(date_entry.name)):
+        if not is_date_folder(date_entry):
             continue
         for drive_entry in sorted(os.scandir(date_entry.path), key=lambda e: e.name):
             m = _DRIVE_RE.match(drive_entry.name)

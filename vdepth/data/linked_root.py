@@ -9,7 +9,7 @@ import shutil
 from pathlib import Path
 
 from ..errors import DataError
-from .kitti import _DATE_RE
+from .kitti import is_date_folder
 
 __all__ = ["link_roots"]
 
@@ -25,7 +25,7 @@ def link_roots(out: str | os.PathLike, roots: list[str | os.PathLike]) -> str:
         if not root.is_dir():
             raise DataError(f"{root}: not a folder; expected a KITTI-layout root (DATE/DATE_drive_XXXX_sync)")
         for entry in sorted(root.iterdir()):
-            if not (entry.is_dir() and _DATE_RE.match(entry.name)):
+            if not is_date_folder(entry):
                 continue
             if entry.name in wanted:
                 raise DataError(f"{out}: date folder {entry.name} is in {wanted[entry.name]} and in {entry}; "
