@@ -5,6 +5,7 @@
     python bench/inference.py --checkpoint runs/kitti_subset_cpu/best.pt      # that network's size and width
     python bench/inference.py --batch 8 --backend onnxruntime                 # vdepth.export + ONNX Runtime
     python bench/inference.py --optimize --channels-last                      # torch, vdepth.inference_net rewrites
+    python bench/inference.py --optimize --jit                                # + TorchScript: traced, frozen, optimize_for_inference
 
 ``--batch`` images per call (1: single images; 8: video frames in batches); ``ms_per_image`` divides
 by it. ``--backend onnxruntime`` exports the network (``vdepth.export.export_onnx``) per size and runs
@@ -38,6 +39,27 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from train_step import peak_memory_mb  # noqa: E402
 
 
+class _LeftDisparity(torch.nn.Module):
+    """``image -> disp_left[0]``: a traceable output (DepthOutput is a dataclass)."""
+
+    def __init__(self, net):
+        super().__init__()
+        self.net = net
+
+    def forward(self, image):
+        return self.net(image).disp_left[0]
+
+
+def _jit_disparity(net, example):
+    """The network traced at ``example``'s size, frozen and passed through ``optimize_for_inference``."""
+    import warnings
+
+    with torch.no_grad(), warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # tracer warnings about shape arithmetic: the size is fixed
+        traced = torch.jit.trace(_LeftDisparity(net).eval(), example)
+        return torch.jit.optimize_for_inference(torch.jit.freeze(traced))
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--height", type=int, default=128)
@@ -53,6 +75,8 @@ def main(argv=None) -> int:
     p.add_argument("--batch", type=int, default=1, help="images per call")
     p.add_argument("--backend", default="torch", choices=["torch", "onnxruntime"])
     p.add_argument("--optimize", action="store_true", help="torch: run vdepth.inference_net.inference_copy of the network")
+    p.add_argument("--jit", action="store_true", help="torch: trace the network per size, torch.jit.freeze it and "
+                   "run torch.jit.optimize_for_inference (oneDNN fusions)")
     p.add_argument("--warmup", type=int, default=3)
     p.add_argument("--runs", type=int, default=20)
     args = p.parse_args(argv)
@@ -93,13 +117,15 @@ def main(argv=None) -> int:
                 ref = net(img).disp_left[0].cpu().numpy()
             extra["max_abs_diff"] = float(abs(run() - ref).max())
         else:
+            timed_net = _jit_disparity(torch_net, img) if args.jit else (lambda x: torch_net(x).disp_left[0])
+
             def run():
                 with torch.inference_mode(), torch.autocast(device_type=device.type, dtype=torch.bfloat16, enabled=bf16):
-                    out = torch_net(img).disp_left[0]
+                    out = timed_net(img)
                 if device.type == "cuda":
                     torch.cuda.synchronize(device)
                 return out
-            if args.optimize:
+            if args.optimize or args.jit:
                 with torch.inference_mode():
                     extra["max_abs_diff"] = float((run() - net(img).disp_left[0]).abs().max())
 
@@ -113,7 +139,7 @@ def main(argv=None) -> int:
             cpu_times.append(1000 * (time.process_time() - c) / args.batch)
         mem_key, mem = peak_memory_mb(device)
         print(json.dumps({"bench": "inference", "device": str(device), "height": h, "width": w, "flip": args.flip,
-                          "batch": args.batch, "backend": args.backend, "optimize": args.optimize,
+                          "batch": args.batch, "backend": args.backend, "optimize": args.optimize, "jit": args.jit,
                           "channels_last": args.channels_last, **extra,
                           "base_channels": base, "params_m": round(sum(p.numel() for p in net.parameters()) / 1e6, 2),
                           "threads": torch.get_num_threads(), "runs": args.runs,

@@ -74,6 +74,16 @@ def smooth_loss(depth):
 }
 
 
+def test_inference_bench_jit_runs_the_same_network():
+    """--jit times a traced, frozen, optimize_for_inference copy; its disparity is the eager network's."""
+    out = subprocess.run([sys.executable, str(BENCH / "inference.py"), "--height", "64", "--width", "96", "--base-channels", "8",
+                          "--threads", "1", "--runs", "1", "--warmup", "0", "--optimize", "--jit"],
+                         capture_output=True, text=True, timeout=180, check=True)
+    (rec,) = [json.loads(line) for line in out.stdout.splitlines()]
+    assert rec["jit"] is True and rec["optimize"] is True and rec["ms_per_image"] > 0
+    assert rec["max_abs_diff"] < 1e-5
+
+
 def test_compare_sfmlearner_alternates_and_reports_ratios(tmp_path):
     anchor = tmp_path / "SfmLearner-Pytorch"
     for rel, text in FAKE_ANCHOR.items():
