@@ -52,9 +52,11 @@ _DATE_RE = re.compile(r"^\d{4}_\d{2}_\d{2}$")
 _DRIVE_RE = re.compile(r"^(?P<date>\d{4}_\d{2}_\d{2})_drive_(?P<id>.+)_sync$")
 
 
-def is_date_folder(path: Path) -> bool:
-    """Whether ``path`` is a KITTI date folder (a directory named ``YYYY_MM_DD``, holding its drives and calibration)."""
+def is_date_folder(path: Path | os.DirEntry) -> bool:
+    """Whether ``path`` (a Path or an ``os.scandir`` entry) is a KITTI date folder: a directory named
+    ``YYYY_MM_DD``, holding its drives and calibration."""
     return path.is_dir() and bool(_DATE_RE.match(path.name))
+
 
 # How a projected LiDAR point picks its pixel (see velodyne_to_depth). "monodepth2": the field's
 # protocol (monodepth2's generate_depth_map, which the Eigen-split numbers of the literature use);
