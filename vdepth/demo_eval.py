@@ -18,7 +18,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from .runs import JobError, data_root, eval_device, evaluate_checkpoint
+from .runs import JobError, data_root, eval_device, evaluate_checkpoint, training_drive_names
 
 __all__ = ["EVALUATION_PROTOCOL", "evaluate_run", "held_out_in_domain", "eigen_present", "pose_by_drive"]
 
@@ -54,18 +54,6 @@ def evaluate_run(cfg, checkpoint, post_process: str) -> dict:
         out["eigen"] = eigen_present(cfg, checkpoint, post_process)
         out["pose_by_drive"] = pose_by_drive(cfg, checkpoint)
     return out
-
-
-def _training_drive_names(cfg) -> list[str]:
-    from .runs import training_drive_names
-
-    return training_drive_names(cfg, with_mixed=False)  # the KITTI drives: their held-out frames are scored
-
-
-def _eval_names(cfg):
-    from .runs import evaluation_drives
-
-    return evaluation_drives(cfg)
 
 
 def held_out_in_domain(cfg, checkpoint, untrained_net, post_process: str) -> dict | None:
@@ -123,7 +111,7 @@ def eigen_present(cfg, checkpoint, post_process: str, split: str = "eigen") -> d
         entries = read_split(path)
     except (OSError, ValueError) as e:
         return {"error": str(e)}
-    trained = set(_training_drive_names(cfg))
+    trained = set(training_drive_names(cfg, with_mixed=False))
     names = sorted({rel.split("/")[-1] for rel, _, _ in entries} - trained)
     net, _ = load_depth_net(checkpoint)
     try:
@@ -156,7 +144,7 @@ def pose_by_drive(cfg, checkpoint) -> dict:
                                      snippet_length=5, depth_net=depth_net)
     except (OSError, ValueError) as e:
         raise JobError(f"pose evaluation under {data_root(cfg)}: {e}") from None
-    trained = set(_training_drive_names(cfg))
+    trained = set(training_drive_names(cfg, with_mixed=False))
     out = {n: {**_pose_fields(p), "trained_on": n in trained} for n, p in res.items()}
     held = holdout_frames_by_drive(cfg) if cfg.data.holdout_frames else {}
     for n in out:
