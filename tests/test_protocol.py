@@ -280,6 +280,26 @@ def test_crossval_rerun_skips_finished_folds(crossval_run, tree, monkeypatch):
     assert redone[D09]["scores"].keys() == first[D09]["scores"].keys()
 
 
+def test_crossval_validate_rotates_the_training_drives_and_scores_no_evaluation_drive(tree, tmp_path, monkeypatch):
+    from vdepth import crossval
+    from vdepth.runs import JobError
+
+    monkeypatch.setenv("VDEPTH_KITTI_ROOT", str(tree))
+    out = tmp_path / "val"
+    with pytest.raises(JobError, match="drop --drives and --extra"):
+        crossval.run_crossval(out, data="kitti", overrides=TINY_RUN, drives=[D01, D16], validate=True)
+    results = crossval.run_crossval(out, data="kitti", overrides=TINY_RUN, validate=True)
+    assert list(results) == [D01, D09]  # the preset's training drives, each left out in turn
+    for test, r in results.items():
+        assert r["train_drives"] == [d for d in (D01, D09) if d != test] and list(r["scores"]) == [test]
+        cfg = json.loads((out / f"test_{test}" / "fit_record.json").read_text())["config"]
+        assert cfg["data"]["eval_drives"] == [test] and cfg["data"]["train_drives"] == r["train_drives"]
+    assert results[D09]["scores"][D09]["reference"] == "lidar" and results[D01]["scores"][D01]["reference"] == "sgbm"
+    md = (out / "crossval.md").read_text()
+    assert md.startswith("# Leave-one-training-drive-out validation") and D16 not in md and DSF not in md
+    assert json.loads((out / "crossval.json").read_text())["settings"]["validate"] is True
+
+
 def test_crossval_folds_are_checked():
     from vdepth import crossval
     from vdepth.runs import JobError
@@ -323,5 +343,5 @@ def test_crossval_exit_status_on_a_signal(monkeypatch, message, status):
 
     monkeypatch.setattr(crossval, "run_crossval", interrupted)
     args = argparse.Namespace(out="x", data="auto", config=None, overrides=[], budget_minutes=None, drives=None,
-                              extra=None, post_process="none", overwrite=False)
+                              extra=None, post_process="none", overwrite=False, validate=False)
     assert crossval.run_cli(args) == status  # 128 + the signal's number, as vdepth demo and ablate

@@ -13,6 +13,9 @@ Each fold trains in ``<out>/test_<drive>/`` and records ``fold_result.json`` the
 skips finished folds and resumes an interrupted one from its ``last.pt``. Writes ``crossval.md`` (the
 table), ``crossval.png`` (bar chart: the model's metric Abs Rel per test drive, with the row oracle and
 the constant as reference marks) and ``crossval.json``.
+
+``--validate`` rotates the preset's training drives only and scores no other drive: a validation on a
+road left out of training that touches no evaluation drive, for choosing settings (docs/results.md).
 """
 from __future__ import annotations
 
@@ -86,7 +89,8 @@ def write_crossval(out: Path, results: dict, settings: dict) -> str:
     """``crossval.md``, ``crossval.png`` and ``crossval.json`` (atomic); returns the markdown."""
     from . import viz
 
-    L = [f"# Leave-one-drive-out on {settings['data_label']}", "",
+    title = "Leave-one-training-drive-out validation" if settings.get("validate") else "Leave-one-drive-out"
+    L = [f"# {title} on {settings['data_label']}", "",
          f"Each fold trains on the other stereo drives ({settings['budget_label']}, seed {settings['seed']}, the "
          f"last {settings['holdout_frames']} frames of each training drive held out for validation) and scores "
          f"`last.pt` on the drive it left out and on {', '.join(settings['extra']) or 'no extra drive'} (never trained "
@@ -128,13 +132,16 @@ def write_crossval(out: Path, results: dict, settings: dict) -> str:
 def run_crossval(out_dir: str | None = None, data: str = "auto", config: str | None = None,
                  overrides: list[str] | None = None, budget_minutes: float | None = None,
                  drives: list[str] | None = None, extra: list[str] | None = None,
-                 post_process: str = DEFAULT_POST_PROCESS, command: str | None = None, overwrite: bool = False) -> dict:
+                 post_process: str = DEFAULT_POST_PROCESS, command: str | None = None, overwrite: bool = False,
+                 validate: bool = False) -> dict:
     """Train and score every fold in ``out_dir`` (default ``runs/crossval``); returns ``{test drive: result}``.
     A rerun resumes; ``overwrite`` deletes the previous run first (:func:`vdepth.runs.start_run_folder`).
 
     ``drives``: the stereo drives to rotate (default: the preset's training drives and its evaluation
     drives with a right camera); ``extra``: drives scored by every fold and never trained on (default:
-    the preset's evaluation drives without a right camera)."""
+    the preset's evaluation drives without a right camera). ``validate``: rotate the preset's training drives
+    only (``data.train_drives``) and score no extra drive, so that no evaluation drive is trained on,
+    scored or chosen by."""
     from .data.kitti import find_drives
 
     if post_process not in POST_PROCESS_MODES:
@@ -148,6 +155,11 @@ def run_crossval(out_dir: str | None = None, data: str = "auto", config: str | N
                        f"DIR) and pass --set data.synthetic_dir=DIR, or use --data kitti")
     found = {d.name: d for d in find_drives(root)}
     names = lambda xs: [x.strip("/").split("/")[-1] for x in xs]  # noqa: E731
+    if validate:
+        if drives is not None or extra:
+            raise JobError("--validate rotates the preset's training drives (data.train_drives) and scores no other "
+                           f"drive: drop --drives and --extra (got {drives}, {extra})")
+        drives, extra = names(base.data.train_drives), []
     if drives is None:
         drives = list(dict.fromkeys(names(base.data.train_drives) + [n for n in eval_names if n in found and found[n].has_right]))
     if extra is None:
@@ -163,6 +175,7 @@ def run_crossval(out_dir: str | None = None, data: str = "auto", config: str | N
         raise JobError(f"--extra: {sorted(set(drives) & set(extra))} are also rotated drives (--drives)")
     settings = {"command": command or "vdepth crossval", "kind": kind, "config_path": str(config_path),
                 "overrides": list(overrides or []), "drives": drives, "extra": extra, "post_process": post_process,
+                "validate": bool(validate),
                 "seed": base.runtime.seed, "budget_s": base.optim.time_budget_s, "max_steps": base.optim.max_steps,
                 "holdout_frames": base.data.holdout_frames,
                 "budget_label": budget_label(base.optim) + " of training per fold",
@@ -210,6 +223,9 @@ def add_cli_arguments(parser: argparse.ArgumentParser) -> None:
                         help="stereo drives to rotate (default: the preset's training drives and its evaluation drives with a right camera)")
     parser.add_argument("--extra", nargs="*", default=None,
                         help="drives every fold scores and none trains on (default: the preset's evaluation drives without a right camera)")
+    parser.add_argument("--validate", action="store_true",
+                        help="rotate the preset's training drives only and score no evaluation drive: a validation "
+                             "on a road left out of training, for choosing settings")
     parser.add_argument("--set", dest="overrides", action="append", nargs="+", default=[], metavar="KEY=VALUE",
                         help="override a config field of every fold, e.g. optim.lr=2e-4")
     parser.add_argument("--post-process", choices=POST_PROCESS_MODES, default=DEFAULT_POST_PROCESS,
@@ -223,7 +239,8 @@ def run_cli(args: argparse.Namespace) -> int:
     try:
         results = run_crossval(args.out, data=args.data, config=args.config, overrides=overrides,
                                budget_minutes=args.budget_minutes, drives=args.drives, extra=args.extra,
-                               post_process=args.post_process, command=command_line(), overwrite=args.overwrite)
+                               post_process=args.post_process, command=command_line(), overwrite=args.overwrite,
+                               validate=args.validate)
     except (Interrupted, KeyboardInterrupt) as e:
         print(f"vdepth crossval: interrupted ({e or 'KeyboardInterrupt'}); run the same command again to resume",
               file=sys.stderr)
