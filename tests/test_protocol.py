@@ -300,6 +300,33 @@ def test_crossval_validate_rotates_the_training_drives_and_scores_no_evaluation_
     assert json.loads((out / "crossval.json").read_text())["settings"]["validate"] is True
 
 
+def test_crossval_members_train_side_by_side_and_are_scored_as_one(tree, tmp_path, monkeypatch):
+    from vdepth import crossval
+    from vdepth.checkpoint import load_depth_net
+    from vdepth.runs import JobError
+
+    monkeypatch.setenv("VDEPTH_KITTI_ROOT", str(tree))
+    out = tmp_path / "val2"
+    with pytest.raises(JobError, match="--members: expected at least 1"):
+        crossval.run_crossval(out, data="kitti", overrides=TINY_RUN, validate=True, members=0)
+    results = crossval.run_crossval(out, data="kitti", overrides=TINY_RUN, validate=True, members=2)
+    r = results[D09]
+    fold = out / f"test_{D09}"
+    assert r["checkpoint"] == [str(fold / "last.pt"), str(out / f"test_{D09}_member1" / "last.pt")]
+    assert r["member_steps"] == [2, 2]
+    seeds = [json.loads((Path(c).parent / "fit_record.json").read_text())["config"]["runtime"]["seed"] for c in r["checkpoint"]]
+    assert seeds == [0, 1]
+    # the fold's score is the two networks' ensemble, not member 0 alone
+    net, _ = load_depth_net(r["checkpoint"])
+    both = E.evaluate_drives(net, tree, drives=[D09], height=64, width=128, post_process=crossval.DEFAULT_POST_PROCESS)
+    alone = E.evaluate_drives(load_depth_net(r["checkpoint"][0])[0], tree, drives=[D09], height=64, width=128,
+                              post_process=crossval.DEFAULT_POST_PROCESS)
+    got = r["scores"][D09]["mean"]["metric"]["abs_rel"]
+    assert got == pytest.approx(both["mean"]["metric"]["abs_rel"], abs=1e-6)
+    assert got != pytest.approx(alone["mean"]["metric"]["abs_rel"], abs=1e-6)
+    assert "2 networks side by side, seeds 0-1" in (out / "crossval.md").read_text()
+
+
 def test_crossval_folds_are_checked():
     from vdepth import crossval
     from vdepth.runs import JobError
@@ -343,5 +370,5 @@ def test_crossval_exit_status_on_a_signal(monkeypatch, message, status):
 
     monkeypatch.setattr(crossval, "run_crossval", interrupted)
     args = argparse.Namespace(out="x", data="auto", config=None, overrides=[], budget_minutes=None, drives=None,
-                              extra=None, post_process="none", overwrite=False, validate=False)
+                              extra=None, post_process="none", overwrite=False, validate=False, members=None)
     assert crossval.run_cli(args) == status  # 128 + the signal's number, as vdepth demo and ablate

@@ -14,6 +14,10 @@ skips finished folds and resumes an interrupted one from its ``last.pt``. Writes
 table), ``crossval.png`` (bar chart: the model's metric Abs Rel per test drive, with the row oracle and
 the constant as reference marks) and ``crossval.json``.
 
+``--members N`` trains N networks per fold side by side (seeds ``runtime.seed`` to ``+ N - 1``, one process
+each, :func:`vdepth.members.train_members`) and scores their ensemble, as ``vdepth demo`` does; by
+default a fold is one network, whatever the preset's ``runtime.members``.
+
 ``--validate`` rotates the preset's training drives only and scores no other drive: a validation on a
 road left out of training that touches no evaluation drive, for choosing settings (docs/results.md).
 """
@@ -71,18 +75,24 @@ def _score_drive(cfg, net, name: str, post_process: str) -> dict:
             "mean": {"metric": r["metric"], "median_scaled": r["median_scaled"], "constant_gt_median": r["constant_ref_median"]}}
 
 
-def _run_fold(cfg, test: str, train: list[str], extra: list[str], post_process: str) -> dict:
+def _run_fold(cfg, test: str, train: list[str], extra: list[str], post_process: str, members: int | None) -> dict:
     from .checkpoint import load_depth_net
+    from .members import train_members
 
     assert test not in train and not set(extra) & set(train)
     t0 = time.time()
-    rec = train_within_budget(cfg)
-    net, _ = load_depth_net(rec["checkpoints"]["last"])
+    recs = [train_within_budget(cfg)] if members is None else train_members(cfg)
+    lasts = [r["checkpoints"]["last"] for r in recs]
+    net, _ = load_depth_net(lasts if len(lasts) > 1 else lasts[0])
     net.eval()
     scores = {n: _score_drive(cfg, net, n, post_process) for n in [test, *extra]}
-    return {"test_drive": test, "train_drives": train, "extra_drives": extra, "scores": scores,
-            "steps": rec["step"], "status": rec["status"], "train_seconds": rec["train_seconds"],
-            "checkpoint": rec["checkpoints"]["last"], "seconds": time.time() - t0}
+    rec = recs[0]
+    out = {"test_drive": test, "train_drives": train, "extra_drives": extra, "scores": scores,
+           "steps": rec["step"], "status": rec["status"], "train_seconds": rec["train_seconds"],
+           "checkpoint": lasts[0] if len(lasts) == 1 else lasts, "seconds": time.time() - t0}
+    if len(recs) > 1:
+        out["member_steps"] = [r["step"] for r in recs]
+    return out
 
 
 def write_crossval(out: Path, results: dict, settings: dict) -> str:
@@ -90,10 +100,13 @@ def write_crossval(out: Path, results: dict, settings: dict) -> str:
     from . import viz
 
     title = "Leave-one-training-drive-out validation" if settings.get("validate") else "Leave-one-drive-out"
+    n, seed = int(settings.get("members", 1)), settings["seed"]
+    who = (f"seed {seed}" if n == 1 else f"{n} networks side by side, seeds {seed}-{seed + n - 1}")
+    scored = "`last.pt`" if n == 1 else f"the {n} networks' `last.pt` as one (depths averaged)"
     L = [f"# {title} on {settings['data_label']}", "",
-         f"Each fold trains on the other stereo drives ({settings['budget_label']}, seed {settings['seed']}, the "
+         f"Each fold trains on the other stereo drives ({settings['budget_label']}, {who}, the "
          f"last {settings['holdout_frames']} frames of each training drive held out for validation) and scores "
-         f"`last.pt` on the drive it left out and on {', '.join(settings['extra']) or 'no extra drive'} (never trained "
+         f"{scored} on the drive it left out and on {', '.join(settings['extra']) or 'no extra drive'} (never trained "
          f"on); flip post-processing `{settings['post_process']}`, Garg crop, depth in [1e-3, 80] m.", "",
          "```", settings["command"], "```", "",
          "| fold: test drive | trained on | scored on | reference | frames | Abs Rel metric | Abs Rel median-scaled | "
@@ -133,7 +146,7 @@ def run_crossval(out_dir: str | None = None, data: str = "auto", config: str | N
                  overrides: list[str] | None = None, budget_minutes: float | None = None,
                  drives: list[str] | None = None, extra: list[str] | None = None,
                  post_process: str = DEFAULT_POST_PROCESS, command: str | None = None, overwrite: bool = False,
-                 validate: bool = False) -> dict:
+                 validate: bool = False, members: int | None = None) -> dict:
     """Train and score every fold in ``out_dir`` (default ``runs/crossval``); returns ``{test drive: result}``.
     A rerun resumes; ``overwrite`` deletes the previous run first (:func:`vdepth.runs.start_run_folder`).
 
@@ -141,7 +154,8 @@ def run_crossval(out_dir: str | None = None, data: str = "auto", config: str | N
     drives with a right camera); ``extra``: drives scored by every fold and never trained on (default:
     the preset's evaluation drives without a right camera). ``validate``: rotate the preset's training drives
     only (``data.train_drives``) and score no extra drive, so that no evaluation drive is trained on,
-    scored or chosen by."""
+    scored or chosen by. ``members``: networks per fold, trained side by side and scored as one
+    (:mod:`vdepth.members`; default one network, whatever ``runtime.members`` says)."""
     from .data.kitti import find_drives
 
     if post_process not in POST_PROCESS_MODES:
@@ -173,9 +187,11 @@ def run_crossval(out_dir: str | None = None, data: str = "auto", config: str | N
         raise JobError(f"--drives: {no_right} have no right camera (image_03): a fold cannot train on them")
     if set(drives) & set(extra):
         raise JobError(f"--extra: {sorted(set(drives) & set(extra))} are also rotated drives (--drives)")
+    if members is not None and int(members) < 1:
+        raise JobError(f"--members: expected at least 1 network per fold, got {members}")
     settings = {"command": command or "vdepth crossval", "kind": kind, "config_path": str(config_path),
                 "overrides": list(overrides or []), "drives": drives, "extra": extra, "post_process": post_process,
-                "validate": bool(validate),
+                "validate": bool(validate), "members": int(members or 1),
                 "seed": base.runtime.seed, "budget_s": base.optim.time_budget_s, "max_steps": base.optim.max_steps,
                 "holdout_frames": base.data.holdout_frames,
                 "budget_label": budget_label(base.optim) + " of training per fold",
@@ -184,7 +200,7 @@ def run_crossval(out_dir: str | None = None, data: str = "auto", config: str | N
     fold_cfgs = {}
     for test, train in folds(drives):
         sets = list(overrides or []) + [f"data.train_drives={json.dumps(train)}", f"data.eval_drives={json.dumps([test, *extra])}",
-                                        "data.val_drives=[]"]
+                                        "data.val_drives=[]"] + ([f"runtime.members={int(members)}"] if members else [])
         fold_cfgs[test] = (train, load_job_config(config_path, kind, sets, out / f"test_{test}", budget_minutes))
     start_run_folder(out, [cfg for _, cfg in fold_cfgs.values()], overwrite)  # after every check
     out.mkdir(parents=True, exist_ok=True)
@@ -200,7 +216,7 @@ def run_crossval(out_dir: str | None = None, data: str = "auto", config: str | N
                 results[test] = saved["result"]
                 continue
         _log(f"fold {test}: training on {train} ({settings['budget_label']}) and scoring ...")
-        results[test] = json.loads(json.dumps(_run_fold(cfg, test, train, extra, post_process), default=str))
+        results[test] = json.loads(json.dumps(_run_fold(cfg, test, train, extra, post_process, members), default=str))
         write_json_atomic({"key": key, "result": results[test]}, path)
         write_crossval(out, results, settings)
     write_crossval(out, results, settings)
@@ -223,6 +239,9 @@ def add_cli_arguments(parser: argparse.ArgumentParser) -> None:
                         help="stereo drives to rotate (default: the preset's training drives and its evaluation drives with a right camera)")
     parser.add_argument("--extra", nargs="*", default=None,
                         help="drives every fold scores and none trains on (default: the preset's evaluation drives without a right camera)")
+    parser.add_argument("--members", type=int, default=None, metavar="N",
+                        help="networks per fold, trained side by side (seeds runtime.seed ..) and scored as one, as "
+                             "vdepth demo does (default: one network per fold, whatever runtime.members says)")
     parser.add_argument("--validate", action="store_true",
                         help="rotate the preset's training drives only and score no evaluation drive: a validation "
                              "on a road left out of training, for choosing settings")
@@ -240,7 +259,7 @@ def run_cli(args: argparse.Namespace) -> int:
         results = run_crossval(args.out, data=args.data, config=args.config, overrides=overrides,
                                budget_minutes=args.budget_minutes, drives=args.drives, extra=args.extra,
                                post_process=args.post_process, command=command_line(), overwrite=args.overwrite,
-                               validate=args.validate)
+                               validate=args.validate, members=args.members)
     except (Interrupted, KeyboardInterrupt) as e:
         print(f"vdepth crossval: interrupted ({e or 'KeyboardInterrupt'}); run the same command again to resume",
               file=sys.stderr)
