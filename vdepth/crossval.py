@@ -76,20 +76,20 @@ def _score_drive(cfg, net, name: str, post_process: str) -> dict:
 
 
 def _run_fold(cfg, test: str, train: list[str], extra: list[str], post_process: str, members: int | None) -> dict:
-    from .checkpoint import load_depth_net
+    from .checkpoint import checkpoint_label, load_depth_net
     from .members import train_members
 
     assert test not in train and not set(extra) & set(train)
     t0 = time.time()
     recs = [train_within_budget(cfg)] if members is None else train_members(cfg)
     lasts = [r["checkpoints"]["last"] for r in recs]
-    net, _ = load_depth_net(lasts if len(lasts) > 1 else lasts[0])
+    net, _ = load_depth_net(lasts)
     net.eval()
     scores = {n: _score_drive(cfg, net, n, post_process) for n in [test, *extra]}
     rec = recs[0]
     out = {"test_drive": test, "train_drives": train, "extra_drives": extra, "scores": scores,
            "steps": rec["step"], "status": rec["status"], "train_seconds": rec["train_seconds"],
-           "checkpoint": lasts[0] if len(lasts) == 1 else lasts, "seconds": time.time() - t0}
+           "checkpoint": checkpoint_label(lasts), "seconds": time.time() - t0}
     if len(recs) > 1:
         out["member_steps"] = [r["step"] for r in recs]
     return out
