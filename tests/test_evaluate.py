@@ -563,6 +563,18 @@ def test_cli_writes_json(tmp_path, capsys):
     assert res["settings"]["n_frames"] == 3 and res["settings"]["height"] == 16
     assert set(res["mean"]) == {"metric", "median_scaled", "constant_gt_median"}
     assert res["pose"]["n"] == 1 and res["pose"]["mean"] > 0
+    assert res["pose"]["consensus"]["automask"] is False  # vdepth.pose_scale.DEFAULT_AUTOMASK
+    # snippets from the second frame on, one starting at every frame: frames 1-5 only (6 frames)
+    for start, n in ((0, 2), (1, 1)):
+        rc = cli.main(["evaluate", "--checkpoint", str(ckpt), "--data", str(tmp_path / "world"), "--max-frames", "3",
+                       "--device", "cpu", "--pose", "--pose-from", str(start), "--pose-stride", "1",
+                       "--consensus-mask", "auto", "--out", str(out)])
+        pose = json.loads(out.read_text())["pose"]
+        assert rc == 0 and pose["n"] == n and pose["consensus"]["automask"] is True
+    assert "depth consensus, auto-masked" in capsys.readouterr().out
+    for option, value in (("--pose-from", "-1"), ("--pose-stride", "0")):
+        rc = cli.main(["evaluate", "--checkpoint", str(ckpt), "--data", str(tmp_path / "world"), "--pose", option, value])
+        assert rc == 2 and option in capsys.readouterr().err
     rc = cli.main(["evaluate", "--checkpoint", str(tmp_path / "missing.pt"), "--data", str(tmp_path / "world")])
     assert rc == 2
     rc = cli.main(["evaluate", "--checkpoint", str(ckpt), "--data", str(tmp_path / "world"), "--drives", "nope"])

@@ -7,7 +7,8 @@ import torch
 import torch.nn.functional as F
 
 from vdepth.geometry import pose_vec2mat
-from vdepth.pose_scale import DEFAULT_SCALES, FLAT_ATOL, consensus_scale, rescale_translations, snippet_reconstruction_error
+from vdepth.pose_scale import (DEFAULT_SCALES, FLAT_ATOL, _best_neighbour_errors, consensus_scale, moving_with_camera_mask,
+                               rescale_translations, snippet_reconstruction_error)
 
 H, W, FOCAL_PX, DEPTH_M, STEP_M = 24, 48, 40.0, 8.0, 0.6  # a plane 8 m ahead; the camera slides 0.6 m right per frame
 SHIFT_PX = FOCAL_PX * STEP_M / DEPTH_M  # 3 px: the scene moves left by this much per frame
@@ -59,6 +60,43 @@ def test_a_scene_that_cannot_tell_keeps_the_networks_scale():
     still = T.clone()
     still[:, :3, 3] = 0.0
     assert consensus_scale(frames, depth, still, K)[0] == 1.0
+
+
+def _with_a_patch_that_moves_with_the_camera(frames: torch.Tensor, seed: int = 5) -> torch.Tensor:
+    """The snippet with the middle half of every frame covered by one texture at one place: a car
+    driving ahead at the camera's speed, which the unwarped neighbour reconstructs exactly."""
+    g = torch.Generator().manual_seed(seed)
+    patch = F.interpolate(torch.rand(1, 3, 4, 6, generator=g), size=(H, W // 2), mode="bicubic", align_corners=False)[0]
+    out = frames.clone()
+    out[:, :, :, W // 4: W // 4 + W // 2] = patch
+    return out
+
+
+def test_the_auto_mask_leaves_out_what_moves_with_the_camera():
+    """Half the image moving with the camera pulls the plain consensus towards standing still; the
+    auto-mask leaves those pixels out and the factor is the true one again."""
+    frames, depth, K, T = _sliding_snippet(seed=2)
+    moving = _with_a_patch_that_moves_with_the_camera(frames)
+    plain = consensus_scale(moving, depth, T, K, automask=False)[0]
+    masked = consensus_scale(moving, depth, T, K, automask=True)[0]
+    assert plain < 0.9  # biased by the patch
+    assert masked == pytest.approx(1.0, rel=0.02)
+    keep = moving_with_camera_mask(moving, [_best_neighbour_errors(moving, depth, T, K, s, 0.85) for s in DEFAULT_SCALES])
+    assert keep.shape == (3, H, W) and keep.dtype == torch.bool
+    patch_cols = slice(W // 4 + 1, W // 4 + W // 2 - 1)  # SSIM's 3x3 window blurs one column at each edge
+    assert not keep[:, :, patch_cols].any()  # the patch is out
+    assert keep[:, :, 4:W // 4 - 1].float().mean() > 0.9  # the sliding background, away from the image edge, is in
+    # on the scene without the patch the mask changes nothing that matters
+    assert consensus_scale(frames, depth, rescale_translations(T, 0.7), K, automask=True)[0] == pytest.approx(1 / 0.7, rel=0.02)
+
+
+def test_the_auto_mask_on_a_camera_standing_still_keeps_the_networks_scale():
+    """Every pixel moves with a camera that stands still: the mask leaves none, and the factor is 1."""
+    frames, depth, K, T = _sliding_snippet()
+    still = T.clone()
+    still[:, :3, 3] = 0.0
+    factor, errors = consensus_scale(frames[:1].expand_as(frames).contiguous(), depth, still, K, automask=True)
+    assert factor == 1.0 and not np.isfinite(errors).any()
 
 
 def test_rescaled_trajectory_is_the_chain_of_rescaled_motions():

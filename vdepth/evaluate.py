@@ -282,6 +282,16 @@ def add_cli_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--pose-frame-step", type=int, default=1, metavar="N",
                         help="with --pose: the frames of a snippet are N apart (2: twice the motion per frame pair; "
                              "a pose network that learned one speed shows a scale ratio near N)")
+    parser.add_argument("--pose-from", type=int, default=0, metavar="I",
+                        help="with --pose: snippets start at the drive's I-th frame (0-based) or later, e.g. 39 for the "
+                             "held-out end of drive 0009 in the KITTI preset")
+    parser.add_argument("--pose-stride", type=int, default=None, metavar="N",
+                        help="with --pose: a snippet starts every N frames (default: its length, so they do not "
+                             "overlap; 1: every frame, as the demo scores the held-out frames)")
+    parser.add_argument("--consensus-mask", choices=["none", "auto"], default=None,
+                        help="with --pose: the depth consensus scores every pixel (none) or leaves out those that move "
+                             "with the camera (auto: monodepth2's auto-mask, vdepth.pose_scale.moving_with_camera_mask); "
+                             "default: vdepth.pose_scale.DEFAULT_AUTOMASK")
     parser.add_argument("--reference", choices=["gt", "sgbm"], default="gt",
                         help="gt (default): LiDAR or exact depth; sgbm: OpenCV's semi-global matching on the full-size "
                              "stereo pair of drives with a right camera (a classical reference, not ground truth), "
@@ -303,6 +313,10 @@ def _check_cli_values(args: argparse.Namespace) -> None:
         raise InputError(f"--max-frames: expected an integer >= 1, got {args.max_frames}")
     if args.pose_frame_step < 1:
         raise InputError(f"--pose-frame-step: expected an integer >= 1 (frames apart), got {args.pose_frame_step}")
+    if args.pose_from < 0:
+        raise InputError(f"--pose-from: expected a frame index >= 0, got {args.pose_from}")
+    if args.pose_stride is not None and args.pose_stride < 1:
+        raise InputError(f"--pose-stride: expected an integer >= 1 (frames between snippet starts), got {args.pose_stride}")
     for option, path in (("--out", args.out), ("--figure", args.figure)):  # checked before minutes of evaluation
         if path is None:
             continue
@@ -388,16 +402,16 @@ def run_cli(args: argparse.Namespace) -> int:
     print(format_drive_tables(result["by_drive"], result["mean"]))
     if pose_net is not None:
         pose_net = pose_net.to(next(net.parameters()).device)
-        step = args.pose_frame_step
+        snippets = dict(snippet_length=5, max_snippets=args.max_frames, frame_step=args.pose_frame_step,
+                        first_frame=args.pose_from, stride=args.pose_stride, depth_net=net,
+                        automask=None if args.consensus_mask is None else args.consensus_mask == "auto")
         result["pose_by_drive"] = evaluate_pose_by_drive(pose_net, args.data, drives=args.drives, height=int(height),
-                                                         width=int(width), snippet_length=5, max_snippets=args.max_frames,
-                                                         frame_step=step, depth_net=net)
+                                                         width=int(width), **snippets)
         for name, p in result["pose_by_drive"].items():
             print("pose " + pose_line(name, p))
         if len(result["pose_by_drive"]) > 1:
             result["pose"] = evaluate_pose(pose_net, args.data, drives=list(result["pose_by_drive"]), height=int(height),
-                                           width=int(width), snippet_length=5, max_snippets=args.max_frames,
-                                           frame_step=step, depth_net=net)
+                                           width=int(width), **snippets)
             print("pose, pooled (extra line): " + pose_line("all", result["pose"]))
         else:
             result["pose"] = next(iter(result["pose_by_drive"].values()))

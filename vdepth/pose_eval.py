@@ -36,7 +36,8 @@ def read_poses(path) -> np.ndarray:
 
 def evaluate_pose(pose_net: torch.nn.Module, root, drives: Sequence[str] | None = None, *, height: int, width: int,
                   snippet_length: int = 5, stride: int | None = None, max_snippets: int | None = None,
-                  frame_step: int = 1, first_frame: int = 0, depth_net: torch.nn.Module | None = None) -> dict:
+                  frame_step: int = 1, first_frame: int = 0, depth_net: torch.nn.Module | None = None,
+                  automask: bool | None = None) -> dict:
     """ATE (:func:`mean_pose_ate`: scale-aligned, unscaled and the scale ratio) of a pose network on
     ``snippet_length``-frame snippets of drives with ground-truth poses
     (:func:`vdepth.data.poses.drive_poses`: the synthetic world's ``poses_02.txt``, KITTI odometry
@@ -47,12 +48,15 @@ def evaluate_pose(pose_net: torch.nn.Module, root, drives: Sequence[str] | None 
     With a ``depth_net`` also ``consensus``: the unscaled ATE (``mean_unscaled``, ``std_unscaled``,
     ``per_snippet_unscaled``) and ``scale_ratio`` after each snippet's translations are multiplied by
     its depth-consensus factor (:func:`vdepth.pose_scale.consensus_scale`, the snippet's metric depth at
-    ``height x width`` with each drive's own calibration), and those factors (``factor``: a summary).
+    ``height x width`` with each drive's own calibration), and those factors (``factor``: a summary);
+    ``automask`` (None: :data:`vdepth.pose_scale.DEFAULT_AUTOMASK`) leaves out of it the pixels that move
+    with the camera (:func:`vdepth.pose_scale.moving_with_camera_mask`), and the result says which
+    (``consensus["automask"]``).
     """
     from .data import kitti
     from .data.poses import drive_poses, pose_source
     from .nets import disparity_to_depth_m
-    from .pose_scale import consensus_scale, rescale_translations
+    from .pose_scale import DEFAULT_AUTOMASK, consensus_scale, rescale_translations
 
     found = kitti.find_drives(root)
     chosen = [d for d in found if pose_source(d) is not None and (drives is None or d.name in drives)]
@@ -63,6 +67,7 @@ def evaluate_pose(pose_net: torch.nn.Module, root, drives: Sequence[str] | None 
     if int(frame_step) < 1 or int(first_frame) < 0:
         raise DataError(f"evaluate_pose: frame_step must be >= 1 and first_frame >= 0, got {frame_step}, {first_frame}")
     stride = stride or snippet_length
+    automask = DEFAULT_AUTOMASK if automask is None else bool(automask)
     span = (snippet_length - 1) * frame_step
     preds, gts, rescaled, factors = [], [], [], []
     for d in chosen:
@@ -79,7 +84,7 @@ def evaluate_pose(pose_net: torch.nn.Module, root, drives: Sequence[str] | None 
                 disp = predict_disparity(depth_net, imgs.to(*net_device_dtype(depth_net)))
                 depth_m = disparity_to_depth_m(disp, camera.focal_px, camera.baseline_m).to(imgs)
                 K = torch.as_tensor(camera.K, dtype=imgs.dtype, device=imgs.device)
-                factor, _ = consensus_scale(imgs, depth_m, trajectory.to(imgs.device), K)
+                factor, _ = consensus_scale(imgs, depth_m, trajectory.to(imgs.device), K, automask=automask)
                 factors.append(factor)
                 rescaled.append(rescale_translations(trajectory, factor).cpu().numpy())
             if max_snippets is not None and len(preds) >= max_snippets:
@@ -94,6 +99,7 @@ def evaluate_pose(pose_net: torch.nn.Module, root, drives: Sequence[str] | None 
         after = mean_pose_ate(rescaled, gts)
         out["consensus"] = {k: after[k] for k in ("mean_unscaled", "std_unscaled", "per_snippet_unscaled", "scale_ratio")}
         out["consensus"]["factor"] = summary(factors)
+        out["consensus"]["automask"] = automask
     out["drives"] = [d.name for d in chosen]
     out["pose_sources"] = {d.name: pose_source(d) for d in chosen}
     out["snippet_length"] = snippet_length
@@ -118,6 +124,7 @@ def pose_line(name: str, p: dict) -> str:
             f"scale-aligned {p['mean']:.4f} +- {p['std']:.4f} m, unscaled {p['mean_unscaled']:.4f} "
             f"+- {p['std_unscaled']:.4f} m, scale ratio {p['scale_ratio']['median']:.3f} (1.0 = metric)")
     if c := p.get("consensus"):
-        line += (f"; depth consensus (factor {c['factor']['median']:.3f}): unscaled {c['mean_unscaled']:.4f} "
+        masked = ", auto-masked" if c.get("automask") else ""
+        line += (f"; depth consensus{masked} (factor {c['factor']['median']:.3f}): unscaled {c['mean_unscaled']:.4f} "
                  f"+- {c['std_unscaled']:.4f} m, scale ratio {c['scale_ratio']['median']:.3f}")
     return line
