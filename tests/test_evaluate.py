@@ -572,7 +572,12 @@ def test_cli_writes_json(tmp_path, capsys):
         pose = json.loads(out.read_text())["pose"]
         assert rc == 0 and pose["n"] == n and pose["consensus"]["automask"] is True
     assert "depth consensus, auto-masked" in capsys.readouterr().out
-    for option, value in (("--pose-from", "-1"), ("--pose-stride", "0")):
+    rc = cli.main(["evaluate", "--checkpoint", str(ckpt), "--data", str(tmp_path / "world"), "--max-frames", "3",
+                   "--device", "cpu", "--pose", "--consensus-max-depth", "30", "--out", str(out)])
+    assert rc == 0 and json.loads(out.read_text())["pose"]["consensus"]["max_depth_m"] == 30.0
+    assert "pixels nearer than 30 m" in capsys.readouterr().out
+    for option, value in (("--pose-from", "-1"), ("--pose-stride", "0"), ("--consensus-max-depth", "-5"),
+                          ("--consensus-max-depth", "far")):
         rc = cli.main(["evaluate", "--checkpoint", str(ckpt), "--data", str(tmp_path / "world"), "--pose", option, value])
         assert rc == 2 and option in capsys.readouterr().err
     rc = cli.main(["evaluate", "--checkpoint", str(tmp_path / "missing.pt"), "--data", str(tmp_path / "world")])

@@ -99,6 +99,23 @@ def test_the_auto_mask_on_a_camera_standing_still_keeps_the_networks_scale():
     assert factor == 1.0 and not np.isfinite(errors).any()
 
 
+def test_max_depth_leaves_out_the_far_pixels():
+    """Half the image said twice as far as it is pulls the factor up (a pixel that seems further must
+    move further); scoring only the pixels said nearer than 12 m leaves that half out."""
+    frames, depth, K, T = _sliding_snippet(seed=4)
+    wrong = depth.clone()
+    wrong[..., W // 2:] = 2 * DEPTH_M
+    plain = consensus_scale(frames, wrong, T, K)[0]
+    near = consensus_scale(frames, wrong, T, K, max_depth_m=12.0)[0]
+    assert plain > 1.1
+    assert near == pytest.approx(1.0, rel=0.02)
+    # every pixel at or beyond the limit: nothing is scored, and the factor is the network's
+    factor, errors = consensus_scale(frames, depth, rescale_translations(T, 0.7), K, max_depth_m=DEPTH_M)
+    assert factor == 1.0 and not np.isfinite(errors).any()
+    with pytest.raises(ValueError, match="max_depth_m"):
+        consensus_scale(frames, depth, T, K, max_depth_m=0.0)
+
+
 def test_rescaled_trajectory_is_the_chain_of_rescaled_motions():
     g = torch.Generator().manual_seed(1)
     motions = pose_vec2mat(0.3 * torch.randn(4, 6, generator=g, dtype=torch.float64))  # T_i_{i+1}

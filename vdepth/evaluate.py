@@ -292,6 +292,9 @@ def add_cli_arguments(parser: argparse.ArgumentParser) -> None:
                         help="with --pose: the depth consensus scores every pixel (none) or leaves out those that move "
                              "with the camera (auto: monodepth2's auto-mask, vdepth.pose_scale.moving_with_camera_mask); "
                              "default: vdepth.pose_scale.DEFAULT_AUTOMASK")
+    parser.add_argument("--consensus-max-depth", default=None, metavar="M",
+                        help="with --pose: the depth consensus scores only the pixels whose predicted depth is below M "
+                             "metres ('none': every pixel; default: vdepth.pose_scale.DEFAULT_MAX_DEPTH_M)")
     parser.add_argument("--reference", choices=["gt", "sgbm"], default="gt",
                         help="gt (default): LiDAR or exact depth; sgbm: OpenCV's semi-global matching on the full-size "
                              "stereo pair of drives with a right camera (a classical reference, not ground truth), "
@@ -300,6 +303,24 @@ def add_cli_arguments(parser: argparse.ArgumentParser) -> None:
                         help="with --reference sgbm: frame numbers to score, inclusive (default: all), e.g. 92-107")
     parser.add_argument("--device", default=None, help="torch device (default: cuda if available, else cpu)")
     parser.add_argument("--out", default=None, help="write the results as JSON here")
+
+
+def _consensus_max_depth(value: str | None) -> float | None | str:
+    """``--consensus-max-depth`` as :func:`vdepth.pose_eval.evaluate_pose` takes it: metres, None for
+    ``none`` (every pixel), ``"default"`` when not given; anything else an :class:`~vdepth.errors.InputError`."""
+    from .errors import InputError
+
+    if value is None:
+        return "default"
+    if value == "none":
+        return None
+    try:
+        metres = float(value)
+    except ValueError:
+        metres = float("nan")
+    if not 0 < metres < float("inf"):
+        raise InputError(f"--consensus-max-depth: expected a positive number of metres or 'none', got {value!r}")
+    return metres
 
 
 def _check_cli_values(args: argparse.Namespace) -> None:
@@ -315,6 +336,7 @@ def _check_cli_values(args: argparse.Namespace) -> None:
         raise InputError(f"--pose-frame-step: expected an integer >= 1 (frames apart), got {args.pose_frame_step}")
     if args.pose_from < 0:
         raise InputError(f"--pose-from: expected a frame index >= 0, got {args.pose_from}")
+    _consensus_max_depth(args.consensus_max_depth)
     if args.pose_stride is not None and args.pose_stride < 1:
         raise InputError(f"--pose-stride: expected an integer >= 1 (frames between snippet starts), got {args.pose_stride}")
     for option, path in (("--out", args.out), ("--figure", args.figure)):  # checked before minutes of evaluation
@@ -404,7 +426,8 @@ def run_cli(args: argparse.Namespace) -> int:
         pose_net = pose_net.to(next(net.parameters()).device)
         snippets = dict(snippet_length=5, max_snippets=args.max_frames, frame_step=args.pose_frame_step,
                         first_frame=args.pose_from, stride=args.pose_stride, depth_net=net,
-                        automask=None if args.consensus_mask is None else args.consensus_mask == "auto")
+                        automask=None if args.consensus_mask is None else args.consensus_mask == "auto",
+                        max_depth_m=_consensus_max_depth(args.consensus_max_depth))
         result["pose_by_drive"] = evaluate_pose_by_drive(pose_net, args.data, drives=args.drives, height=int(height),
                                                          width=int(width), **snippets)
         for name, p in result["pose_by_drive"].items():

@@ -37,7 +37,7 @@ def read_poses(path) -> np.ndarray:
 def evaluate_pose(pose_net: torch.nn.Module, root, drives: Sequence[str] | None = None, *, height: int, width: int,
                   snippet_length: int = 5, stride: int | None = None, max_snippets: int | None = None,
                   frame_step: int = 1, first_frame: int = 0, depth_net: torch.nn.Module | None = None,
-                  automask: bool | None = None) -> dict:
+                  automask: bool | None = None, max_depth_m: float | None | str = "default") -> dict:
     """ATE (:func:`mean_pose_ate`: scale-aligned, unscaled and the scale ratio) of a pose network on
     ``snippet_length``-frame snippets of drives with ground-truth poses
     (:func:`vdepth.data.poses.drive_poses`: the synthetic world's ``poses_02.txt``, KITTI odometry
@@ -50,13 +50,14 @@ def evaluate_pose(pose_net: torch.nn.Module, root, drives: Sequence[str] | None 
     its depth-consensus factor (:func:`vdepth.pose_scale.consensus_scale`, the snippet's metric depth at
     ``height x width`` with each drive's own calibration), and those factors (``factor``: a summary);
     ``automask`` (None: :data:`vdepth.pose_scale.DEFAULT_AUTOMASK`) leaves out of it the pixels that move
-    with the camera (:func:`vdepth.pose_scale.moving_with_camera_mask`), and the result says which
-    (``consensus["automask"]``).
+    with the camera (:func:`vdepth.pose_scale.moving_with_camera_mask`), ``max_depth_m`` (``"default"``:
+    :data:`vdepth.pose_scale.DEFAULT_MAX_DEPTH_M`; None: no limit) those whose depth is not below it, and
+    the result says which (``consensus["automask"]``, ``consensus["max_depth_m"]``).
     """
     from .data import kitti
     from .data.poses import drive_poses, pose_source
     from .nets import disparity_to_depth_m
-    from .pose_scale import DEFAULT_AUTOMASK, consensus_scale, rescale_translations
+    from .pose_scale import DEFAULT_AUTOMASK, DEFAULT_MAX_DEPTH_M, consensus_scale, rescale_translations
 
     found = kitti.find_drives(root)
     chosen = [d for d in found if pose_source(d) is not None and (drives is None or d.name in drives)]
@@ -68,6 +69,7 @@ def evaluate_pose(pose_net: torch.nn.Module, root, drives: Sequence[str] | None 
         raise DataError(f"evaluate_pose: frame_step must be >= 1 and first_frame >= 0, got {frame_step}, {first_frame}")
     stride = stride or snippet_length
     automask = DEFAULT_AUTOMASK if automask is None else bool(automask)
+    max_depth_m = DEFAULT_MAX_DEPTH_M if max_depth_m == "default" else max_depth_m
     span = (snippet_length - 1) * frame_step
     preds, gts, rescaled, factors = [], [], [], []
     for d in chosen:
@@ -84,7 +86,8 @@ def evaluate_pose(pose_net: torch.nn.Module, root, drives: Sequence[str] | None 
                 disp = predict_disparity(depth_net, imgs.to(*net_device_dtype(depth_net)))
                 depth_m = disparity_to_depth_m(disp, camera.focal_px, camera.baseline_m).to(imgs)
                 K = torch.as_tensor(camera.K, dtype=imgs.dtype, device=imgs.device)
-                factor, _ = consensus_scale(imgs, depth_m, trajectory.to(imgs.device), K, automask=automask)
+                factor, _ = consensus_scale(imgs, depth_m, trajectory.to(imgs.device), K, automask=automask,
+                                            max_depth_m=max_depth_m)
                 factors.append(factor)
                 rescaled.append(rescale_translations(trajectory, factor).cpu().numpy())
             if max_snippets is not None and len(preds) >= max_snippets:
@@ -100,6 +103,7 @@ def evaluate_pose(pose_net: torch.nn.Module, root, drives: Sequence[str] | None 
         out["consensus"] = {k: after[k] for k in ("mean_unscaled", "std_unscaled", "per_snippet_unscaled", "scale_ratio")}
         out["consensus"]["factor"] = summary(factors)
         out["consensus"]["automask"] = automask
+        out["consensus"]["max_depth_m"] = max_depth_m
     out["drives"] = [d.name for d in chosen]
     out["pose_sources"] = {d.name: pose_source(d) for d in chosen}
     out["snippet_length"] = snippet_length
@@ -124,7 +128,8 @@ def pose_line(name: str, p: dict) -> str:
             f"scale-aligned {p['mean']:.4f} +- {p['std']:.4f} m, unscaled {p['mean_unscaled']:.4f} "
             f"+- {p['std_unscaled']:.4f} m, scale ratio {p['scale_ratio']['median']:.3f} (1.0 = metric)")
     if c := p.get("consensus"):
-        masked = ", auto-masked" if c.get("automask") else ""
+        masked = (", auto-masked" if c.get("automask") else "") + \
+            (f", pixels nearer than {c['max_depth_m']:g} m" if c.get("max_depth_m") is not None else "")
         line += (f"; depth consensus{masked} (factor {c['factor']['median']:.3f}): unscaled {c['mean_unscaled']:.4f} "
                  f"+- {c['std_unscaled']:.4f} m, scale ratio {c['scale_ratio']['median']:.3f}")
     return line

@@ -26,7 +26,7 @@ from .geometry import check_shape, invert_pose
 from .losses import photometric_error
 from .warp import inverse_warp
 
-__all__ = ["DEFAULT_SCALES", "SSIM_WEIGHT", "DEFAULT_AUTOMASK", "FLAT_RTOL", "FLAT_ATOL", "snippet_reconstruction_error",
+__all__ = ["DEFAULT_SCALES", "SSIM_WEIGHT", "DEFAULT_AUTOMASK", "DEFAULT_MAX_DEPTH_M", "FLAT_RTOL", "FLAT_ATOL", "snippet_reconstruction_error",
            "moving_with_camera_mask", "consensus_scale", "rescale_translations"]
 
 #: candidate factors: 0.5x to 2x, log-spaced 2.5% apart (a parabola refines the best one)
@@ -34,6 +34,8 @@ DEFAULT_SCALES = tuple(float(s) for s in np.exp(np.linspace(np.log(0.5), np.log(
 SSIM_WEIGHT = 0.85  #: the photometric error's SSIM share (eq. 8; monodepth's 0.85)
 #: leave out the pixels that move with the camera (:func:`moving_with_camera_mask`); see docs/results.md
 DEFAULT_AUTOMASK = False
+#: score only the pixels whose metric depth is below this (metres; None: every pixel); see docs/results.md
+DEFAULT_MAX_DEPTH_M: float | None = None
 
 
 def rescale_translations(T: torch.Tensor, scale: float) -> torch.Tensor:
@@ -125,14 +127,16 @@ FLAT_RTOL, FLAT_ATOL = 1e-3, 1e-4
 @torch.no_grad()
 def consensus_scale(frames: torch.Tensor, depth_m: torch.Tensor, T_0_i: torch.Tensor, K: torch.Tensor,
                     scales=DEFAULT_SCALES, ssim_weight: float = SSIM_WEIGHT,
-                    automask: bool = DEFAULT_AUTOMASK) -> tuple[float, np.ndarray]:
+                    automask: bool = DEFAULT_AUTOMASK,
+                    max_depth_m: float | None = DEFAULT_MAX_DEPTH_M) -> tuple[float, np.ndarray]:
     """The translation factor whose reconstruction (:func:`snippet_reconstruction_error`) fits best:
     the minimum over ``scales``, refined by a parabola through it and its neighbours in log-scale.
     Where the errors are flat (within ``FLAT_RTOL`` / ``FLAT_ATOL``: a textureless scene, a camera standing still)
     or smallest at either end of ``scales`` (the images do not place the scale inside the range), the
     factor is 1: the network's own scale. ``automask``: the pixels that move with the camera
-    (:func:`moving_with_camera_mask`) are left out of every candidate's error; where that leaves none,
-    the factor is 1. Returns ``(scale, errors)``, ``errors`` one per candidate in ascending order of
+    (:func:`moving_with_camera_mask`) are left out of every candidate's error; ``max_depth_m``: so are
+    the pixels whose depth is not below it (far pixels barely move with the factor, and they are where
+    a network's depth is worst); where that leaves none, the factor is 1. Returns ``(scale, errors)``, ``errors`` one per candidate in ascending order of
     ``scales``."""
     scales = np.sort(np.asarray(scales, dtype=np.float64))
     if scales.ndim != 1 or scales.size == 0 or not np.all(scales > 0):
@@ -141,9 +145,14 @@ def consensus_scale(frames: torch.Tensor, depth_m: torch.Tensor, T_0_i: torch.Te
     best_by_scale = [_best_neighbour_errors(frames, depth_m, T_0_i, K, float(s), ssim_weight) for s in scales]
     if not any(torch.isfinite(b).any() for b in best_by_scale):
         raise ValueError("consensus_scale: no pixel of any inner frame is seen by a neighbour at any scale")
+    if max_depth_m is not None and not max_depth_m > 0:
+        raise ValueError(f"consensus_scale: max_depth_m must be a positive number of metres or None, got {max_depth_m}")
     keep = moving_with_camera_mask(frames, best_by_scale, ssim_weight) if automask else None
+    if max_depth_m is not None:
+        near = depth_m[1:-1, 0] < float(max_depth_m)  # the inner (target) frames' own depth
+        keep = near if keep is None else keep & near
     errors = np.array([_mean_error(b, keep) for b in best_by_scale])
-    if not np.isfinite(errors).any():  # the auto-mask left no pixel: everything moves with the camera
+    if not np.isfinite(errors).any():  # the masks left no pixel: everything far, or moving with the camera
         return 1.0, errors
     finite = errors[np.isfinite(errors)]
     if finite.max() - finite.min() <= max(FLAT_RTOL * abs(float(finite.min())), FLAT_ATOL):
