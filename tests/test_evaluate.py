@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 import torch
 import torch.nn as nn
+import torch.nn.functional as F
 
 from vdepth import evaluate as E
 from vdepth.errors import DataError
@@ -341,6 +342,63 @@ def test_evaluate_drives_metric_depth_is_exact_with_an_oracle(tmp_path):
     json.dumps({k: v for k, v in res.items() if k != "examples"})  # JSON-ready
 
 
+def _row_ramp_world(root: Path, n_frames: int = 2) -> np.ndarray:
+    """One drive whose grey level grows down the image, row by row (so OracleNet reads each row's exact
+    depth from it), with that exact depth as ground truth. Returns the per-row disparity OracleNet gives."""
+    date = "2011_01_01"
+    _write_calib(root / date)
+    levels = 40.0 + 4.0 * np.arange(GT_H)
+    image = np.repeat(levels[:, None, None], GT_W, axis=1).repeat(3, axis=2).astype(np.uint8)
+    depth = np.repeat((FX * BASELINE / (oracle_disp(levels) * GT_W))[:, None], GT_W, axis=1).astype(np.float32)
+    d = root / date / f"{date}_drive_0001_sync"
+    for i in range(n_frames):
+        for cam in ("02", "03"):
+            p = d / f"image_{cam}" / "data" / f"{i:010d}.png"
+            p.parent.mkdir(parents=True, exist_ok=True)
+            cv2.imwrite(str(p), image)
+        (d / "depth_02" / "data").mkdir(parents=True, exist_ok=True)
+        np.save(d / "depth_02" / "data" / f"{i:010d}.npy", depth)
+    return oracle_disp(levels)
+
+
+class RowPriorNet(nn.Module):
+    """Disparity from the row alone, whatever the image shows: the ground-plane cue at its purest."""
+
+    def __init__(self, disp_by_row: np.ndarray):
+        super().__init__()
+        self.register_buffer("disp_by_row", torch.as_tensor(disp_by_row, dtype=torch.float32).view(1, 1, -1, 1))
+
+    def forward(self, img):
+        d = F.interpolate(self.disp_by_row, size=(img.shape[2], 1), mode="bilinear", align_corners=False)
+        d = d.expand(img.shape[0], 1, img.shape[2], img.shape[3])
+        return DepthOutput([d], [d])
+
+
+def test_shift_rows_moves_the_image_and_its_ground_truth_together(tmp_path):
+    """A network that reads depth from the image follows a shifted scene; one that reads it from the row
+    alone does not: the probe separates the two."""
+    disp_by_row = _row_ramp_world(tmp_path)
+    kw = dict(height=20, width=60, crop=None, median_scaling=False)
+    for shift in (0, 6, -6):
+        res = E.evaluate_drives(OracleNet(), tmp_path, shift_rows=shift, **kw)
+        assert res["mean"]["metric"]["abs_rel"] < 0.02, shift  # the scene moved, the image-reading network with it
+        assert res["settings"]["shift_rows"] == shift
+    row_prior = RowPriorNet(disp_by_row)
+    assert E.evaluate_drives(row_prior, tmp_path, shift_rows=0, **kw)["mean"]["metric"]["abs_rel"] < 0.02
+    for shift in (6, -6):  # the row prior stays where it was while the ground truth moved
+        assert E.evaluate_drives(row_prior, tmp_path, shift_rows=shift, **kw)["mean"]["metric"]["abs_rel"] > 0.1
+    with pytest.raises(DataError, match="shift_rows"):
+        E.evaluate_drives(OracleNet(), tmp_path, shift_rows=GT_H, **kw)
+
+
+def test_shift_down():
+    a = np.arange(12, dtype=np.float32).reshape(4, 3)
+    assert np.array_equal(E.shift_down(a, 1, repeat_edge=False), [[0, 0, 0], [0, 1, 2], [3, 4, 5], [6, 7, 8]])
+    assert np.array_equal(E.shift_down(a, 2, repeat_edge=True), [[0, 1, 2], [0, 1, 2], [0, 1, 2], [3, 4, 5]])
+    assert np.array_equal(E.shift_down(a, -1, repeat_edge=True), [[3, 4, 5], [6, 7, 8], [9, 10, 11], [9, 10, 11]])
+    assert np.array_equal(E.shift_down(a, 0, repeat_edge=False), a)
+
+
 def test_evaluate_drives_metric_vs_median_scaled(tmp_path):
     make_world(tmp_path, depth_factor=2.0)  # the prediction is half the true depth
     res = E.evaluate_drives(OracleNet(), tmp_path, drives=["2011_01_01_drive_0001_sync"], height=16, width=48,
@@ -576,6 +634,9 @@ def test_cli_writes_json(tmp_path, capsys):
                    "--device", "cpu", "--pose", "--consensus-max-depth", "30", "--out", str(out)])
     assert rc == 0 and json.loads(out.read_text())["pose"]["consensus"]["max_depth_m"] == 30.0
     assert "pixels nearer than 30 m" in capsys.readouterr().out
+    rc = cli.main(["evaluate", "--checkpoint", str(ckpt), "--data", str(tmp_path / "world"), "--shift-rows", "2",
+                   "--reference", "sgbm"])
+    assert rc == 2 and "--shift-rows applies to" in capsys.readouterr().err
     for option, value in (("--pose-from", "-1"), ("--pose-stride", "0"), ("--consensus-max-depth", "-5"),
                           ("--consensus-max-depth", "far")):
         rc = cli.main(["evaluate", "--checkpoint", str(ckpt), "--data", str(tmp_path / "world"), "--pose", option, value])

@@ -44,6 +44,7 @@ __all__ = [
     "read_poses", "evaluate_pose", "evaluate_pose_by_drive", "pose_line",
     # this module
     "resolve_split",
+    "shift_down",
     "evaluate_drives",
     "format_table",
     "write_json_atomic",
@@ -132,12 +133,27 @@ def _evaluation_entries(root, drives, split, max_frames, split_present: bool = F
     return entries
 
 
+def shift_down(a: np.ndarray, rows: int, repeat_edge: bool) -> np.ndarray:
+    """``a`` (``H x W [x C]``) moved ``rows`` rows down (up when negative); the uncovered rows repeat
+    the edge row (``repeat_edge``: an image) or are 0 (ground truth: no point there)."""
+    out = np.empty_like(a)
+    if rows == 0:
+        out[:] = a
+    elif rows > 0:
+        out[rows:] = a[:-rows]
+        out[:rows] = a[:1] if repeat_edge else 0
+    else:
+        out[:rows] = a[-rows:]
+        out[rows:] = a[-1:] if repeat_edge else 0
+    return out
+
+
 def evaluate_drives(depth_net: torch.nn.Module, root, drives: Sequence[str] | None = None, split=None, *,
                     height: int, width: int, post_process: str = DEFAULT_POST_PROCESS,
                     median_scaling: bool | str = "both", max_frames: int | None = None,
                     crop: str | Sequence[float] | None = "garg", min_depth: float = 1e-3, max_depth: float = 80.0,
                     batch_size: int = 4, keep_examples: int = 0, progress: bool = False,
-                    split_present: bool = False) -> dict:
+                    split_present: bool = False, shift_rows: int = 0) -> dict:
     """Evaluate a depth network on KITTI-layout drives with ground truth (sec. IV-B; ``06_evaluation``).
 
     Frames: ``split`` (a split file, ``date/drive frame side`` lines, e.g. the 697-frame Eigen test
@@ -148,7 +164,10 @@ def evaluate_drives(depth_net: torch.nn.Module, root, drives: Sequence[str] | No
     converted with the calibration's focal length (at that resolution) and baseline.
     ``split_present``: score the split's frames that exist under ``root`` (a subset of KITTI raw) instead
     of failing on the missing ones; ``settings`` then say how many of the split's frames were scored
-    (``split_total``, ``split_missing``).
+    (``split_total``, ``split_missing``). ``shift_rows``: a probe of how much the depth is read from the
+    image row (the ground plane's cue): each image and its ground truth moved that many rows down (up
+    when negative) at the ground truth's resolution, as a camera whose principal point sits that much
+    lower would see the scene (the image's edge row repeated, the ground truth's uncovered rows empty).
 
     ``median_scaling``: False = metric depth only (the full method's claim), True = median-scaled
     only (scale-less baselines), ``"both"`` = both side by side. The constant-depth baseline (each
@@ -168,6 +187,7 @@ def evaluate_drives(depth_net: torch.nn.Module, root, drives: Sequence[str] | No
         raise ValueError(f"median_scaling: expected True, False or 'both', got {median_scaling!r}")
     modes = {"both": ("metric", "median_scaled"), True: ("median_scaled",), False: ("metric",)}[median_scaling]
     split_info: dict = {}
+    shift_rows = int(shift_rows)
     entries = _evaluation_entries(root, drives, split, max_frames, split_present, split_info)
     device, dtype = net_device_dtype(depth_net)
     calibs: dict = {}
@@ -211,6 +231,10 @@ def evaluate_drives(depth_net: torch.nn.Module, root, drives: Sequence[str] | No
             continue
         gt = np.asarray(gt, dtype=np.float32)
         image = kitti.read_image_uint8(kitti.camera_path(drive, frame, cam))
+        if shift_rows:
+            if abs(shift_rows) >= min(gt.shape[0], image.shape[0]):
+                raise DataError(f"shift_rows: {shift_rows} rows is not less than the image's {image.shape[0]}")
+            image, gt = shift_down(image, shift_rows, repeat_edge=True), shift_down(gt, shift_rows, repeat_edge=False)
         size_hw = calib.image_size_hw if cam == 2 or not calib.image_size_hw_03 else calib.image_size_hw_03
         # focal length in pixels of the ground truth's resolution (the calibration's, unless resized)
         focal = float(calib.K(cam)[0, 0]) * gt.shape[1] / float(size_hw[1])
@@ -229,7 +253,7 @@ def evaluate_drives(depth_net: torch.nn.Module, root, drives: Sequence[str] | No
         "settings": {"root": str(root), "drives": sorted({f["drive"] for f in frames_out}),
                      "split": None if split is None else str(split), "height": int(height), "width": int(width),
                      "post_process": post_process, "crop": crop, "min_depth": min_depth, "max_depth": max_depth,
-                     "n_frames": len(frames_out), "skipped": skipped, **split_info},
+                     "n_frames": len(frames_out), "skipped": skipped, "shift_rows": shift_rows, **split_info},
         "mean": mean,
         "frames": frames_out,
     }
@@ -301,6 +325,10 @@ def add_cli_arguments(parser: argparse.ArgumentParser) -> None:
                              "e.g. the held-out end of a training drive (vdepth.stereo_reference)")
     parser.add_argument("--frames", default=None, metavar="FIRST-LAST",
                         help="with --reference sgbm: frame numbers to score, inclusive (default: all), e.g. 92-107")
+    parser.add_argument("--shift-rows", type=int, default=0, metavar="N",
+                        help="a probe of the ground-plane cue: every image and its ground truth moved N rows down (up "
+                             "when negative), as a camera with its principal point N rows lower sees the scene; the "
+                             "row oracle is left out (it belongs to the unshifted drive)")
     parser.add_argument("--device", default=None, help="torch device (default: cuda if available, else cpu)")
     parser.add_argument("--out", default=None, help="write the results as JSON here")
 
@@ -375,6 +403,8 @@ def _check_cli_combination(args: argparse.Namespace) -> None:
         raise InputError("--median-scaling and --metric-only exclude each other")
     if args.make3d is None and (args.data is None or args.figure):
         raise InputError("needs --data ROOT (or --make3d DIR); --figure applies to --make3d")
+    if args.shift_rows and (args.make3d is not None or args.reference == "sgbm"):
+        raise InputError("--shift-rows applies to KITTI-layout ground truth (not --make3d or --reference sgbm)")
     if args.make3d is None and args.reference != "sgbm":
         if args.frames is not None:
             raise InputError("--frames applies to --reference sgbm only")
@@ -406,7 +436,7 @@ def run_cli(args: argparse.Namespace) -> int:
                              width=int(width), post_process=args.post_process, median_scaling=scaling,
                              max_frames=args.max_frames, crop=None if args.crop == "none" else args.crop,
                              min_depth=args.min_depth, max_depth=args.max_depth, progress=True,
-                             split_present=args.split_present)
+                             split_present=args.split_present, shift_rows=args.shift_rows)
     result["settings"]["checkpoint"] = checkpoint_label(args.checkpoint)
     s = result["settings"]
     from .per_drive import format_drive_tables, tables_by_drive
@@ -417,7 +447,10 @@ def run_cli(args: argparse.Namespace) -> int:
               f"{args.data}" + (f"; {other} on drives not in --drives" if other else "") + ")")
     print(f"scoring {len(s['drives'])} drive(s), one table each: {', '.join(s['drives'])}; input {s['width']}x{s['height']}; "
           f"post-processing {s['post_process']}; crop {s['crop']}")
-    result["by_drive"] = tables_by_drive(result, row_oracle=True)
+    result["by_drive"] = tables_by_drive(result, row_oracle=not args.shift_rows)
+    if args.shift_rows:
+        print(f"images and ground truth moved {args.shift_rows} rows {'down' if args.shift_rows > 0 else 'up'} "
+              f"(--shift-rows); no row oracle")
     if s["skipped"]:  # frames without a scan, or with an empty one
         print(f"skipped {len(s['skipped'])} frame(s) without ground truth: {', '.join(s['skipped'][:5])}"
               + (" ..." if len(s["skipped"]) > 5 else ""))
