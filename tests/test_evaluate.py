@@ -391,6 +391,31 @@ def test_shift_rows_moves_the_image_and_its_ground_truth_together(tmp_path):
         E.evaluate_drives(OracleNet(), tmp_path, shift_rows=GT_H, **kw)
 
 
+def test_ratio_by_depth_band_closed_form():
+    from vdepth.metrics import ratio_by_depth_band, valid_pairs
+
+    gt = [np.array([2.0, 4.0, 10.0, 30.0]), np.array([5.0, 50.0])]
+    pred = [np.array([1.0, 4.0, 5.0, 30.0]), np.array([5.0, 25.0])]  # ratios 2, 1, 2, 1 | 1, 2
+    res = ratio_by_depth_band(gt, pred, [0, 8, 20, 80, 100])
+    assert res["n_pixels"] == 6 and res["pooled_median_ratio"] == 1.5
+    assert [b["median_ratio"] for b in res["bands"]] == [1.0, 2.0, 1.5, None]  # 0-8 m: 2, 1, 1; 8-20: 2; 20-80: 1, 2
+    assert [round(b["share"], 3) for b in res["bands"]] == [0.5, 0.167, 0.333, 0.0]
+    with pytest.raises(ValueError, match="increasing"):
+        ratio_by_depth_band(gt, pred, [0, 8, 8])
+    # valid_pairs: what image_depth_metrics scores, the prediction clamped to the range
+    g, p = valid_pairs(np.array([[0.0, 5.0, 90.0]]), np.array([[3.0, 200.0, 4.0]]), 1e-3, 80.0, None)
+    assert g.tolist() == [5.0] and p.tolist() == [80.0]
+
+
+def test_evaluate_drives_depth_bands_find_a_scale_error(tmp_path):
+    make_world(tmp_path, depth_factor=2.0)  # the ground truth twice as far as the oracle says
+    res = E.evaluate_drives(OracleNet(), tmp_path, height=16, width=48, depth_bands=(0, 20, 40, 1000), max_depth=1000)
+    assert res["depth_bands"]["pooled_median_ratio"] == pytest.approx(2.0, rel=1e-4)
+    assert all(b["median_ratio"] == pytest.approx(2.0, rel=1e-4) for b in res["depth_bands"]["bands"] if b["share"] > 0)
+    assert sum(b["share"] for b in res["depth_bands"]["bands"]) == pytest.approx(1.0)
+    assert "depth_bands" not in E.evaluate_drives(OracleNet(), tmp_path, height=16, width=48)
+
+
 def test_shift_down():
     a = np.arange(12, dtype=np.float32).reshape(4, 3)
     assert np.array_equal(E.shift_down(a, 1, repeat_edge=False), [[0, 0, 0], [0, 1, 2], [3, 4, 5], [6, 7, 8]])
@@ -637,8 +662,12 @@ def test_cli_writes_json(tmp_path, capsys):
     rc = cli.main(["evaluate", "--checkpoint", str(ckpt), "--data", str(tmp_path / "world"), "--shift-rows", "2",
                    "--reference", "sgbm"])
     assert rc == 2 and "--shift-rows applies to" in capsys.readouterr().err
+    rc = cli.main(["evaluate", "--checkpoint", str(ckpt), "--data", str(tmp_path / "world"), "--max-frames", "3",
+                   "--device", "cpu", "--depth-bands", "0,20,1000", "--max-depth", "1000", "--out", str(out)])
+    assert rc == 0 and len(json.loads(out.read_text())["depth_bands"]["bands"]) == 2
+    assert "LiDAR / predicted depth, median over" in capsys.readouterr().out
     for option, value in (("--pose-from", "-1"), ("--pose-stride", "0"), ("--consensus-max-depth", "-5"),
-                          ("--consensus-max-depth", "far")):
+                          ("--consensus-max-depth", "far"), ("--depth-bands", "8,0"), ("--depth-bands", "5")):
         rc = cli.main(["evaluate", "--checkpoint", str(ckpt), "--data", str(tmp_path / "world"), "--pose", option, value])
         assert rc == 2 and option in capsys.readouterr().err
     rc = cli.main(["evaluate", "--checkpoint", str(tmp_path / "missing.pt"), "--data", str(tmp_path / "world")])

@@ -27,8 +27,8 @@ from .inference import (DEFAULT_POST_PROCESS, POST_PROCESS_MODES, config_input_s
                         flip_blend_masks, image_tensor, load_for_inference, net_device_dtype, predict_disparity,
                         predict_snippet_trajectory)
 from .metrics import (CROPS, METRIC_NAMES, constant_depth_baseline, crop_mask, depth_metrics, image_depth_metrics,
-                      mean_metrics, mean_pose_ate, pose_ate, pose_scale_ratio, row_oracle_baseline, row_oracle_depth,
-                      summary)
+                      mean_metrics, mean_pose_ate, pose_ate, pose_scale_ratio, ratio_by_depth_band, row_oracle_baseline,
+                      row_oracle_depth, summary, valid_pairs)
 from .per_drive import format_metrics_table
 from .pose_eval import evaluate_pose, evaluate_pose_by_drive, pose_line, read_poses
 from .stereo_reference import run_against_sgbm
@@ -153,7 +153,8 @@ def evaluate_drives(depth_net: torch.nn.Module, root, drives: Sequence[str] | No
                     median_scaling: bool | str = "both", max_frames: int | None = None,
                     crop: str | Sequence[float] | None = "garg", min_depth: float = 1e-3, max_depth: float = 80.0,
                     batch_size: int = 4, keep_examples: int = 0, progress: bool = False,
-                    split_present: bool = False, shift_rows: int = 0) -> dict:
+                    split_present: bool = False, shift_rows: int = 0,
+                    depth_bands: Sequence[float] | None = None) -> dict:
     """Evaluate a depth network on KITTI-layout drives with ground truth (sec. IV-B; ``06_evaluation``).
 
     Frames: ``split`` (a split file, ``date/drive frame side`` lines, e.g. the 697-frame Eigen test
@@ -168,6 +169,8 @@ def evaluate_drives(depth_net: torch.nn.Module, root, drives: Sequence[str] | No
     image row (the ground plane's cue): each image and its ground truth moved that many rows down (up
     when negative) at the ground truth's resolution, as a camera whose principal point sits that much
     lower would see the scene (the image's edge row repeated, the ground truth's uncovered rows empty).
+    ``depth_bands`` (depth edges in metres, e.g. ``(0, 8, 15, 25, 40, 80)``): also ``"depth_bands"``, the
+    metric prediction's :func:`vdepth.metrics.ratio_by_depth_band` over every scored pixel of every frame.
 
     ``median_scaling``: False = metric depth only (the full method's claim), True = median-scaled
     only (scale-less baselines), ``"both"`` = both side by side. The constant-depth baseline (each
@@ -192,6 +195,7 @@ def evaluate_drives(depth_net: torch.nn.Module, root, drives: Sequence[str] | No
     device, dtype = net_device_dtype(depth_net)
     calibs: dict = {}
     frames_out, examples, skipped = [], [], []
+    band_gt, band_pred = [], []
 
     def flush(batch):
         # resized as uint8, then scaled to [0, 1]: exactly what SnippetDataset feeds the network in training
@@ -207,6 +211,10 @@ def evaluate_drives(depth_net: torch.nn.Module, root, drives: Sequence[str] | No
             rec = {"drive": b["drive"], "frame": b["frame"], "cam": b["cam"]}
             if "metric" in modes:
                 rec["metric"] = image_depth_metrics(gt, depth, min_depth, max_depth, crop, False)
+            if depth_bands is not None:
+                g_valid, p_valid = valid_pairs(gt, depth, min_depth, max_depth, crop)
+                band_gt.append(g_valid)
+                band_pred.append(p_valid)
             if "median_scaled" in modes:
                 rec["median_scaled"] = image_depth_metrics(gt, depth, min_depth, max_depth, crop, True)
             rec["constant_gt_median"] = image_depth_metrics(gt, np.ones_like(gt), min_depth, max_depth, crop, True)
@@ -259,6 +267,8 @@ def evaluate_drives(depth_net: torch.nn.Module, root, drives: Sequence[str] | No
     }
     if "median_scaled" in modes:
         result["median_ratio"] = summary(f["median_scaled"]["ratio"] for f in frames_out)
+    if depth_bands is not None:
+        result["depth_bands"] = ratio_by_depth_band(band_gt, band_pred, depth_bands)
     if keep_examples:
         result["examples"] = examples
     return result
@@ -329,6 +339,10 @@ def add_cli_arguments(parser: argparse.ArgumentParser) -> None:
                         help="a probe of the ground-plane cue: every image and its ground truth moved N rows down (up "
                              "when negative), as a camera with its principal point N rows lower sees the scene; the "
                              "row oracle is left out (it belongs to the unshifted drive)")
+    parser.add_argument("--depth-bands", default=None, metavar="EDGES",
+                        help="also print where along the depth range the scale is off: median of LiDAR / predicted depth "
+                             "over all scored pixels, per band of LiDAR depth between these comma-separated metres, "
+                             "e.g. 0,8,15,25,40,80 (vdepth.metrics.ratio_by_depth_band)")
     parser.add_argument("--device", default=None, help="torch device (default: cuda if available, else cpu)")
     parser.add_argument("--out", default=None, help="write the results as JSON here")
 
@@ -351,6 +365,22 @@ def _consensus_max_depth(value: str | None) -> float | None | str:
     return metres
 
 
+def _depth_band_edges(value: str | None) -> list[float] | None:
+    """``--depth-bands`` as a list of metres (None when not given), or an :class:`~vdepth.errors.InputError`."""
+    from .errors import InputError
+
+    if value is None:
+        return None
+    try:
+        edges = [float(v) for v in value.split(",")]
+    except ValueError:
+        edges = []
+    if len(edges) < 2 or not all(0 <= a < b < float("inf") for a, b in zip(edges, edges[1:])):
+        raise InputError(f"--depth-bands: expected at least two increasing depths in metres, comma-separated "
+                         f"(e.g. 0,8,15,25,40,80), got {value!r}")
+    return edges
+
+
 def _check_cli_values(args: argparse.Namespace) -> None:
     """An :class:`~vdepth.errors.InputError` naming the option of an impossible value."""
     from .errors import InputError, OutputError, check_finite, writable_folder
@@ -365,6 +395,7 @@ def _check_cli_values(args: argparse.Namespace) -> None:
     if args.pose_from < 0:
         raise InputError(f"--pose-from: expected a frame index >= 0, got {args.pose_from}")
     _consensus_max_depth(args.consensus_max_depth)
+    _depth_band_edges(args.depth_bands)
     if args.pose_stride is not None and args.pose_stride < 1:
         raise InputError(f"--pose-stride: expected an integer >= 1 (frames between snippet starts), got {args.pose_stride}")
     for option, path in (("--out", args.out), ("--figure", args.figure)):  # checked before minutes of evaluation
@@ -403,8 +434,9 @@ def _check_cli_combination(args: argparse.Namespace) -> None:
         raise InputError("--median-scaling and --metric-only exclude each other")
     if args.make3d is None and (args.data is None or args.figure):
         raise InputError("needs --data ROOT (or --make3d DIR); --figure applies to --make3d")
-    if args.shift_rows and (args.make3d is not None or args.reference == "sgbm"):
-        raise InputError("--shift-rows applies to KITTI-layout ground truth (not --make3d or --reference sgbm)")
+    for option, given in (("--shift-rows", args.shift_rows), ("--depth-bands", args.depth_bands)):
+        if given and (args.make3d is not None or args.reference == "sgbm"):
+            raise InputError(f"{option} applies to KITTI-layout ground truth (not --make3d or --reference sgbm)")
     if args.make3d is None and args.reference != "sgbm":
         if args.frames is not None:
             raise InputError("--frames applies to --reference sgbm only")
@@ -436,7 +468,8 @@ def run_cli(args: argparse.Namespace) -> int:
                              width=int(width), post_process=args.post_process, median_scaling=scaling,
                              max_frames=args.max_frames, crop=None if args.crop == "none" else args.crop,
                              min_depth=args.min_depth, max_depth=args.max_depth, progress=True,
-                             split_present=args.split_present, shift_rows=args.shift_rows)
+                             split_present=args.split_present, shift_rows=args.shift_rows,
+                             depth_bands=_depth_band_edges(args.depth_bands))
     result["settings"]["checkpoint"] = checkpoint_label(args.checkpoint)
     s = result["settings"]
     from .per_drive import format_drive_tables, tables_by_drive
@@ -455,6 +488,12 @@ def run_cli(args: argparse.Namespace) -> int:
         print(f"skipped {len(s['skipped'])} frame(s) without ground truth: {', '.join(s['skipped'][:5])}"
               + (" ..." if len(s["skipped"]) > 5 else ""))
     print(format_drive_tables(result["by_drive"], result["mean"]))
+    if bands := result.get("depth_bands"):
+        print(f"LiDAR / predicted depth, median over {bands['n_pixels']} pixels of all frames: "
+              f"{bands['pooled_median_ratio']:.3f} (above 1: the prediction too near)")
+        for b in bands["bands"]:
+            ratio = "no pixels" if b["median_ratio"] is None else f"{b['median_ratio']:.3f}"
+            print(f"  LiDAR {b['lo_m']:g}-{b['hi_m']:g} m: {ratio} ({100 * b['share']:.0f}% of the pixels)")
     if pose_net is not None:
         pose_net = pose_net.to(next(net.parameters()).device)
         snippets = dict(snippet_length=5, max_snippets=args.max_frames, frame_step=args.pose_frame_step,

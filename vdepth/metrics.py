@@ -28,6 +28,8 @@ __all__ = [
     "crop_mask",
     "image_depth_metrics",
     "depth_metrics",
+    "valid_pairs",
+    "ratio_by_depth_band",
     "mean_metrics",
     "constant_depth_baseline",
     "row_oracle_depth",
@@ -97,6 +99,41 @@ def _as_image_list(x, name: str) -> list[np.ndarray]:
     if arr.ndim == 4 and arr.shape[1] == 1:
         return list(arr[:, 0])
     raise ValueError(f"{name}: expected H x W, N x H x W, N x 1 x H x W or a list of H x W maps, got shape {arr.shape}")
+
+
+def valid_pairs(gt, pred, min_depth: float = 1e-3, max_depth: float = 80.0,
+                crop: str | Sequence[float] | None = "garg") -> tuple[np.ndarray, np.ndarray]:
+    """``(gt, pred)`` at the pixels :func:`image_depth_metrics` scores (ground truth in
+    ``(min_depth, max_depth)`` inside the crop), the prediction clamped to the range as it is there."""
+    gt, pred = np.asarray(_to_numpy(gt, "gt")), np.asarray(_to_numpy(pred, "pred"))
+    if gt.ndim != 2 or gt.shape != pred.shape:
+        raise ValueError(f"valid_pairs: gt and pred must be H x W maps of one shape, got gt {gt.shape} and pred {pred.shape}")
+    valid = np.isfinite(gt) & (gt > min_depth) & (gt < max_depth) & crop_mask(*gt.shape, crop)
+    return gt[valid], np.maximum(np.clip(pred[valid], min_depth, max_depth), 1e-12)
+
+
+def ratio_by_depth_band(gt_values, pred_values, edges: Sequence[float]) -> dict:
+    """Where along the depth range the scale is off: the median of ``gt / pred`` over the pixels of every
+    image pooled (``gt_values``, ``pred_values``: lists of 1-D arrays, e.g. :func:`valid_pairs` of each
+    image), overall and per band of ground-truth depth ``[edges[k], edges[k + 1])`` metres, with each
+    band's share of the pixels. 1.0 = right; above 1, the prediction is too near there. Returns
+    ``{"pooled_median_ratio", "n_pixels", "bands": [{"lo_m", "hi_m", "median_ratio", "share"}]}`` (a band
+    without pixels: ``median_ratio`` None)."""
+    edges = [float(e) for e in edges]
+    if len(edges) < 2 or any(b <= a for a, b in zip(edges, edges[1:])) or edges[0] < 0:
+        raise ValueError(f"ratio_by_depth_band: edges must be at least two increasing depths >= 0 m, got {edges}")
+    g = np.concatenate([np.asarray(v, dtype=np.float64).ravel() for v in gt_values]) if len(gt_values) else np.zeros(0)
+    p = np.concatenate([np.asarray(v, dtype=np.float64).ravel() for v in pred_values]) if len(pred_values) else np.zeros(0)
+    if g.shape != p.shape or g.size == 0:
+        raise ValueError(f"ratio_by_depth_band: expected as many ground-truth as predicted values, at least one, "
+                         f"got {g.size} and {p.size}")
+    r = g / p
+    bands = []
+    for lo, hi in zip(edges, edges[1:]):
+        s = (g >= lo) & (g < hi)
+        bands.append({"lo_m": lo, "hi_m": hi, "median_ratio": float(np.median(r[s])) if s.any() else None,
+                      "share": float(s.mean())})
+    return {"pooled_median_ratio": float(np.median(r)), "n_pixels": int(g.size), "bands": bands}
 
 
 def image_depth_metrics(gt, pred, min_depth: float = 1e-3, max_depth: float = 80.0,
