@@ -22,7 +22,7 @@ import torch
 
 from .atomic import write_json_atomic
 from .errors import CheckpointError, DataError
-from .image import resize_image
+from .image import resize_image, shift_down
 from .inference import (DEFAULT_POST_PROCESS, POST_PROCESS_MODES, config_input_size, disparity_to_gt_depth,
                         flip_blend_masks, image_tensor, load_for_inference, net_device_dtype, predict_disparity,
                         predict_snippet_trajectory)
@@ -30,7 +30,8 @@ from .metrics import (CROPS, METRIC_NAMES, constant_depth_baseline, crop_mask, d
                       mean_metrics, mean_pose_ate, pose_ate, pose_scale_ratio, ratio_by_depth_band, row_oracle_baseline,
                       row_oracle_depth, summary, valid_pairs)
 from .per_drive import format_metrics_table
-from .pose_eval import evaluate_pose, evaluate_pose_by_drive, pose_line, read_poses
+from .pose_eval import (add_pose_cli_arguments, check_pose_cli_values, evaluate_pose, evaluate_pose_by_drive,
+                        pose_line, pose_net_for_cli, read_poses, run_pose_cli)
 from .stereo_reference import run_against_sgbm
 
 __all__ = [
@@ -44,7 +45,6 @@ __all__ = [
     "read_poses", "evaluate_pose", "evaluate_pose_by_drive", "pose_line",
     # this module
     "resolve_split",
-    "shift_down",
     "evaluate_drives",
     "format_table",
     "write_json_atomic",
@@ -131,21 +131,6 @@ def _evaluation_entries(root, drives, split, max_frames, split_present: bool = F
         idx = np.unique(np.linspace(0, len(entries) - 1, int(max_frames)).round().astype(int))
         entries = [entries[i] for i in idx]
     return entries
-
-
-def shift_down(a: np.ndarray, rows: int, repeat_edge: bool) -> np.ndarray:
-    """``a`` (``H x W [x C]``) moved ``rows`` rows down (up when negative); the uncovered rows repeat
-    the edge row (``repeat_edge``: an image) or are 0 (ground truth: no point there)."""
-    out = np.empty_like(a)
-    if rows == 0:
-        out[:] = a
-    elif rows > 0:
-        out[rows:] = a[:-rows]
-        out[:rows] = a[:1] if repeat_edge else 0
-    else:
-        out[:rows] = a[-rows:]
-        out[rows:] = a[-1:] if repeat_edge else 0
-    return out
 
 
 def evaluate_drives(depth_net: torch.nn.Module, root, drives: Sequence[str] | None = None, split=None, *,
@@ -310,25 +295,7 @@ def add_cli_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--min-depth", type=float, default=1e-3)
     parser.add_argument("--max-depth", type=float, default=80.0)
     parser.add_argument("--max-frames", type=int, default=None, help="evaluate at most this many frames (evenly spaced)")
-    parser.add_argument("--pose", action="store_true",
-                        help="also report the pose network's ATE on 5-frame snippets of drives with ground-truth poses (synthetic poses_02.txt, KITTI odometry poses, oxts), "
-                             "unscaled also after the depth-consensus rescaling (vdepth.pose_scale)")
-    parser.add_argument("--pose-frame-step", type=int, default=1, metavar="N",
-                        help="with --pose: the frames of a snippet are N apart (2: twice the motion per frame pair; "
-                             "a pose network that learned one speed shows a scale ratio near N)")
-    parser.add_argument("--pose-from", type=int, default=0, metavar="I",
-                        help="with --pose: snippets start at the drive's I-th frame (0-based) or later, e.g. 39 for the "
-                             "held-out end of drive 0009 in the KITTI preset")
-    parser.add_argument("--pose-stride", type=int, default=None, metavar="N",
-                        help="with --pose: a snippet starts every N frames (default: its length, so they do not "
-                             "overlap; 1: every frame, as the demo scores the held-out frames)")
-    parser.add_argument("--consensus-mask", choices=["none", "auto"], default=None,
-                        help="with --pose: the depth consensus scores every pixel (none) or leaves out those that move "
-                             "with the camera (auto: monodepth2's auto-mask, vdepth.pose_scale.moving_with_camera_mask); "
-                             "default: vdepth.pose_scale.DEFAULT_AUTOMASK")
-    parser.add_argument("--consensus-max-depth", default=None, metavar="M",
-                        help="with --pose: the depth consensus scores only the pixels whose predicted depth is below M "
-                             "metres ('none': every pixel; default: vdepth.pose_scale.DEFAULT_MAX_DEPTH_M)")
+    add_pose_cli_arguments(parser)
     parser.add_argument("--reference", choices=["gt", "sgbm"], default="gt",
                         help="gt (default): LiDAR or exact depth; sgbm: OpenCV's semi-global matching on the full-size "
                              "stereo pair of drives with a right camera (a classical reference, not ground truth), "
@@ -345,24 +312,6 @@ def add_cli_arguments(parser: argparse.ArgumentParser) -> None:
                              "e.g. 0,8,15,25,40,80 (vdepth.metrics.ratio_by_depth_band)")
     parser.add_argument("--device", default=None, help="torch device (default: cuda if available, else cpu)")
     parser.add_argument("--out", default=None, help="write the results as JSON here")
-
-
-def _consensus_max_depth(value: str | None) -> float | None | str:
-    """``--consensus-max-depth`` as :func:`vdepth.pose_eval.evaluate_pose` takes it: metres, None for
-    ``none`` (every pixel), ``"default"`` when not given; anything else an :class:`~vdepth.errors.InputError`."""
-    from .errors import InputError
-
-    if value is None:
-        return "default"
-    if value == "none":
-        return None
-    try:
-        metres = float(value)
-    except ValueError:
-        metres = float("nan")
-    if not 0 < metres < float("inf"):
-        raise InputError(f"--consensus-max-depth: expected a positive number of metres or 'none', got {value!r}")
-    return metres
 
 
 def _depth_band_edges(value: str | None) -> list[float] | None:
@@ -390,14 +339,8 @@ def _check_cli_values(args: argparse.Namespace) -> None:
         raise InputError(f"--min-depth, --max-depth: expected 0 <= min < max metres, got {lo}, {hi}")
     if args.max_frames is not None and args.max_frames < 1:
         raise InputError(f"--max-frames: expected an integer >= 1, got {args.max_frames}")
-    if args.pose_frame_step < 1:
-        raise InputError(f"--pose-frame-step: expected an integer >= 1 (frames apart), got {args.pose_frame_step}")
-    if args.pose_from < 0:
-        raise InputError(f"--pose-from: expected a frame index >= 0, got {args.pose_from}")
-    _consensus_max_depth(args.consensus_max_depth)
+    check_pose_cli_values(args)
     _depth_band_edges(args.depth_bands)
-    if args.pose_stride is not None and args.pose_stride < 1:
-        raise InputError(f"--pose-stride: expected an integer >= 1 (frames between snippet starts), got {args.pose_stride}")
     for option, path in (("--out", args.out), ("--figure", args.figure)):  # checked before minutes of evaluation
         if path is None:
             continue
@@ -405,25 +348,6 @@ def _check_cli_values(args: argparse.Namespace) -> None:
             raise OutputError(f"{option}: {path} is a folder; name the file to write")
         if problem := writable_folder(Path(path).parent, option):
             raise OutputError(problem)
-
-
-def _pose_net_for(args: argparse.Namespace, config):
-    """``--pose``: the checkpoint's pose network, or an :class:`~vdepth.errors.InputError` when it has none
-    or no drive under ``--data`` has ground-truth poses (checked before any depth is evaluated)."""
-    from .checkpoint import checkpoint_paths, load_pose_net
-    from .data.kitti import find_drives
-    from .data.poses import pose_source
-    from .errors import InputError
-
-    pose_net = load_pose_net(args.checkpoint)
-    if pose_net is None:
-        raise InputError("--pose: the checkpoint has no pose network" if len(checkpoint_paths(args.checkpoint)) == 1
-                         else "--pose: a checkpoint of the ensemble has no pose network")
-    if not any(pose_source(d) is not None and (args.drives is None or d.name in args.drives)
-               for d in find_drives(args.data)):
-        raise InputError(f"--pose: no drive under {args.data} has ground-truth poses (poses_02.txt, "
-                         f"odometry_poses.txt or oxts/)")
-    return pose_net
 
 
 def _check_cli_combination(args: argparse.Namespace) -> None:
@@ -463,7 +387,7 @@ def run_cli(args: argparse.Namespace) -> int:
             print(f"wrote {args.out}")
         return 0
     scaling = True if args.median_scaling else (False if args.metric_only else "both")
-    pose_net = _pose_net_for(args, config) if args.pose else None  # before the depth metrics: fail early
+    pose_net = pose_net_for_cli(args) if args.pose else None  # before the depth metrics: fail early
     result = evaluate_drives(net, args.data, drives=args.drives, split=args.split, height=int(height),
                              width=int(width), post_process=args.post_process, median_scaling=scaling,
                              max_frames=args.max_frames, crop=None if args.crop == "none" else args.crop,
@@ -495,21 +419,7 @@ def run_cli(args: argparse.Namespace) -> int:
             ratio = "no pixels" if b["median_ratio"] is None else f"{b['median_ratio']:.3f}"
             print(f"  LiDAR {b['lo_m']:g}-{b['hi_m']:g} m: {ratio} ({100 * b['share']:.0f}% of the pixels)")
     if pose_net is not None:
-        pose_net = pose_net.to(next(net.parameters()).device)
-        snippets = dict(snippet_length=5, max_snippets=args.max_frames, frame_step=args.pose_frame_step,
-                        first_frame=args.pose_from, stride=args.pose_stride, depth_net=net,
-                        automask=None if args.consensus_mask is None else args.consensus_mask == "auto",
-                        max_depth_m=_consensus_max_depth(args.consensus_max_depth))
-        result["pose_by_drive"] = evaluate_pose_by_drive(pose_net, args.data, drives=args.drives, height=int(height),
-                                                         width=int(width), **snippets)
-        for name, p in result["pose_by_drive"].items():
-            print("pose " + pose_line(name, p))
-        if len(result["pose_by_drive"]) > 1:
-            result["pose"] = evaluate_pose(pose_net, args.data, drives=list(result["pose_by_drive"]), height=int(height),
-                                           width=int(width), **snippets)
-            print("pose, pooled (extra line): " + pose_line("all", result["pose"]))
-        else:
-            result["pose"] = next(iter(result["pose_by_drive"].values()))
+        result.update(run_pose_cli(args, pose_net, net, int(height), int(width)))
     if args.out:
         write_json_atomic(result, args.out)
         print(f"wrote {args.out}")

@@ -13,7 +13,7 @@ import os
 import cv2
 import numpy as np
 
-__all__ = ["resize_image", "truncation_problem"]
+__all__ = ["resize_image", "shift_down", "truncation_problem"]
 
 _TAIL_BYTES = 1 << 16  # how much of a file's end truncation_problem reads
 _PNG_IEND = b"IEND\xaeB`\x82"  # the IEND chunk's type and CRC: the last 8 bytes of every complete PNG
@@ -51,3 +51,18 @@ def resize_image(image: np.ndarray, height: int, width: int) -> np.ndarray:
         return image
     shrink = height <= image.shape[0] and width <= image.shape[1]
     return cv2.resize(image, (int(width), int(height)), interpolation=cv2.INTER_AREA if shrink else cv2.INTER_LINEAR)
+
+
+def shift_down(a: np.ndarray, rows: int, repeat_edge: bool) -> np.ndarray:
+    """``a`` (``H x W [x C]``) moved ``rows`` rows down (up when negative); the uncovered rows repeat
+    the edge row (``repeat_edge``: an image) or are 0 (ground truth: no point there)."""
+    out = np.empty_like(a)
+    if rows == 0:
+        out[:] = a
+    elif rows > 0:
+        out[rows:] = a[:-rows]
+        out[:rows] = a[:1] if repeat_edge else 0
+    else:
+        out[:rows] = a[-rows:]
+        out[rows:] = a[-1:] if repeat_edge else 0
+    return out

@@ -6,10 +6,12 @@ rescaling (:mod:`vdepth.pose_scale`).
 :func:`vdepth.metrics.mean_pose_ate` (scale-aligned, unscaled, the scale ratio); the poses come from
 :func:`vdepth.data.poses.drive_poses` (the synthetic world's ``poses_02.txt``, KITTI odometry poses or
 oxts). ``vdepth evaluate --pose`` and ``vdepth demo``'s pose table call it; re-exported by
-:mod:`vdepth.evaluate`. Taught in ``06_evaluation``.
+:mod:`vdepth.evaluate`, whose pose options and their part of the command live here
+(:func:`add_pose_cli_arguments`, :func:`run_pose_cli`). Taught in ``06_evaluation``.
 """
 from __future__ import annotations
 
+import argparse
 from typing import Sequence
 
 import numpy as np
@@ -20,7 +22,8 @@ from .image import resize_image
 from .inference import image_tensor, net_device_dtype, predict_disparity, predict_snippet_trajectory
 from .metrics import mean_pose_ate, summary
 
-__all__ = ["read_poses", "evaluate_pose", "evaluate_pose_by_drive", "pose_line"]
+__all__ = ["read_poses", "evaluate_pose", "evaluate_pose_by_drive", "pose_line", "add_pose_cli_arguments",
+           "consensus_max_depth_arg", "check_pose_cli_values", "pose_net_for_cli", "run_pose_cli"]
 
 
 def read_poses(path) -> np.ndarray:
@@ -133,3 +136,102 @@ def pose_line(name: str, p: dict) -> str:
         line += (f"; depth consensus{masked} (factor {c['factor']['median']:.3f}): unscaled {c['mean_unscaled']:.4f} "
                  f"+- {c['std_unscaled']:.4f} m, scale ratio {c['scale_ratio']['median']:.3f}")
     return line
+
+
+# --------------------------------------------------------------------------------------------
+# The pose part of ``vdepth evaluate``
+# --------------------------------------------------------------------------------------------
+
+def add_pose_cli_arguments(parser: argparse.ArgumentParser) -> None:
+    """``vdepth evaluate``'s pose options: ``--pose`` and how its snippets and depth consensus are made."""
+    parser.add_argument("--pose", action="store_true",
+                        help="also report the pose network's ATE on 5-frame snippets of drives with ground-truth poses (synthetic poses_02.txt, KITTI odometry poses, oxts), "
+                             "unscaled also after the depth-consensus rescaling (vdepth.pose_scale)")
+    parser.add_argument("--pose-frame-step", type=int, default=1, metavar="N",
+                        help="with --pose: the frames of a snippet are N apart (2: twice the motion per frame pair; "
+                             "a pose network that learned one speed shows a scale ratio near N)")
+    parser.add_argument("--pose-from", type=int, default=0, metavar="I",
+                        help="with --pose: snippets start at the drive's I-th frame (0-based) or later, e.g. 39 for the "
+                             "held-out end of drive 0009 in the KITTI preset")
+    parser.add_argument("--pose-stride", type=int, default=None, metavar="N",
+                        help="with --pose: a snippet starts every N frames (default: its length, so they do not "
+                             "overlap; 1: every frame, as the demo scores the held-out frames)")
+    parser.add_argument("--consensus-mask", choices=["none", "auto"], default=None,
+                        help="with --pose: the depth consensus scores every pixel (none) or leaves out those that move "
+                             "with the camera (auto: monodepth2's auto-mask, vdepth.pose_scale.moving_with_camera_mask); "
+                             "default: vdepth.pose_scale.DEFAULT_AUTOMASK")
+    parser.add_argument("--consensus-max-depth", default=None, metavar="M",
+                        help="with --pose: the depth consensus scores only the pixels whose predicted depth is below M "
+                             "metres ('none': every pixel; default: vdepth.pose_scale.DEFAULT_MAX_DEPTH_M)")
+
+
+def consensus_max_depth_arg(value: str | None) -> float | None | str:
+    """``--consensus-max-depth`` as :func:`evaluate_pose` takes it: metres, None for
+    ``none`` (every pixel), ``"default"`` when not given; anything else an :class:`~vdepth.errors.InputError`."""
+    from .errors import InputError
+
+    if value is None:
+        return "default"
+    if value == "none":
+        return None
+    try:
+        metres = float(value)
+    except ValueError:
+        metres = float("nan")
+    if not 0 < metres < float("inf"):
+        raise InputError(f"--consensus-max-depth: expected a positive number of metres or 'none', got {value!r}")
+    return metres
+
+
+def check_pose_cli_values(args: argparse.Namespace) -> None:
+    """An :class:`~vdepth.errors.InputError` naming the pose option of an impossible value."""
+    from .errors import InputError
+
+    if args.pose_frame_step < 1:
+        raise InputError(f"--pose-frame-step: expected an integer >= 1 (frames apart), got {args.pose_frame_step}")
+    if args.pose_from < 0:
+        raise InputError(f"--pose-from: expected a frame index >= 0, got {args.pose_from}")
+    if args.pose_stride is not None and args.pose_stride < 1:
+        raise InputError(f"--pose-stride: expected an integer >= 1 (frames between snippet starts), got {args.pose_stride}")
+    consensus_max_depth_arg(args.consensus_max_depth)
+
+
+def pose_net_for_cli(args: argparse.Namespace):
+    """``--pose``: the checkpoint's pose network, or an :class:`~vdepth.errors.InputError` when it has none
+    or no drive under ``--data`` has ground-truth poses (checked before any depth is evaluated)."""
+    from .checkpoint import checkpoint_paths, load_pose_net
+    from .data.kitti import find_drives
+    from .data.poses import pose_source
+    from .errors import InputError
+
+    pose_net = load_pose_net(args.checkpoint)
+    if pose_net is None:
+        raise InputError("--pose: the checkpoint has no pose network" if len(checkpoint_paths(args.checkpoint)) == 1
+                         else "--pose: a checkpoint of the ensemble has no pose network")
+    if not any(pose_source(d) is not None and (args.drives is None or d.name in args.drives)
+               for d in find_drives(args.data)):
+        raise InputError(f"--pose: no drive under {args.data} has ground-truth poses (poses_02.txt, "
+                         f"odometry_poses.txt or oxts/)")
+    return pose_net
+
+
+def run_pose_cli(args: argparse.Namespace, pose_net: torch.nn.Module, depth_net: torch.nn.Module,
+                 height: int, width: int) -> dict:
+    """``vdepth evaluate --pose``: each drive's ATE (and the depth consensus with ``depth_net``) printed,
+    and ``{"pose_by_drive", "pose"}`` (the drives pooled when there are several) for the JSON."""
+    pose_net = pose_net.to(next(depth_net.parameters()).device)
+    snippets = dict(snippet_length=5, max_snippets=args.max_frames, frame_step=args.pose_frame_step,
+                    first_frame=args.pose_from, stride=args.pose_stride, depth_net=depth_net,
+                    automask=None if args.consensus_mask is None else args.consensus_mask == "auto",
+                    max_depth_m=consensus_max_depth_arg(args.consensus_max_depth))
+    out = {"pose_by_drive": evaluate_pose_by_drive(pose_net, args.data, drives=args.drives, height=height, width=width,
+                                                   **snippets)}
+    for name, p in out["pose_by_drive"].items():
+        print("pose " + pose_line(name, p))
+    if len(out["pose_by_drive"]) > 1:
+        out["pose"] = evaluate_pose(pose_net, args.data, drives=list(out["pose_by_drive"]), height=height, width=width,
+                                    **snippets)
+        print("pose, pooled (extra line): " + pose_line("all", out["pose"]))
+    else:
+        out["pose"] = next(iter(out["pose_by_drive"].values()))
+    return out
