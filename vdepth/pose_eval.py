@@ -40,7 +40,8 @@ def read_poses(path) -> np.ndarray:
 def evaluate_pose(pose_net: torch.nn.Module, root, drives: Sequence[str] | None = None, *, height: int, width: int,
                   snippet_length: int = 5, stride: int | None = None, max_snippets: int | None = None,
                   frame_step: int = 1, first_frame: int = 0, depth_net: torch.nn.Module | None = None,
-                  automask: bool | None = None, max_depth_m: float | None | str = "default") -> dict:
+                  automask: bool | None = None, max_depth_m: float | None | str = "default",
+                  refine: bool = False) -> dict:
     """ATE (:func:`mean_pose_ate`: scale-aligned, unscaled and the scale ratio) of a pose network on
     ``snippet_length``-frame snippets of drives with ground-truth poses
     (:func:`vdepth.data.poses.drive_poses`: the synthetic world's ``poses_02.txt``, KITTI odometry
@@ -55,7 +56,9 @@ def evaluate_pose(pose_net: torch.nn.Module, root, drives: Sequence[str] | None 
     ``automask`` (None: :data:`vdepth.pose_scale.DEFAULT_AUTOMASK`) leaves out of it the pixels that move
     with the camera (:func:`vdepth.pose_scale.moving_with_camera_mask`), ``max_depth_m`` (``"default"``:
     :data:`vdepth.pose_scale.DEFAULT_MAX_DEPTH_M`; None: no limit) those whose depth is not below it, and
-    the result says which (``consensus["automask"]``, ``consensus["max_depth_m"]``).
+    the result says which (``consensus["automask"]``, ``consensus["max_depth_m"]``). With a ``depth_net``
+    and ``refine``, also ``refined``: both ATEs and the scale ratio of the trajectories whose motions
+    :func:`vdepth.pose_refine.refine_trajectory` refined by direct alignment with the metric depth.
     """
     from .data import kitti
     from .data.poses import drive_poses, pose_source
@@ -74,7 +77,9 @@ def evaluate_pose(pose_net: torch.nn.Module, root, drives: Sequence[str] | None 
     automask = DEFAULT_AUTOMASK if automask is None else bool(automask)
     max_depth_m = DEFAULT_MAX_DEPTH_M if max_depth_m == "default" else max_depth_m
     span = (snippet_length - 1) * frame_step
-    preds, gts, rescaled, factors = [], [], [], []
+    from .pose_refine import refine_trajectory
+
+    preds, gts, rescaled, factors, refined = [], [], [], [], []
     for d in chosen:
         T_world_cam = drive_poses(d)
         camera = kitti.drive_camera(d, height, width) if depth_net is not None else None
@@ -93,6 +98,8 @@ def evaluate_pose(pose_net: torch.nn.Module, root, drives: Sequence[str] | None 
                                             max_depth_m=max_depth_m)
                 factors.append(factor)
                 rescaled.append(rescale_translations(trajectory, factor).cpu().numpy())
+                if refine:
+                    refined.append(refine_trajectory(imgs, depth_m, trajectory.to(imgs.device), K).cpu().numpy())
             if max_snippets is not None and len(preds) >= max_snippets:
                 break
         if max_snippets is not None and len(preds) >= max_snippets:
@@ -107,6 +114,10 @@ def evaluate_pose(pose_net: torch.nn.Module, root, drives: Sequence[str] | None 
         out["consensus"]["factor"] = summary(factors)
         out["consensus"]["automask"] = automask
         out["consensus"]["max_depth_m"] = max_depth_m
+    if refined:
+        r = mean_pose_ate(refined, gts)
+        out["refined"] = {k: r[k] for k in ("mean", "std", "per_snippet", "mean_unscaled", "std_unscaled",
+                                            "per_snippet_unscaled", "scale_ratio")}
     out["drives"] = [d.name for d in chosen]
     out["pose_sources"] = {d.name: pose_source(d) for d in chosen}
     out["snippet_length"] = snippet_length
@@ -135,6 +146,9 @@ def pose_line(name: str, p: dict) -> str:
             (f", pixels nearer than {c['max_depth_m']:g} m" if c.get("max_depth_m") is not None else "")
         line += (f"; depth consensus{masked} (factor {c['factor']['median']:.3f}): unscaled {c['mean_unscaled']:.4f} "
                  f"+- {c['std_unscaled']:.4f} m, scale ratio {c['scale_ratio']['median']:.3f}")
+    if r := p.get("refined"):
+        line += (f"; refined by direct alignment: scale-aligned {r['mean']:.4f} m, unscaled {r['mean_unscaled']:.4f} "
+                 f"+- {r['std_unscaled']:.4f} m, scale ratio {r['scale_ratio']['median']:.3f}")
     return line
 
 
@@ -160,6 +174,9 @@ def add_pose_cli_arguments(parser: argparse.ArgumentParser) -> None:
                         help="with --pose: the depth consensus scores every pixel (none) or leaves out those that move "
                              "with the camera (auto: monodepth2's auto-mask, vdepth.pose_scale.moving_with_camera_mask); "
                              "default: vdepth.pose_scale.DEFAULT_AUTOMASK")
+    parser.add_argument("--pose-refine", action="store_true",
+                        help="with --pose: also the trajectories refined by direct alignment with the metric depth "
+                             "(vdepth.pose_refine: each consecutive motion, all six degrees of freedom)")
     parser.add_argument("--consensus-max-depth", default=None, metavar="M",
                         help="with --pose: the depth consensus scores only the pixels whose predicted depth is below M "
                              "metres ('none': every pixel; default: vdepth.pose_scale.DEFAULT_MAX_DEPTH_M)")
@@ -223,7 +240,7 @@ def run_pose_cli(args: argparse.Namespace, pose_net: torch.nn.Module, depth_net:
     snippets = dict(snippet_length=5, max_snippets=args.max_frames, frame_step=args.pose_frame_step,
                     first_frame=args.pose_from, stride=args.pose_stride, depth_net=depth_net,
                     automask=None if args.consensus_mask is None else args.consensus_mask == "auto",
-                    max_depth_m=consensus_max_depth_arg(args.consensus_max_depth))
+                    max_depth_m=consensus_max_depth_arg(args.consensus_max_depth), refine=args.pose_refine)
     out = {"pose_by_drive": evaluate_pose_by_drive(pose_net, args.data, drives=args.drives, height=height, width=width,
                                                    **snippets)}
     for name, p in out["pose_by_drive"].items():

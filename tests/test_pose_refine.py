@@ -1,0 +1,67 @@
+"""Photometric pose refinement (vdepth.pose_refine) on the procedural world: exact depth, poses and images."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from vdepth.geometry import pose_vec2mat
+from vdepth.metrics import pose_ate
+from vdepth.pose_refine import refine_motions, refine_trajectory
+from vdepth.pose_scale import rescale_translations
+
+
+@pytest.fixture(scope="module")
+def snippet():
+    """Five consecutive frames of the synthetic world at 64 x 192: images, exact depth, K, T_0_i."""
+    from vdepth.synthetic import render_sequence
+
+    seq = render_sequence(n_frames=12, height=64, width=192, seed=0, frames=[3, 4, 5, 6, 7])
+    frames = torch.stack([torch.from_numpy(np.ascontiguousarray(a)).float().permute(2, 0, 1) for a in seq.image_02])
+    depth = torch.stack([torch.from_numpy(d).float()[None] for d in seq.depth_02])
+    T_0_i = torch.from_numpy(np.stack([seq.T_src_tgt(0, i) for i in range(5)])).double()
+    return frames, depth, torch.from_numpy(seq.K).float(), T_0_i
+
+
+@pytest.mark.parametrize("predicted_fraction", [0.7, 1.4])
+def test_refinement_undoes_a_wrong_translation_scale(snippet, predicted_fraction):
+    """A pose network that says 0.7 or 1.4 of the true motion: the refined trajectory is metric again."""
+    frames, depth, K, T = snippet
+    start = rescale_translations(T, predicted_fraction)
+    refined = refine_trajectory(frames, depth, start, K)
+    before = pose_ate(start.numpy(), T.numpy(), align_scale=False)
+    after = pose_ate(refined.numpy(), T.numpy(), align_scale=False)
+    assert before > 0.25 and after < 0.03 and after < 0.1 * before
+    travelled = lambda X: float((X[1:, :3, 3] - X[:-1, :3, 3]).norm(dim=1).sum())  # noqa: E731
+    assert travelled(refined) == pytest.approx(travelled(T), rel=0.03)
+
+
+def test_refinement_corrects_a_rotation(snippet):
+    """A yaw error of 1 degree on every motion: the refined rotations are within a tenth of it."""
+    frames, depth, K, T = snippet
+    T_next_cur = torch.linalg.inv(T[1:]) @ T[:-1]
+    yaw = pose_vec2mat(torch.tensor([[0, 0, 0, 0, np.radians(1.0), 0]], dtype=torch.float64))
+    start = yaw @ T_next_cur
+    refined = refine_motions(frames[:-1], frames[1:], depth[:-1], start, K)
+    angle = lambda A, B: torch.arccos(((A[:, :3, :3].transpose(1, 2) @ B[:, :3, :3]).diagonal(dim1=1, dim2=2).sum(-1) - 1)  # noqa: E731
+                                      .div(2).clamp(-1, 1))
+    assert float(angle(start, T_next_cur).max()) == pytest.approx(np.radians(1.0), rel=1e-3)
+    assert float(angle(refined, T_next_cur).max()) < np.radians(0.1)
+
+
+def test_zero_steps_and_a_textureless_scene_keep_the_networks_motion(snippet):
+    frames, depth, K, T = snippet
+    start = rescale_translations(T, 0.8)
+    torch.testing.assert_close(refine_trajectory(frames, depth, start, K, steps=0), start)
+    grey = torch.full_like(frames, 0.4)  # no image gradient: nothing moves the motion
+    torch.testing.assert_close(refine_trajectory(grey, depth, start, K), start, atol=1e-6, rtol=0)
+
+
+def test_bad_inputs_are_refused(snippet):
+    frames, depth, K, T = snippet
+    with pytest.raises(ValueError, match="at least 2 frames"):
+        refine_trajectory(frames[:1], depth[:1], T[:1], K)
+    with pytest.raises(ValueError, match="depth_m"):
+        refine_trajectory(frames, depth[:, :, :-1], T, K)
+    with pytest.raises(ValueError, match="steps"):
+        refine_motions(frames[:-1], frames[1:], depth[:-1], T[1:], K, steps=-1)

@@ -1,0 +1,93 @@
+"""Photometric pose refinement (beyond the paper): the metric depth refines the pose network's motions.
+
+:mod:`vdepth.pose_scale` hands the depth's scale to the pose network's translations with one factor per
+snippet, the rotation and the direction of travel held as the network says. Here each consecutive
+motion of a snippet is refined instead, all six degrees of freedom, by direct image alignment: frame
+``i + 1`` warped into frame ``i`` with frame ``i``'s metric depth (eq. 4-7), the photometric error
+(eq. 8: SSIM and L1, without the mask) minimised by Adam from the network's motion on. The pixels
+scored are those that land inside frame ``i + 1`` at the start (a fixed set, so the error stays
+comparable while the motion moves). Images and the depth network only, no ground truth.
+:func:`vdepth.pose_eval.evaluate_pose` reports its ATE beside the network's own when asked.
+"""
+from __future__ import annotations
+
+import torch
+
+from .geometry import check_shape, invert_pose, pose_vec2mat
+from .losses import photometric_error
+from .warp import inverse_warp
+
+__all__ = ["STEPS", "LR_TRANSLATION_M", "LR_ROTATION_RAD", "SSIM_WEIGHT", "refine_motions", "refine_trajectory"]
+
+STEPS = 100               #: Adam steps per snippet
+LR_TRANSLATION_M = 0.01   #: Adam's learning rate on the translation correction (metres)
+LR_ROTATION_RAD = 0.001   #: ... and on the rotation correction (radians)
+SSIM_WEIGHT = 0.85        #: the photometric error's SSIM share (eq. 8; as the depth consensus)
+
+
+def refine_motions(tgt: torch.Tensor, src: torch.Tensor, depth_tgt_m: torch.Tensor, T_src_tgt: torch.Tensor,
+                   K: torch.Tensor, steps: int = STEPS, lr_translation_m: float = LR_TRANSLATION_M,
+                   lr_rotation_rad: float = LR_ROTATION_RAD, ssim_weight: float = SSIM_WEIGHT) -> torch.Tensor:
+    """``B`` motions ``T_src_tgt`` (``B x 4 x 4``, target-camera points into the source camera) refined so
+    that ``src`` warped into ``tgt`` with ``depth_tgt_m`` (``B x 1 x H x W`` metres) and ``K`` (``3 x 3`` or
+    ``B x 3 x 3``) matches ``tgt`` best. The refined motion is ``[R(dr) R0, t0 + dt]``: a rotation
+    correction applied to the network's rotation and a translation correction in metres, both starting
+    at zero. Each pair's error is its own mean over the pixels valid at the start; the pairs do not
+    interact (Adam works per element). Returns the refined ``B x 4 x 4`` motions (no gradient)."""
+    B = tgt.shape[0]
+    check_shape("tgt", tgt, (B, 3, "H", "W"))
+    check_shape("src", src, tuple(tgt.shape))
+    check_shape("depth_tgt_m", depth_tgt_m, (B, 1, tgt.shape[2], tgt.shape[3]))
+    check_shape("T_src_tgt", T_src_tgt, (B, 4, 4))
+    if int(steps) < 0:
+        raise ValueError(f"refine_motions: steps must be >= 0, got {steps}")
+    tgt, src, depth = (t.detach().float().clone() for t in (tgt, src, depth_tgt_m))  # inference tensors -> plain
+    T0 = T_src_tgt.detach().float().clone()
+    Kb = K.detach().float().expand(B, 3, 3).clone()
+    with torch.no_grad():
+        _, valid = inverse_warp(src, depth, T0, Kb)
+    n_valid = valid.flatten(1).sum(dim=1).clamp_min(1.0)
+    d_t = torch.zeros(B, 3, device=tgt.device, requires_grad=True)
+    d_r = torch.zeros(B, 3, device=tgt.device, requires_grad=True)
+    opt = torch.optim.Adam([{"params": [d_t], "lr": float(lr_translation_m)},
+                            {"params": [d_r], "lr": float(lr_rotation_rad)}])
+
+    def motion() -> torch.Tensor:
+        R_corr = pose_vec2mat(torch.cat([torch.zeros_like(d_r), d_r], dim=1))[:, :3, :3]
+        T = torch.zeros_like(T0)
+        T[:, :3, :3] = R_corr @ T0[:, :3, :3]
+        T[:, :3, 3] = T0[:, :3, 3] + d_t
+        T[:, 3, 3] = 1.0
+        return T
+
+    with torch.enable_grad():
+        for _ in range(int(steps)):
+            opt.zero_grad(set_to_none=True)
+            warped, _ = inverse_warp(src, depth, motion(), Kb, padding_mode="border")
+            err = photometric_error(tgt, warped, ssim_weight) * valid
+            loss = (err.flatten(1).sum(dim=1) / n_valid).sum()
+            loss.backward()
+            opt.step()
+    with torch.no_grad():
+        return motion().to(T_src_tgt.dtype)
+
+
+def refine_trajectory(frames: torch.Tensor, depth_m: torch.Tensor, T_0_i: torch.Tensor, K: torch.Tensor,
+                      **kwargs) -> torch.Tensor:
+    """A snippet's trajectory ``T_0_i`` (``N x 4 x 4``, camera i -> camera 0, e.g.
+    :func:`vdepth.inference.predict_snippet_trajectory`) with each consecutive motion refined by
+    :func:`refine_motions` (frame ``i + 1`` into frame ``i``, ``depth_m`` ``N x 1 x H x W`` metres),
+    chained again from ``T_0_0 = I``. ``kwargs`` go to :func:`refine_motions`."""
+    N = frames.shape[0]
+    check_shape("frames", frames, (N, 3, "H", "W"))
+    check_shape("depth_m", depth_m, (N, 1, frames.shape[2], frames.shape[3]))
+    check_shape("T_0_i", T_0_i, (N, 4, 4))
+    if N < 2:
+        raise ValueError(f"refine_trajectory: a snippet needs at least 2 frames, got {N}")
+    T = T_0_i.double()
+    T_next_cur = invert_pose(T[1:]) @ T[:-1]  # camera i points into camera i + 1
+    refined = refine_motions(frames[:-1], frames[1:], depth_m[:-1], T_next_cur, K, **kwargs).double()
+    chain = [torch.eye(4, dtype=torch.float64, device=T.device)]
+    for M in refined:
+        chain.append(chain[-1] @ invert_pose(M[None])[0])
+    return torch.stack(chain).to(T_0_i.dtype)
