@@ -264,16 +264,22 @@ def test_demo_scores_the_pose_on_held_out_frames_consecutive_and_two_apart():
             if "held-out frames from 39" in ln]
     assert len(rows) == 2 and "consecutive" in rows[0] and "2 apart" in rows[1]
     cells = [c.strip() for c in rows[1].split("|")]
-    assert cells[3] == "4" and cells[6] == f"{two['scale_ratio']['median']:.3f}" and cells[7:9] == ["-", "-"]
+    assert cells[3] == "4" and cells[6] == f"{two['scale_ratio']['median']:.3f}" and cells[7:12] == ["-"] * 5
     # with a depth network the rows gain the depth-consensus columns (vdepth.pose_scale)
     cam = drive_camera({d.name: d for d in find_drives(KITTI_ROOT)}["2011_09_26_drive_0009_sync"], 32, 104)
     held = _held_out_pose(cfg, _ForwardPoseNet(), "2011_09_26_drive_0009_sync", held_frames[-5:],
                           _RoadPlaneDepthNet(cam.K, cam.baseline_m))
     c = held["by_step"]["1"]["consensus"]
     assert held["by_step"]["1"]["n"] == 1 and set(c) == {"mean_unscaled", "std_unscaled", "scale_ratio", "factor"}
-    (row,) = [ln for ln in pose_section({"d": {**one, "n": 10, "held_out": held}}) if "held-out" in ln]
+    (row,) = [ln for ln in pose_section({"d": {**one, "n": 10, "held_out": held}}) if ln.startswith("| d, held-out")]
     assert [x.strip() for x in row.split("|")][7:9] == [f"{c['mean_unscaled']:.4f} +- {c['std_unscaled']:.4f}",
                                                         f"{c['scale_ratio']['median']:.3f}"]
+    # ... and the refined trajectory's columns (vdepth.pose_refine), its unscaled ATE in bold
+    r = held["by_step"]["1"]["refined"]
+    assert set(r) == {"mean", "std", "mean_unscaled", "std_unscaled", "scale_ratio"}
+    assert [x.strip() for x in row.split("|")][9:12] == [f"{r['mean']:.4f} +- {r['std']:.4f}",
+                                                         f"**{r['mean_unscaled']:.4f}** +- {r['std_unscaled']:.4f}",
+                                                         f"{r['scale_ratio']['median']:.3f}"]
 
 
 @needs_kitti

@@ -24,7 +24,7 @@ __all__ = ["EVALUATION_PROTOCOL", "evaluate_run", "held_out_in_domain", "eigen_p
 
 # Bumped when the evaluation stage computes something new, so that a finished demo re-evaluates
 # (and re-draws) on its next run instead of reusing results of the older protocol.
-EVALUATION_PROTOCOL = 5  # 3: per-drive tables with the row oracle, in-domain LiDAR/SGBM, Eigen present subset, pose per drive; 4: + held-out pose at frame steps 1 and 2; 5: + the depth-consensus pose scale
+EVALUATION_PROTOCOL = 6  # 3: per-drive tables with the row oracle, in-domain LiDAR/SGBM, Eigen present subset, pose per drive; 4: + held-out pose at frame steps 1 and 2; 5: + the depth-consensus pose scale; 6: + the pose refined by direct alignment (vdepth.pose_refine)
 
 
 def _slim(r: dict) -> dict:
@@ -141,7 +141,7 @@ def pose_by_drive(cfg, checkpoint) -> dict:
     depth_net = load_depth_net(checkpoint)[0].to(eval_device(cfg)).eval()
     try:
         res = evaluate_pose_by_drive(pose_net, data_root(cfg), height=cfg.data.height, width=cfg.data.width,
-                                     snippet_length=5, depth_net=depth_net)
+                                     snippet_length=5, depth_net=depth_net, refine=True)
     except (OSError, ValueError) as e:
         raise JobError(f"pose evaluation under {data_root(cfg)}: {e}") from None
     trained = set(training_drive_names(cfg, with_mixed=False))
@@ -155,6 +155,7 @@ def pose_by_drive(cfg, checkpoint) -> dict:
 
 _POSE_KEYS = ("mean", "std", "n", "snippet_length", "mean_unscaled", "std_unscaled", "scale_ratio", "pose_sources")
 _CONSENSUS_KEYS = ("mean_unscaled", "std_unscaled", "scale_ratio", "factor")
+_REFINED_KEYS = ("mean", "std", "mean_unscaled", "std_unscaled", "scale_ratio")
 HELD_OUT_FRAME_STEPS = (1, 2)  #: frames 1 and 2 apart: the second doubles the motion the pose network must read
 
 
@@ -162,6 +163,8 @@ def _pose_fields(p: dict) -> dict:
     out = {k: p[k] for k in _POSE_KEYS}
     if "consensus" in p:  # vdepth.pose_scale: the translations rescaled to agree with the metric depth
         out["consensus"] = {k: p["consensus"][k] for k in _CONSENSUS_KEYS}
+    if "refined" in p:  # vdepth.pose_refine: each motion refined by direct alignment with the metric depth
+        out["refined"] = {k: p["refined"][k] for k in _REFINED_KEYS}
     return out
 
 
@@ -181,7 +184,8 @@ def _held_out_pose(cfg, pose_net, name: str, held_frames: list[str], depth_net=N
         try:
             by_step[str(step)] = _pose_fields(evaluate_pose(
                 pose_net, data_root(cfg), drives=[name], height=cfg.data.height, width=cfg.data.width,
-                snippet_length=5, stride=1, frame_step=step, first_frame=first, depth_net=depth_net))
+                snippet_length=5, stride=1, frame_step=step, first_frame=first, depth_net=depth_net,
+                refine=depth_net is not None))
         except ValueError:  # too few held-out frames for a snippet this wide
             continue
     return {"first_frame": drive.frames[first], "by_step": by_step}

@@ -143,9 +143,13 @@ def pose_section(poses: dict) -> list[str]:
           "each drive's ground-truth poses: scale-aligned, and unscaled (the network's own metric scale) with the "
           "scale ratio median(gt . pred / pred . pred) (1.0 = metric). Depth consensus: unscaled again after each "
           "snippet's translations are multiplied by the factor with which the metric depth reconstructs its frames "
-          "from their neighbours best (`vdepth.pose_scale`; images only, no ground truth), and the ratio left.", "",
+          "from their neighbours best (`vdepth.pose_scale`; images only, no ground truth), and the ratio left. "
+          "Refined, the headline (chosen on drive 0009's held-out frames): each consecutive motion refined, all six "
+          "degrees of freedom, by aligning the next frame to the current one with its metric depth "
+          "(`vdepth.pose_refine`; images only), both ATEs and the ratio left.", "",
           "| drive | poses | snippets | ATE scale-aligned | ATE unscaled | scale ratio | ATE unscaled, depth consensus "
-          "| scale ratio after |", "|---|---|---|---|---|---|---|---|"]
+          "| scale ratio after | **refined**: ATE scale-aligned | **refined**: ATE unscaled | **refined**: scale ratio |",
+          "|---|---|---|---|---|---|---|---|---|---|---|"]
     for name, p in poses.items():
         L.append(f"| {name}{' (a training drive)' if p.get('trained_on') else ''} | {_pose_cells(p)} |")
         for step, q in (p.get("held_out") or {}).get("by_step", {}).items():
@@ -156,11 +160,14 @@ def pose_section(poses: dict) -> list[str]:
 
 
 def _pose_cells(p: dict) -> str:
-    """The cells of one pose row after the drive's name (``-`` where no depth consensus was computed)."""
-    c = p.get("consensus")
+    """The cells of one pose row after the drive's name (``-`` where no depth consensus or refinement was
+    computed)."""
+    c, r = p.get("consensus"), p.get("refined")
     after = (f"{c['mean_unscaled']:.4f} +- {c['std_unscaled']:.4f} | {c['scale_ratio']['median']:.3f}" if c else "- | -")
+    refined = (f"{r['mean']:.4f} +- {r['std']:.4f} | **{r['mean_unscaled']:.4f}** +- {r['std_unscaled']:.4f} | "
+               f"{r['scale_ratio']['median']:.3f}" if r else "- | - | -")
     return (f"{', '.join(p['pose_sources'].values())} | {p['n']} | {p['mean']:.4f} +- {p['std']:.4f} | "
-            f"{p['mean_unscaled']:.4f} +- {p['std_unscaled']:.4f} | {p['scale_ratio']['median']:.3f} | {after}")
+            f"{p['mean_unscaled']:.4f} +- {p['std_unscaled']:.4f} | {p['scale_ratio']['median']:.3f} | {after} | {refined}")
 
 
 def _checkpoint_words(checkpoint, tr: dict) -> str:
