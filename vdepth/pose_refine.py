@@ -15,6 +15,7 @@ import torch
 
 from .geometry import check_shape, invert_pose, pose_vec2mat
 from .losses import photometric_error
+from .pose_scale import check_snippet
 from .warp import inverse_warp
 
 __all__ = ["STEPS", "LR_TRANSLATION_M", "LR_ROTATION_RAD", "SSIM_WEIGHT", "refine_motions", "refine_trajectory"]
@@ -78,12 +79,7 @@ def refine_trajectory(frames: torch.Tensor, depth_m: torch.Tensor, T_0_i: torch.
     :func:`vdepth.inference.predict_snippet_trajectory`) with each consecutive motion refined by
     :func:`refine_motions` (frame ``i + 1`` into frame ``i``, ``depth_m`` ``N x 1 x H x W`` metres),
     chained again from ``T_0_0 = I``. ``kwargs`` go to :func:`refine_motions`."""
-    N = frames.shape[0]
-    check_shape("frames", frames, (N, 3, "H", "W"))
-    check_shape("depth_m", depth_m, (N, 1, frames.shape[2], frames.shape[3]))
-    check_shape("T_0_i", T_0_i, (N, 4, 4))
-    if N < 2:
-        raise ValueError(f"refine_trajectory: a snippet needs at least 2 frames, got {N}")
+    check_snippet(frames, depth_m, T_0_i, min_frames=2, caller="refine_trajectory")
     T = T_0_i.double()
     T_next_cur = invert_pose(T[1:]) @ T[:-1]  # camera i points into camera i + 1
     refined = refine_motions(frames[:-1], frames[1:], depth_m[:-1], T_next_cur, K, **kwargs).double()

@@ -27,7 +27,7 @@ from .losses import photometric_error
 from .warp import inverse_warp
 
 __all__ = ["DEFAULT_SCALES", "SSIM_WEIGHT", "DEFAULT_AUTOMASK", "DEFAULT_MAX_DEPTH_M", "FLAT_RTOL", "FLAT_ATOL", "snippet_reconstruction_error",
-           "moving_with_camera_mask", "consensus_scale", "rescale_translations"]
+           "moving_with_camera_mask", "check_snippet", "consensus_scale", "rescale_translations"]
 
 #: candidate factors: 0.5x to 2x, log-spaced 2.5% apart (a parabola refines the best one)
 DEFAULT_SCALES = tuple(float(s) for s in np.exp(np.linspace(np.log(0.5), np.log(2.0), 57)))
@@ -84,13 +84,16 @@ def _mean_error(best: torch.Tensor, keep: torch.Tensor | None) -> float:
     return float(torch.stack(means).mean())
 
 
-def _check_snippet(frames: torch.Tensor, depth_m: torch.Tensor, T_0_i: torch.Tensor) -> None:
+def check_snippet(frames: torch.Tensor, depth_m: torch.Tensor, T_0_i: torch.Tensor, min_frames: int = 3,
+                  caller: str = "snippet_reconstruction_error") -> None:
+    """``frames`` ``N x 3 x H x W``, ``depth_m`` ``N x 1 x H x W`` and ``T_0_i`` ``N x 4 x 4`` of one snippet
+    of at least ``min_frames`` frames, or a ``ValueError`` naming the tensor (and ``caller``)."""
     N = frames.shape[0]
     check_shape("frames", frames, (N, 3, "H", "W"))
     check_shape("depth_m", depth_m, (N, 1, frames.shape[2], frames.shape[3]))
     check_shape("T_0_i", T_0_i, (N, 4, 4))
-    if N < 3:
-        raise ValueError(f"snippet_reconstruction_error: a snippet needs at least 3 frames, got {N}")
+    if N < min_frames:
+        raise ValueError(f"{caller}: a snippet needs at least {min_frames} frames, got {N}")
 
 
 def snippet_reconstruction_error(frames: torch.Tensor, depth_m: torch.Tensor, T_0_i: torch.Tensor, K: torch.Tensor,
@@ -105,7 +108,7 @@ def snippet_reconstruction_error(frames: torch.Tensor, depth_m: torch.Tensor, T_
     with ``keep``, an ``(N - 2) x H x W`` bool mask, those outside it: :func:`moving_with_camera_mask`);
     the result is the mean over inner frames of their pixel means.
     """
-    _check_snippet(frames, depth_m, T_0_i)
+    check_snippet(frames, depth_m, T_0_i)
     return _mean_error(_best_neighbour_errors(frames, depth_m, T_0_i, K, scale, ssim_weight), keep)
 
 
@@ -141,7 +144,7 @@ def consensus_scale(frames: torch.Tensor, depth_m: torch.Tensor, T_0_i: torch.Te
     scales = np.sort(np.asarray(scales, dtype=np.float64))
     if scales.ndim != 1 or scales.size == 0 or not np.all(scales > 0):
         raise ValueError(f"consensus_scale: scales must be positive numbers, got {scales}")
-    _check_snippet(frames, depth_m, T_0_i)
+    check_snippet(frames, depth_m, T_0_i)
     best_by_scale = [_best_neighbour_errors(frames, depth_m, T_0_i, K, float(s), ssim_weight) for s in scales]
     if not any(torch.isfinite(b).any() for b in best_by_scale):
         raise ValueError("consensus_scale: no pixel of any inner frame is seen by a neighbour at any scale")
