@@ -41,7 +41,7 @@ def evaluate_pose(pose_net: torch.nn.Module, root, drives: Sequence[str] | None 
                   snippet_length: int = 5, stride: int | None = None, max_snippets: int | None = None,
                   frame_step: int = 1, first_frame: int = 0, depth_net: torch.nn.Module | None = None,
                   automask: bool | None = None, max_depth_m: float | None | str = "default",
-                  refine: bool = False) -> dict:
+                  refine: bool = False, refine_options: dict | None = None) -> dict:
     """ATE (:func:`mean_pose_ate`: scale-aligned, unscaled and the scale ratio) of a pose network on
     ``snippet_length``-frame snippets of drives with ground-truth poses
     (:func:`vdepth.data.poses.drive_poses`: the synthetic world's ``poses_02.txt``, KITTI odometry
@@ -58,7 +58,8 @@ def evaluate_pose(pose_net: torch.nn.Module, root, drives: Sequence[str] | None 
     :data:`vdepth.pose_scale.DEFAULT_MAX_DEPTH_M`; None: no limit) those whose depth is not below it, and
     the result says which (``consensus["automask"]``, ``consensus["max_depth_m"]``). With a ``depth_net``
     and ``refine``, also ``refined``: both ATEs and the scale ratio of the trajectories whose motions
-    :func:`vdepth.pose_refine.refine_trajectory` refined by direct alignment with the metric depth.
+    :func:`vdepth.pose_refine.refine_trajectory` refined by direct alignment with the metric depth
+    (``refine_options``: its keyword arguments, e.g. ``{"lr_decay": True}``).
     """
     from .data import kitti
     from .data.poses import drive_poses, pose_source
@@ -99,7 +100,8 @@ def evaluate_pose(pose_net: torch.nn.Module, root, drives: Sequence[str] | None 
                 factors.append(factor)
                 rescaled.append(rescale_translations(trajectory, factor).cpu().numpy())
                 if refine:
-                    refined.append(refine_trajectory(imgs, depth_m, trajectory.to(imgs.device), K).cpu().numpy())
+                    refined.append(refine_trajectory(imgs, depth_m, trajectory.to(imgs.device), K,
+                                                     **(refine_options or {})).cpu().numpy())
             if max_snippets is not None and len(preds) >= max_snippets:
                 break
         if max_snippets is not None and len(preds) >= max_snippets:
@@ -177,6 +179,8 @@ def add_pose_cli_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--pose-refine", action="store_true",
                         help="with --pose: also the trajectories refined by direct alignment with the metric depth "
                              "(vdepth.pose_refine: each consecutive motion, all six degrees of freedom)")
+    parser.add_argument("--pose-refine-decay", action="store_true",
+                        help="with --pose-refine: the refinement's learning rates decay to zero along a half cosine")
     parser.add_argument("--consensus-max-depth", default=None, metavar="M",
                         help="with --pose: the depth consensus scores only the pixels whose predicted depth is below M "
                              "metres ('none': every pixel; default: vdepth.pose_scale.DEFAULT_MAX_DEPTH_M)")
@@ -240,7 +244,8 @@ def run_pose_cli(args: argparse.Namespace, pose_net: torch.nn.Module, depth_net:
     snippets = dict(snippet_length=5, max_snippets=args.max_frames, frame_step=args.pose_frame_step,
                     first_frame=args.pose_from, stride=args.pose_stride, depth_net=depth_net,
                     automask=None if args.consensus_mask is None else args.consensus_mask == "auto",
-                    max_depth_m=consensus_max_depth_arg(args.consensus_max_depth), refine=args.pose_refine)
+                    max_depth_m=consensus_max_depth_arg(args.consensus_max_depth), refine=args.pose_refine,
+                    refine_options={"lr_decay": True} if args.pose_refine_decay else None)
     out = {"pose_by_drive": evaluate_pose_by_drive(pose_net, args.data, drives=args.drives, height=height, width=width,
                                                    **snippets)}
     for name, p in out["pose_by_drive"].items():

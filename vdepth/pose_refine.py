@@ -18,23 +18,26 @@ from .losses import photometric_error
 from .pose_scale import check_snippet
 from .warp import inverse_warp
 
-__all__ = ["STEPS", "LR_TRANSLATION_M", "LR_ROTATION_RAD", "SSIM_WEIGHT", "refine_motions", "refine_trajectory"]
+__all__ = ["STEPS", "LR_TRANSLATION_M", "LR_ROTATION_RAD", "SSIM_WEIGHT", "LR_DECAY", "refine_motions", "refine_trajectory"]
 
 STEPS = 100               #: Adam steps per snippet
 LR_TRANSLATION_M = 0.01   #: Adam's learning rate on the translation correction (metres)
 LR_ROTATION_RAD = 0.001   #: ... and on the rotation correction (radians)
 SSIM_WEIGHT = 0.85        #: the photometric error's SSIM share (eq. 8; as the depth consensus)
+LR_DECAY = False          #: decay both rates to zero along a half cosine (see docs/results.md)
 
 
 def refine_motions(tgt: torch.Tensor, src: torch.Tensor, depth_tgt_m: torch.Tensor, T_src_tgt: torch.Tensor,
                    K: torch.Tensor, steps: int = STEPS, lr_translation_m: float = LR_TRANSLATION_M,
-                   lr_rotation_rad: float = LR_ROTATION_RAD, ssim_weight: float = SSIM_WEIGHT) -> torch.Tensor:
+                   lr_rotation_rad: float = LR_ROTATION_RAD, ssim_weight: float = SSIM_WEIGHT,
+                   lr_decay: bool = LR_DECAY) -> torch.Tensor:
     """``B`` motions ``T_src_tgt`` (``B x 4 x 4``, target-camera points into the source camera) refined so
     that ``src`` warped into ``tgt`` with ``depth_tgt_m`` (``B x 1 x H x W`` metres) and ``K`` (``3 x 3`` or
     ``B x 3 x 3``) matches ``tgt`` best. The refined motion is ``[R(dr) R0, t0 + dt]``: a rotation
     correction applied to the network's rotation and a translation correction in metres, both starting
     at zero. Each pair's error is its own mean over the pixels valid at the start; the pairs do not
-    interact (Adam works per element). Returns the refined ``B x 4 x 4`` motions (no gradient)."""
+    interact (Adam works per element). ``lr_decay``: both learning rates fall along a half cosine to zero
+    over the ``steps`` (else they stay fixed). Returns the refined ``B x 4 x 4`` motions (no gradient)."""
     B = tgt.shape[0]
     check_shape("tgt", tgt, (B, 3, "H", "W"))
     check_shape("src", src, tuple(tgt.shape))
@@ -52,6 +55,7 @@ def refine_motions(tgt: torch.Tensor, src: torch.Tensor, depth_tgt_m: torch.Tens
     d_r = torch.zeros(B, 3, device=tgt.device, requires_grad=True)
     opt = torch.optim.Adam([{"params": [d_t], "lr": float(lr_translation_m)},
                             {"params": [d_r], "lr": float(lr_rotation_rad)}])
+    schedule = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=max(int(steps), 1)) if lr_decay else None
 
     def motion() -> torch.Tensor:
         R_corr = pose_vec2mat(torch.cat([torch.zeros_like(d_r), d_r], dim=1))[:, :3, :3]
@@ -69,6 +73,8 @@ def refine_motions(tgt: torch.Tensor, src: torch.Tensor, depth_tgt_m: torch.Tens
             loss = (err.flatten(1).sum(dim=1) / n_valid).sum()
             loss.backward()
             opt.step()
+            if schedule is not None:
+                schedule.step()
     with torch.no_grad():
         return motion().to(T_src_tgt.dtype)
 
