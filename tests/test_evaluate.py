@@ -656,7 +656,7 @@ def test_cli_writes_json(tmp_path, capsys):
         assert rc == 0 and pose["n"] == n and pose["consensus"]["automask"] is True
     assert "depth consensus, auto-masked" in capsys.readouterr().out
     rc = cli.main(["evaluate", "--checkpoint", str(ckpt), "--data", str(tmp_path / "world"), "--max-frames", "3",
-                   "--device", "cpu", "--pose", "--pose-refine", "--out", str(out)])
+                   "--device", "cpu", "--pose", "--pose-refine", "--pose-refine-decay", "--out", str(out)])
     refined = json.loads(out.read_text())["pose"]["refined"]
     assert rc == 0 and refined["mean_unscaled"] >= refined["mean"] and len(refined["per_snippet_unscaled"]) == 1
     assert "refined by direct alignment" in capsys.readouterr().out

@@ -23,12 +23,13 @@ def snippet():
     return frames, depth, torch.from_numpy(seq.K).float(), T_0_i
 
 
-@pytest.mark.parametrize("predicted_fraction", [0.7, 1.4])
-def test_refinement_undoes_a_wrong_translation_scale(snippet, predicted_fraction):
-    """A pose network that says 0.7 or 1.4 of the true motion: the refined trajectory is metric again."""
+@pytest.mark.parametrize("predicted_fraction,lr_decay", [(0.7, False), (1.4, False), (0.7, True)])
+def test_refinement_undoes_a_wrong_translation_scale(snippet, predicted_fraction, lr_decay):
+    """A pose network that says 0.7 or 1.4 of the true motion: the refined trajectory is metric again
+    (with the learning rates fixed, and decayed along a half cosine)."""
     frames, depth, K, T = snippet
     start = rescale_translations(T, predicted_fraction)
-    refined = refine_trajectory(frames, depth, start, K)
+    refined = refine_trajectory(frames, depth, start, K, lr_decay=lr_decay)
     before = pose_ate(start.numpy(), T.numpy(), align_scale=False)
     after = pose_ate(refined.numpy(), T.numpy(), align_scale=False)
     assert before > 0.25 and after < 0.03 and after < 0.1 * before
