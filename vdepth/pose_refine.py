@@ -7,7 +7,9 @@ motion of a snippet is refined instead, all six degrees of freedom, by direct im
 (eq. 8: SSIM and L1, without the mask) minimised by Adam from the network's motion on. The pixels
 scored are those that land inside frame ``i + 1`` at the start (a fixed set, so the error stays
 comparable while the motion moves). Images and the depth network only, no ground truth.
-:func:`vdepth.pose_eval.evaluate_pose` reports its ATE beside the network's own when asked.
+:func:`vdepth.pose_eval.evaluate_pose` reports its ATE beside the network's own (``refine=True``), and
+``vdepth demo`` makes it its pose headline (chosen by a rule on drive 0009's held-out frames; the rule
+and its numbers are in docs/results.md).
 """
 from __future__ import annotations
 
