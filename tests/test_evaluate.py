@@ -646,7 +646,7 @@ def test_cli_writes_json(tmp_path, capsys):
     assert res["settings"]["n_frames"] == 3 and res["settings"]["height"] == 16
     assert set(res["mean"]) == {"metric", "median_scaled", "constant_gt_median"}
     assert res["pose"]["n"] == 1 and res["pose"]["mean"] > 0
-    assert res["pose"]["consensus"]["automask"] is False  # vdepth.pose_scale.DEFAULT_AUTOMASK
+    assert res["pose"]["consensus"]["automask"] is False and res["pose"]["consensus"]["max_depth_m"] is None  # the defaults
     # snippets from the second frame on, one starting at every frame: frames 1-5 only (6 frames)
     for start, n in ((0, 2), (1, 1)):
         rc = cli.main(["evaluate", "--checkpoint", str(ckpt), "--data", str(tmp_path / "world"), "--max-frames", "3",
@@ -672,8 +672,10 @@ def test_cli_writes_json(tmp_path, capsys):
     assert rc == 0 and len(json.loads(out.read_text())["depth_bands"]["bands"]) == 2
     assert "LiDAR / predicted depth, median over" in capsys.readouterr().out
     for option, value in (("--pose-from", "-1"), ("--pose-stride", "0"), ("--consensus-max-depth", "-5"),
-                          ("--consensus-max-depth", "far"), ("--depth-bands", "8,0"), ("--depth-bands", "5")):
-        rc = cli.main(["evaluate", "--checkpoint", str(ckpt), "--data", str(tmp_path / "world"), "--pose", option, value])
+                          ("--consensus-max-depth", "inf"), ("--depth-bands", "8,0"), ("--depth-bands", "5"),
+                          ("--pose-refine-decay", None)):
+        rc = cli.main(["evaluate", "--checkpoint", str(ckpt), "--data", str(tmp_path / "world"), "--pose", option]
+                      + ([] if value is None else [value]))
         assert rc == 2 and option in capsys.readouterr().err
     rc = cli.main(["evaluate", "--checkpoint", str(tmp_path / "missing.pt"), "--data", str(tmp_path / "world")])
     assert rc == 2

@@ -108,8 +108,18 @@ def valid_pairs(gt, pred, min_depth: float = 1e-3, max_depth: float = 80.0,
     gt, pred = np.asarray(_to_numpy(gt, "gt")), np.asarray(_to_numpy(pred, "pred"))
     if gt.ndim != 2 or gt.shape != pred.shape:
         raise ValueError(f"valid_pairs: gt and pred must be H x W maps of one shape, got gt {gt.shape} and pred {pred.shape}")
-    valid = np.isfinite(gt) & (gt > min_depth) & (gt < max_depth) & crop_mask(*gt.shape, crop)
-    return gt[valid], np.maximum(np.clip(pred[valid], min_depth, max_depth), 1e-12)
+    valid = _scored_pixels(gt, min_depth, max_depth, crop)
+    return gt[valid], _clamped(pred[valid], min_depth, max_depth)
+
+
+def _scored_pixels(gt: np.ndarray, min_depth: float, max_depth: float, crop) -> np.ndarray:
+    """The pixels the metrics score: finite ground truth in ``(min_depth, max_depth)`` inside the crop."""
+    return np.isfinite(gt) & (gt > min_depth) & (gt < max_depth) & crop_mask(*gt.shape, crop)
+
+
+def _clamped(pred: np.ndarray, min_depth: float, max_depth: float) -> np.ndarray:
+    """The prediction clamped to the depth range, kept above 0 (``min_depth`` may be 0)."""
+    return np.maximum(np.clip(pred, min_depth, max_depth), 1e-12)
 
 
 def ratio_by_depth_band(gt_values, pred_values, edges: Sequence[float]) -> dict:
@@ -152,7 +162,7 @@ def image_depth_metrics(gt, pred, min_depth: float = 1e-3, max_depth: float = 80
         raise ValueError(f"depth_metrics{where}: gt and pred must be H x W maps of one shape, got gt {gt.shape} and pred {pred.shape}")
     if not 0 <= min_depth < max_depth:
         raise ValueError(f"depth_metrics: expected 0 <= min_depth < max_depth, got {min_depth}, {max_depth}")
-    valid = np.isfinite(gt) & (gt > min_depth) & (gt < max_depth) & crop_mask(*gt.shape, crop)
+    valid = _scored_pixels(gt, min_depth, max_depth, crop)
     n_valid = int(valid.sum())
     if n_valid == 0:
         raise ValueError(
@@ -168,8 +178,7 @@ def image_depth_metrics(gt, pred, min_depth: float = 1e-3, max_depth: float = 80
             raise ValueError(f"depth_metrics{where}: median of pred over valid pixels is {med_p:.3g}; cannot median-scale")
         ratio = float(np.median(g)) / med_p
         p = p * ratio
-    p = np.clip(p, min_depth, max_depth)
-    p = np.maximum(p, 1e-12)  # min_depth may be 0
+    p = _clamped(p, min_depth, max_depth)
     thresh = np.maximum(g / p, p / g)
     diff = g - p
     out = {

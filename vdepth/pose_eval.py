@@ -23,7 +23,7 @@ from .inference import image_tensor, net_device_dtype, predict_disparity, predic
 from .metrics import mean_pose_ate, summary
 
 __all__ = ["read_poses", "evaluate_pose", "evaluate_pose_by_drive", "pose_line", "add_pose_cli_arguments",
-           "consensus_max_depth_arg", "check_pose_cli_values", "pose_net_for_cli", "run_pose_cli"]
+           "check_pose_cli_values", "pose_net_for_cli", "run_pose_cli"]
 
 
 def read_poses(path) -> np.ndarray:
@@ -40,8 +40,8 @@ def read_poses(path) -> np.ndarray:
 def evaluate_pose(pose_net: torch.nn.Module, root, drives: Sequence[str] | None = None, *, height: int, width: int,
                   snippet_length: int = 5, stride: int | None = None, max_snippets: int | None = None,
                   frame_step: int = 1, first_frame: int = 0, depth_net: torch.nn.Module | None = None,
-                  automask: bool | None = None, max_depth_m: float | None | str = "default",
-                  refine: bool = False, refine_options: dict | None = None) -> dict:
+                  automask: bool = False, max_depth_m: float | None = None, refine: bool = False,
+                  refine_options: dict | None = None) -> dict:
     """ATE (:func:`mean_pose_ate`: scale-aligned, unscaled and the scale ratio) of a pose network on
     ``snippet_length``-frame snippets of drives with ground-truth poses
     (:func:`vdepth.data.poses.drive_poses`: the synthetic world's ``poses_02.txt``, KITTI odometry
@@ -53,10 +53,9 @@ def evaluate_pose(pose_net: torch.nn.Module, root, drives: Sequence[str] | None 
     ``per_snippet_unscaled``) and ``scale_ratio`` after each snippet's translations are multiplied by
     its depth-consensus factor (:func:`vdepth.pose_scale.consensus_scale`, the snippet's metric depth at
     ``height x width`` with each drive's own calibration), and those factors (``factor``: a summary);
-    ``automask`` (None: :data:`vdepth.pose_scale.DEFAULT_AUTOMASK`) leaves out of it the pixels that move
-    with the camera (:func:`vdepth.pose_scale.moving_with_camera_mask`), ``max_depth_m`` (``"default"``:
-    :data:`vdepth.pose_scale.DEFAULT_MAX_DEPTH_M`; None: no limit) those whose depth is not below it, and
-    the result says which (``consensus["automask"]``, ``consensus["max_depth_m"]``). With a ``depth_net``
+    ``automask`` leaves out of it the pixels that move with the camera
+    (:func:`vdepth.pose_scale.moving_with_camera_mask`), ``max_depth_m`` (metres; None: no limit) those
+    whose depth is not below it, and the result says which (``consensus["automask"]``, ``consensus["max_depth_m"]``). With a ``depth_net``
     and ``refine``, also ``refined``: both ATEs and the scale ratio of the trajectories whose motions
     :func:`vdepth.pose_refine.refine_trajectory` refined by direct alignment with the metric depth
     (``refine_options``: its keyword arguments, e.g. ``{"lr_decay": True}``).
@@ -64,7 +63,8 @@ def evaluate_pose(pose_net: torch.nn.Module, root, drives: Sequence[str] | None 
     from .data import kitti
     from .data.poses import drive_poses, pose_source
     from .nets import disparity_to_depth_m
-    from .pose_scale import DEFAULT_AUTOMASK, DEFAULT_MAX_DEPTH_M, consensus_scale, rescale_translations
+    from .pose_refine import refine_trajectory
+    from .pose_scale import consensus_scale, rescale_translations
 
     found = kitti.find_drives(root)
     chosen = [d for d in found if pose_source(d) is not None and (drives is None or d.name in drives)]
@@ -75,11 +75,7 @@ def evaluate_pose(pose_net: torch.nn.Module, root, drives: Sequence[str] | None 
     if int(frame_step) < 1 or int(first_frame) < 0:
         raise DataError(f"evaluate_pose: frame_step must be >= 1 and first_frame >= 0, got {frame_step}, {first_frame}")
     stride = stride or snippet_length
-    automask = DEFAULT_AUTOMASK if automask is None else bool(automask)
-    max_depth_m = DEFAULT_MAX_DEPTH_M if max_depth_m == "default" else max_depth_m
     span = (snippet_length - 1) * frame_step
-    from .pose_refine import refine_trajectory
-
     preds, gts, rescaled, factors, refined = [], [], [], [], []
     for d in chosen:
         T_world_cam = drive_poses(d)
@@ -114,7 +110,7 @@ def evaluate_pose(pose_net: torch.nn.Module, root, drives: Sequence[str] | None 
         after = mean_pose_ate(rescaled, gts)
         out["consensus"] = {k: after[k] for k in ("mean_unscaled", "std_unscaled", "per_snippet_unscaled", "scale_ratio")}
         out["consensus"]["factor"] = summary(factors)
-        out["consensus"]["automask"] = automask
+        out["consensus"]["automask"] = bool(automask)
         out["consensus"]["max_depth_m"] = max_depth_m
     if refined:
         r = mean_pose_ate(refined, gts)
@@ -172,36 +168,17 @@ def add_pose_cli_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--pose-stride", type=int, default=None, metavar="N",
                         help="with --pose: a snippet starts every N frames (default: its length, so they do not "
                              "overlap; 1: every frame, as the demo scores the held-out frames)")
-    parser.add_argument("--consensus-mask", choices=["none", "auto"], default=None,
-                        help="with --pose: the depth consensus scores every pixel (none) or leaves out those that move "
-                             "with the camera (auto: monodepth2's auto-mask, vdepth.pose_scale.moving_with_camera_mask); "
-                             "default: vdepth.pose_scale.DEFAULT_AUTOMASK")
+    parser.add_argument("--consensus-mask", choices=["none", "auto"], default="none",
+                        help="with --pose: the depth consensus scores every pixel (none, the default) or leaves out those "
+                             "that move with the camera (auto: monodepth2's auto-mask, vdepth.pose_scale.moving_with_camera_mask)")
     parser.add_argument("--pose-refine", action="store_true",
                         help="with --pose: also the trajectories refined by direct alignment with the metric depth "
                              "(vdepth.pose_refine: each consecutive motion, all six degrees of freedom)")
     parser.add_argument("--pose-refine-decay", action="store_true",
                         help="with --pose-refine: the refinement's learning rates decay to zero along a half cosine")
-    parser.add_argument("--consensus-max-depth", default=None, metavar="M",
+    parser.add_argument("--consensus-max-depth", type=float, default=None, metavar="M",
                         help="with --pose: the depth consensus scores only the pixels whose predicted depth is below M "
-                             "metres ('none': every pixel; default: vdepth.pose_scale.DEFAULT_MAX_DEPTH_M)")
-
-
-def consensus_max_depth_arg(value: str | None) -> float | None | str:
-    """``--consensus-max-depth`` as :func:`evaluate_pose` takes it: metres, None for
-    ``none`` (every pixel), ``"default"`` when not given; anything else an :class:`~vdepth.errors.InputError`."""
-    from .errors import InputError
-
-    if value is None:
-        return "default"
-    if value == "none":
-        return None
-    try:
-        metres = float(value)
-    except ValueError:
-        metres = float("nan")
-    if not 0 < metres < float("inf"):
-        raise InputError(f"--consensus-max-depth: expected a positive number of metres or 'none', got {value!r}")
-    return metres
+                             "metres (default: every pixel)")
 
 
 def check_pose_cli_values(args: argparse.Namespace) -> None:
@@ -214,7 +191,10 @@ def check_pose_cli_values(args: argparse.Namespace) -> None:
         raise InputError(f"--pose-from: expected a frame index >= 0, got {args.pose_from}")
     if args.pose_stride is not None and args.pose_stride < 1:
         raise InputError(f"--pose-stride: expected an integer >= 1 (frames between snippet starts), got {args.pose_stride}")
-    consensus_max_depth_arg(args.consensus_max_depth)
+    if args.consensus_max_depth is not None and not 0 < args.consensus_max_depth < float("inf"):
+        raise InputError(f"--consensus-max-depth: expected a positive number of metres, got {args.consensus_max_depth}")
+    if args.pose_refine_decay and not args.pose_refine:
+        raise InputError("--pose-refine-decay applies to --pose-refine")
 
 
 def pose_net_for_cli(args: argparse.Namespace):
@@ -243,8 +223,7 @@ def run_pose_cli(args: argparse.Namespace, pose_net: torch.nn.Module, depth_net:
     pose_net = pose_net.to(next(depth_net.parameters()).device)
     snippets = dict(snippet_length=5, max_snippets=args.max_frames, frame_step=args.pose_frame_step,
                     first_frame=args.pose_from, stride=args.pose_stride, depth_net=depth_net,
-                    automask=None if args.consensus_mask is None else args.consensus_mask == "auto",
-                    max_depth_m=consensus_max_depth_arg(args.consensus_max_depth), refine=args.pose_refine,
+                    automask=args.consensus_mask == "auto", max_depth_m=args.consensus_max_depth, refine=args.pose_refine,
                     refine_options={"lr_decay": True} if args.pose_refine_decay else None)
     out = {"pose_by_drive": evaluate_pose_by_drive(pose_net, args.data, drives=args.drives, height=height, width=width,
                                                    **snippets)}

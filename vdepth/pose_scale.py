@@ -26,16 +26,12 @@ from .geometry import check_shape, invert_pose
 from .losses import photometric_error
 from .warp import inverse_warp
 
-__all__ = ["DEFAULT_SCALES", "SSIM_WEIGHT", "DEFAULT_AUTOMASK", "DEFAULT_MAX_DEPTH_M", "FLAT_RTOL", "FLAT_ATOL", "snippet_reconstruction_error",
+__all__ = ["DEFAULT_SCALES", "SSIM_WEIGHT", "FLAT_RTOL", "FLAT_ATOL", "snippet_reconstruction_error",
            "moving_with_camera_mask", "check_snippet", "consensus_scale", "rescale_translations"]
 
 #: candidate factors: 0.5x to 2x, log-spaced 2.5% apart (a parabola refines the best one)
 DEFAULT_SCALES = tuple(float(s) for s in np.exp(np.linspace(np.log(0.5), np.log(2.0), 57)))
 SSIM_WEIGHT = 0.85  #: the photometric error's SSIM share (eq. 8; monodepth's 0.85)
-#: leave out the pixels that move with the camera (:func:`moving_with_camera_mask`); see docs/results.md
-DEFAULT_AUTOMASK = False
-#: score only the pixels whose metric depth is below this (metres; None: every pixel); see docs/results.md
-DEFAULT_MAX_DEPTH_M: float | None = None
 
 
 def rescale_translations(T: torch.Tensor, scale: float) -> torch.Tensor:
@@ -130,8 +126,7 @@ FLAT_RTOL, FLAT_ATOL = 1e-3, 1e-4
 @torch.no_grad()
 def consensus_scale(frames: torch.Tensor, depth_m: torch.Tensor, T_0_i: torch.Tensor, K: torch.Tensor,
                     scales=DEFAULT_SCALES, ssim_weight: float = SSIM_WEIGHT,
-                    automask: bool = DEFAULT_AUTOMASK,
-                    max_depth_m: float | None = DEFAULT_MAX_DEPTH_M) -> tuple[float, np.ndarray]:
+                    automask: bool = False, max_depth_m: float | None = None) -> tuple[float, np.ndarray]:
     """The translation factor whose reconstruction (:func:`snippet_reconstruction_error`) fits best:
     the minimum over ``scales``, refined by a parabola through it and its neighbours in log-scale.
     Where the errors are flat (within ``FLAT_RTOL`` / ``FLAT_ATOL``: a textureless scene, a camera standing still)
@@ -139,7 +134,8 @@ def consensus_scale(frames: torch.Tensor, depth_m: torch.Tensor, T_0_i: torch.Te
     factor is 1: the network's own scale. ``automask``: the pixels that move with the camera
     (:func:`moving_with_camera_mask`) are left out of every candidate's error; ``max_depth_m``: so are
     the pixels whose depth is not below it (far pixels barely move with the factor, and they are where
-    a network's depth is worst); where that leaves none, the factor is 1. Returns ``(scale, errors)``, ``errors`` one per candidate in ascending order of
+    a network's depth is worst); where that leaves none, the factor is 1. Both are off by default: neither
+    was adopted (docs/results.md, the depth consensus). Returns ``(scale, errors)``, ``errors`` one per candidate in ascending order of
     ``scales``."""
     scales = np.sort(np.asarray(scales, dtype=np.float64))
     if scales.ndim != 1 or scales.size == 0 or not np.all(scales > 0):
