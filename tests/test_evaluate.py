@@ -659,7 +659,12 @@ def test_cli_writes_json(tmp_path, capsys):
                    "--device", "cpu", "--pose", "--pose-refine", "--pose-refine-decay", "--out", str(out)])
     refined = json.loads(out.read_text())["pose"]["refined"]
     assert rc == 0 and refined["mean_unscaled"] >= refined["mean"] and len(refined["per_snippet_unscaled"]) == 1
-    assert "refined by direct alignment" in capsys.readouterr().out
+    assert "refined by direct alignment, rates decayed" in capsys.readouterr().out and refined["options"] == {"lr_decay": True}
+    rc = cli.main(["evaluate", "--checkpoint", str(ckpt), "--data", str(tmp_path / "world"), "--max-frames", "3",
+                   "--device", "cpu", "--pose", "--pose-refine", "--pose-refine-mask", "auto", "--pose-refine-max-depth", "25",
+                   "--out", str(out)])
+    assert rc == 0 and json.loads(out.read_text())["pose"]["refined"]["options"] == {"automask": True, "max_depth_m": 25.0}
+    assert "refined by direct alignment, auto-masked, pixels nearer than 25 m:" in capsys.readouterr().out
     rc = cli.main(["evaluate", "--checkpoint", str(ckpt), "--data", str(tmp_path / "world"), "--max-frames", "3",
                    "--device", "cpu", "--pose", "--consensus-max-depth", "30", "--out", str(out)])
     assert rc == 0 and json.loads(out.read_text())["pose"]["consensus"]["max_depth_m"] == 30.0
@@ -673,7 +678,8 @@ def test_cli_writes_json(tmp_path, capsys):
     assert "LiDAR / predicted depth, median over" in capsys.readouterr().out
     for option, value in (("--pose-from", "-1"), ("--pose-stride", "0"), ("--consensus-max-depth", "-5"),
                           ("--consensus-max-depth", "inf"), ("--depth-bands", "8,0"), ("--depth-bands", "5"),
-                          ("--pose-refine-decay", None)):
+                          ("--pose-refine-decay", None), ("--pose-refine-mask", "auto"), ("--pose-refine-max-depth", "25"),
+                          ("--pose-refine-max-depth", "0")):
         rc = cli.main(["evaluate", "--checkpoint", str(ckpt), "--data", str(tmp_path / "world"), "--pose", option]
                       + ([] if value is None else [value]))
         assert rc == 2 and option in capsys.readouterr().err

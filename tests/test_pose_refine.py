@@ -50,6 +50,23 @@ def test_refinement_corrects_a_rotation(snippet):
     assert float(angle(refined, T_next_cur).max()) < np.radians(0.1)
 
 
+@pytest.mark.parametrize("option", [{"automask": True}, {"max_depth_m": 25.0}])
+def test_a_sticker_that_moves_with_the_camera_pulls_the_motion_short_unless_left_out(snippet, option):
+    """A textured band over the top 20 rows of every frame, the same pixels in each (as the sky or a car
+    driving along does), given a finite depth of 30 m: scored, it pulls the refined translations towards
+    standing still; the auto-mask (it fits best unwarped) and a 25 m depth limit leave it out, and the
+    refined trajectory is metric again. On the clean snippet neither option costs accuracy."""
+    frames, depth, K, T = snippet
+    stuck, stuck_depth = frames.clone(), depth.clone()
+    stuck[:, :, :20] = torch.rand(3, 20, frames.shape[-1], generator=torch.Generator().manual_seed(0))
+    stuck_depth[:, :, :20] = 30.0
+    start = rescale_translations(T, 0.8)
+    unscaled = lambda X: pose_ate(X.numpy(), T.numpy(), align_scale=False)  # noqa: E731
+    assert unscaled(refine_trajectory(stuck, stuck_depth, start, K)) > 0.3          # pulled short
+    assert unscaled(refine_trajectory(stuck, stuck_depth, start, K, **option)) < 0.03
+    assert unscaled(refine_trajectory(frames, depth, start, K, **option)) < 0.03
+
+
 def test_zero_steps_and_a_textureless_scene_keep_the_networks_motion(snippet):
     frames, depth, K, T = snippet
     start = rescale_translations(T, 0.8)
@@ -66,3 +83,6 @@ def test_bad_inputs_are_refused(snippet):
         refine_trajectory(frames, depth[:, :, :-1], T, K)
     with pytest.raises(ValueError, match="steps"):
         refine_motions(frames[:-1], frames[1:], depth[:-1], T[1:], K, steps=-1)
+    for bad in (0.0, -3.0, float("inf")):
+        with pytest.raises(ValueError, match="max_depth_m"):
+            refine_motions(frames[:-1], frames[1:], depth[:-1], T[1:], K, max_depth_m=bad)

@@ -116,6 +116,7 @@ def evaluate_pose(pose_net: torch.nn.Module, root, drives: Sequence[str] | None 
         r = mean_pose_ate(refined, gts)
         out["refined"] = {k: r[k] for k in ("mean", "std", "per_snippet", "mean_unscaled", "std_unscaled",
                                             "per_snippet_unscaled", "scale_ratio")}
+        out["refined"]["options"] = dict(refine_options or {})
     out["drives"] = [d.name for d in chosen]
     out["pose_sources"] = {d.name: pose_source(d) for d in chosen}
     out["snippet_length"] = snippet_length
@@ -145,7 +146,11 @@ def pose_line(name: str, p: dict) -> str:
         line += (f"; depth consensus{masked} (factor {c['factor']['median']:.3f}): unscaled {c['mean_unscaled']:.4f} "
                  f"+- {c['std_unscaled']:.4f} m, scale ratio {c['scale_ratio']['median']:.3f}")
     if r := p.get("refined"):
-        line += (f"; refined by direct alignment: scale-aligned {r['mean']:.4f} m, unscaled {r['mean_unscaled']:.4f} "
+        opts = r.get("options") or {}
+        how = (", auto-masked" if opts.get("automask") else "") + \
+            (f", pixels nearer than {opts['max_depth_m']:g} m" if opts.get("max_depth_m") is not None else "") + \
+            (", rates decayed" if opts.get("lr_decay") else "")
+        line += (f"; refined by direct alignment{how}: scale-aligned {r['mean']:.4f} m, unscaled {r['mean_unscaled']:.4f} "
                  f"+- {r['std_unscaled']:.4f} m, scale ratio {r['scale_ratio']['median']:.3f}")
     return line
 
@@ -176,6 +181,12 @@ def add_pose_cli_arguments(parser: argparse.ArgumentParser) -> None:
                              "(vdepth.pose_refine: each consecutive motion, all six degrees of freedom)")
     parser.add_argument("--pose-refine-decay", action="store_true",
                         help="with --pose-refine: the refinement's learning rates decay to zero along a half cosine")
+    parser.add_argument("--pose-refine-mask", choices=["none", "auto"], default="none",
+                        help="with --pose-refine: the refinement scores every pixel valid at the start (none, the default) "
+                             "or only those the starting motion reconstructs better than the unwarped frame (auto: monodepth2's auto-mask)")
+    parser.add_argument("--pose-refine-max-depth", type=float, default=None, metavar="M",
+                        help="with --pose-refine: the refinement scores only the pixels whose predicted depth is below M "
+                             "metres (default: every pixel)")
     parser.add_argument("--consensus-max-depth", type=float, default=None, metavar="M",
                         help="with --pose: the depth consensus scores only the pixels whose predicted depth is below M "
                              "metres (default: every pixel)")
@@ -193,8 +204,24 @@ def check_pose_cli_values(args: argparse.Namespace) -> None:
         raise InputError(f"--pose-stride: expected an integer >= 1 (frames between snippet starts), got {args.pose_stride}")
     if args.consensus_max_depth is not None and not 0 < args.consensus_max_depth < float("inf"):
         raise InputError(f"--consensus-max-depth: expected a positive number of metres, got {args.consensus_max_depth}")
-    if args.pose_refine_decay and not args.pose_refine:
-        raise InputError("--pose-refine-decay applies to --pose-refine")
+    if args.pose_refine_max_depth is not None and not 0 < args.pose_refine_max_depth < float("inf"):
+        raise InputError(f"--pose-refine-max-depth: expected a positive number of metres, got {args.pose_refine_max_depth}")
+    for flag, given in (("--pose-refine-decay", args.pose_refine_decay), ("--pose-refine-mask", args.pose_refine_mask != "none"),
+                        ("--pose-refine-max-depth", args.pose_refine_max_depth is not None)):
+        if given and not args.pose_refine:
+            raise InputError(f"{flag} applies to --pose-refine")
+
+
+def refine_options_for_cli(args: argparse.Namespace) -> dict:
+    """The keyword arguments of :func:`vdepth.pose_refine.refine_trajectory` the refinement options ask for."""
+    options = {}
+    if args.pose_refine_decay:
+        options["lr_decay"] = True
+    if args.pose_refine_mask == "auto":
+        options["automask"] = True
+    if args.pose_refine_max_depth is not None:
+        options["max_depth_m"] = args.pose_refine_max_depth
+    return options
 
 
 def pose_net_for_cli(args: argparse.Namespace):
@@ -224,7 +251,7 @@ def run_pose_cli(args: argparse.Namespace, pose_net: torch.nn.Module, depth_net:
     snippets = dict(snippet_length=5, max_snippets=args.max_frames, frame_step=args.pose_frame_step,
                     first_frame=args.pose_from, stride=args.pose_stride, depth_net=depth_net,
                     automask=args.consensus_mask == "auto", max_depth_m=args.consensus_max_depth, refine=args.pose_refine,
-                    refine_options={"lr_decay": True} if args.pose_refine_decay else None)
+                    refine_options=refine_options_for_cli(args))
     out = {"pose_by_drive": evaluate_pose_by_drive(pose_net, args.data, drives=args.drives, height=height, width=width,
                                                    **snippets)}
     for name, p in out["pose_by_drive"].items():

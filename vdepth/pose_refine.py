@@ -32,14 +32,19 @@ LR_DECAY = False          #: decay both rates to zero along a half cosine (see d
 def refine_motions(tgt: torch.Tensor, src: torch.Tensor, depth_tgt_m: torch.Tensor, T_src_tgt: torch.Tensor,
                    K: torch.Tensor, steps: int = STEPS, lr_translation_m: float = LR_TRANSLATION_M,
                    lr_rotation_rad: float = LR_ROTATION_RAD, ssim_weight: float = SSIM_WEIGHT,
-                   lr_decay: bool = LR_DECAY) -> torch.Tensor:
+                   lr_decay: bool = LR_DECAY, max_depth_m: float | None = None,
+                   automask: bool = False) -> torch.Tensor:
     """``B`` motions ``T_src_tgt`` (``B x 4 x 4``, target-camera points into the source camera) refined so
     that ``src`` warped into ``tgt`` with ``depth_tgt_m`` (``B x 1 x H x W`` metres) and ``K`` (``3 x 3`` or
     ``B x 3 x 3``) matches ``tgt`` best. The refined motion is ``[R(dr) R0, t0 + dt]``: a rotation
     correction applied to the network's rotation and a translation correction in metres, both starting
     at zero. Each pair's error is its own mean over the pixels valid at the start; the pairs do not
     interact (Adam works per element). ``lr_decay``: both learning rates fall along a half cosine to zero
-    over the ``steps`` (else they stay fixed). Returns the refined ``B x 4 x 4`` motions (no gradient)."""
+    over the ``steps`` (else they stay fixed). Two options shrink the pixel set (both off by default; the
+    rule that judged them is in docs/results.md): ``max_depth_m`` keeps the pixels whose depth is below
+    it, ``automask`` those that ``src`` warped with the starting motion reconstructs better than ``src``
+    unwarped (monodepth2's auto-mask, once, at the start: the sky and what moves with the camera leave).
+    Returns the refined ``B x 4 x 4`` motions (no gradient)."""
     B = tgt.shape[0]
     check_shape("tgt", tgt, (B, 3, "H", "W"))
     check_shape("src", src, tuple(tgt.shape))
@@ -47,11 +52,18 @@ def refine_motions(tgt: torch.Tensor, src: torch.Tensor, depth_tgt_m: torch.Tens
     check_shape("T_src_tgt", T_src_tgt, (B, 4, 4))
     if int(steps) < 0:
         raise ValueError(f"refine_motions: steps must be >= 0, got {steps}")
+    if max_depth_m is not None and not 0 < float(max_depth_m) < float("inf"):
+        raise ValueError(f"refine_motions: max_depth_m must be a positive number of metres or None, got {max_depth_m}")
     tgt, src, depth = (t.detach().float().clone() for t in (tgt, src, depth_tgt_m))  # inference tensors -> plain
     T0 = T_src_tgt.detach().float().clone()
     Kb = K.detach().float().expand(B, 3, 3).clone()
     with torch.no_grad():
         _, valid = inverse_warp(src, depth, T0, Kb)
+        if max_depth_m is not None:
+            valid = valid * (depth < float(max_depth_m)).to(valid)
+        if automask:
+            warped0, _ = inverse_warp(src, depth, T0, Kb, padding_mode="border")
+            valid = valid * (photometric_error(tgt, warped0, ssim_weight) < photometric_error(tgt, src, ssim_weight)).to(valid)
     n_valid = valid.flatten(1).sum(dim=1).clamp_min(1.0)
     d_t = torch.zeros(B, 3, device=tgt.device, requires_grad=True)
     d_r = torch.zeros(B, 3, device=tgt.device, requires_grad=True)
