@@ -666,6 +666,13 @@ def test_cli_writes_json(tmp_path, capsys):
     assert rc == 0 and json.loads(out.read_text())["pose"]["refined"]["options"] == {"automask": True, "max_depth_m": 25.0}
     assert "refined by direct alignment, auto-masked, pixels nearer than 25 m:" in capsys.readouterr().out
     rc = cli.main(["evaluate", "--checkpoint", str(ckpt), "--data", str(tmp_path / "world"), "--max-frames", "3",
+                   "--device", "cpu", "--pose", "--pose-refine", "--pose-refine-starts", "0.8,1,1.25",
+                   "--pose-network-scale", "0.5", "--out", str(out)])
+    pose = json.loads(out.read_text())["pose"]
+    assert rc == 0 and pose["refined"]["options"] == {"starts": [0.8, 1.0, 1.25]} and pose["network_scale"] == 0.5
+    printed = capsys.readouterr().out
+    assert "started at 0.8/1/1.25x" in printed and "the network's translations times 0.5" in printed
+    rc = cli.main(["evaluate", "--checkpoint", str(ckpt), "--data", str(tmp_path / "world"), "--max-frames", "3",
                    "--device", "cpu", "--pose", "--consensus-max-depth", "30", "--out", str(out)])
     assert rc == 0 and json.loads(out.read_text())["pose"]["consensus"]["max_depth_m"] == 30.0
     assert "pixels nearer than 30 m" in capsys.readouterr().out
@@ -679,7 +686,8 @@ def test_cli_writes_json(tmp_path, capsys):
     for option, value in (("--pose-from", "-1"), ("--pose-stride", "0"), ("--consensus-max-depth", "-5"),
                           ("--consensus-max-depth", "inf"), ("--depth-bands", "8,0"), ("--depth-bands", "5"),
                           ("--pose-refine-decay", None), ("--pose-refine-mask", "auto"), ("--pose-refine-max-depth", "25"),
-                          ("--pose-refine-max-depth", "0")):
+                          ("--pose-refine-max-depth", "0"), ("--pose-refine-starts", "1,2"),
+                          ("--pose-refine-starts", "1,-2"), ("--pose-network-scale", "0")):
         rc = cli.main(["evaluate", "--checkpoint", str(ckpt), "--data", str(tmp_path / "world"), "--pose", option]
                       + ([] if value is None else [value]))
         assert rc == 2 and option in capsys.readouterr().err

@@ -67,6 +67,35 @@ def test_a_sticker_that_moves_with_the_camera_pulls_the_motion_short_unless_left
     assert unscaled(refine_trajectory(frames, depth, start, K, **option)) < 0.03
 
 
+def test_several_starts_keep_each_pairs_best_fitting_refinement(snippet):
+    """With starts (1, 2) each pair's motion is the one of the two single-start refinements (each scored on
+    the pixel set of the motion as given) whose error over that set is lower; from half the true motion with too few steps to
+    get there, the start twice as far reaches the truth and is kept."""
+    from vdepth.losses import photometric_error
+    from vdepth.warp import inverse_warp
+
+    frames, depth, K, T = snippet
+    T_next_cur = (torch.linalg.inv(T[1:]) @ T[:-1]).float()
+    start = T_next_cur.clone()
+    start[:, :3, 3] *= 0.5
+    args = (frames[:-1], frames[1:], depth[:-1])
+    one, two = (refine_motions(*args, start, K, steps=10, starts=(f,)) for f in (1.0, 2.0))
+    both = refine_motions(*args, start, K, steps=10, starts=(1.0, 2.0))
+    Kb = K.expand(len(start), 3, 3)
+    _, valid = inverse_warp(frames[1:], depth[:-1], start, Kb)
+
+    def error(M):
+        warped, _ = inverse_warp(frames[1:], depth[:-1], M, Kb, padding_mode="border")
+        return (photometric_error(frames[:-1], warped, 0.85) * valid).flatten(1).sum(1) / valid.flatten(1).sum(1)
+
+    expected = torch.where((error(one) <= error(two))[:, None, None], one, two)
+    torch.testing.assert_close(both, expected)
+    off = lambda M: float((M[:, :3, 3] - T_next_cur[:, :3, 3]).norm(dim=1).max())  # noqa: E731
+    assert off(one) > 0.2 and off(both) < 0.05
+    with pytest.raises(ValueError, match="starts"):
+        refine_motions(*args, start, K, starts=())
+
+
 def test_zero_steps_and_a_textureless_scene_keep_the_networks_motion(snippet):
     frames, depth, K, T = snippet
     start = rescale_translations(T, 0.8)

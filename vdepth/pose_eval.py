@@ -41,7 +41,7 @@ def evaluate_pose(pose_net: torch.nn.Module, root, drives: Sequence[str] | None 
                   snippet_length: int = 5, stride: int | None = None, max_snippets: int | None = None,
                   frame_step: int = 1, first_frame: int = 0, depth_net: torch.nn.Module | None = None,
                   automask: bool = False, max_depth_m: float | None = None, refine: bool = False,
-                  refine_options: dict | None = None) -> dict:
+                  refine_options: dict | None = None, network_scale: float = 1.0) -> dict:
     """ATE (:func:`mean_pose_ate`: scale-aligned, unscaled and the scale ratio) of a pose network on
     ``snippet_length``-frame snippets of drives with ground-truth poses
     (:func:`vdepth.data.poses.drive_poses`: the synthetic world's ``poses_02.txt``, KITTI odometry
@@ -58,7 +58,9 @@ def evaluate_pose(pose_net: torch.nn.Module, root, drives: Sequence[str] | None 
     whose depth is not below it, and the result says which (``consensus["automask"]``, ``consensus["max_depth_m"]``). With a ``depth_net``
     and ``refine``, also ``refined``: both ATEs and the scale ratio of the trajectories whose motions
     :func:`vdepth.pose_refine.refine_trajectory` refined by direct alignment with the metric depth
-    (``refine_options``: its keyword arguments, e.g. ``{"lr_decay": True}``).
+    (``refine_options``: its keyword arguments, e.g. ``{"lr_decay": True}``). ``network_scale``
+    multiplies the pose network's translations before anything else (a stress test: a network that
+    misjudges the speed by that factor; 1 leaves them as they are).
     """
     from .data import kitti
     from .data.poses import drive_poses, pose_source
@@ -72,6 +74,8 @@ def evaluate_pose(pose_net: torch.nn.Module, root, drives: Sequence[str] | None 
         raise FileNotFoundError(f"evaluate_pose: no drive under {root} has ground-truth poses (poses_02.txt, "
                                 f"odometry_poses.txt or oxts/)" + (f" among {list(drives)}" if drives else ""))
     device, dtype = net_device_dtype(pose_net)
+    if not 0 < float(network_scale) < float("inf"):
+        raise DataError(f"evaluate_pose: network_scale must be a positive factor, got {network_scale}")
     if int(frame_step) < 1 or int(first_frame) < 0:
         raise DataError(f"evaluate_pose: frame_step must be >= 1 and first_frame >= 0, got {frame_step}, {first_frame}")
     stride = stride or snippet_length
@@ -85,6 +89,8 @@ def evaluate_pose(pose_net: torch.nn.Module, root, drives: Sequence[str] | None 
             imgs = image_tensor([resize_image(kitti.load_image(kitti.left_path(d, d.frames[i])), height, width)
                                  for i in idx], device, dtype)
             trajectory = predict_snippet_trajectory(pose_net, imgs)
+            if network_scale != 1.0:
+                trajectory = rescale_translations(trajectory, network_scale)
             preds.append(trajectory.cpu().numpy())
             gts.append(T_world_cam[idx])
             if camera is not None:
@@ -120,6 +126,7 @@ def evaluate_pose(pose_net: torch.nn.Module, root, drives: Sequence[str] | None 
     out["drives"] = [d.name for d in chosen]
     out["pose_sources"] = {d.name: pose_source(d) for d in chosen}
     out["snippet_length"] = snippet_length
+    out["network_scale"] = float(network_scale)
     out["frame_step"] = int(frame_step)
     return out
 
@@ -137,6 +144,8 @@ def evaluate_pose_by_drive(pose_net: torch.nn.Module, root, drives: Sequence[str
 def pose_line(name: str, p: dict) -> str:
     """One line of a pose result: both ATEs (metres) and the scale ratio median(gt/pred)."""
     apart = f" of frames {p['frame_step']} apart" if p.get("frame_step", 1) > 1 else ""
+    if p.get("network_scale", 1.0) != 1.0:
+        apart += f", the network's translations times {p['network_scale']:g}"
     line = (f"{name} ({', '.join(p['pose_sources'].values())}): ATE over {p['n']} {p['snippet_length']}-frame snippets{apart} "
             f"scale-aligned {p['mean']:.4f} +- {p['std']:.4f} m, unscaled {p['mean_unscaled']:.4f} "
             f"+- {p['std_unscaled']:.4f} m, scale ratio {p['scale_ratio']['median']:.3f} (1.0 = metric)")
@@ -149,7 +158,8 @@ def pose_line(name: str, p: dict) -> str:
         opts = r.get("options") or {}
         how = (", auto-masked" if opts.get("automask") else "") + \
             (f", pixels nearer than {opts['max_depth_m']:g} m" if opts.get("max_depth_m") is not None else "") + \
-            (", rates decayed" if opts.get("lr_decay") else "")
+            (", rates decayed" if opts.get("lr_decay") else "") + \
+            (f", started at {'/'.join(f'{f:g}' for f in opts['starts'])}x" if opts.get("starts") else "")
         line += (f"; refined by direct alignment{how}: scale-aligned {r['mean']:.4f} m, unscaled {r['mean_unscaled']:.4f} "
                  f"+- {r['std_unscaled']:.4f} m, scale ratio {r['scale_ratio']['median']:.3f}")
     return line
@@ -187,9 +197,26 @@ def add_pose_cli_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--pose-refine-max-depth", type=float, default=None, metavar="M",
                         help="with --pose-refine: the refinement scores only the pixels whose predicted depth is below M "
                              "metres (default: every pixel)")
+    parser.add_argument("--pose-refine-starts", type=_factors, default=None, metavar="F,F,...",
+                        help="with --pose-refine: refine each motion from its translation times each factor (e.g. 0.8,1,1.25) "
+                             "and keep the best-fitting result (default: 1, the network's motion as it is)")
+    parser.add_argument("--pose-network-scale", type=float, default=1.0, metavar="F",
+                        help="with --pose: multiply the pose network's translations by F before everything else "
+                             "(a stress test of the consensus and the refinement: a network that misjudges the speed)")
     parser.add_argument("--consensus-max-depth", type=float, default=None, metavar="M",
                         help="with --pose: the depth consensus scores only the pixels whose predicted depth is below M "
                              "metres (default: every pixel)")
+
+
+def _factors(text: str) -> tuple[float, ...]:
+    """``--pose-refine-starts``: comma-separated positive factors."""
+    try:
+        values = tuple(float(v) for v in text.split(","))
+    except ValueError:
+        values = ()
+    if not values or not all(0 < v < float("inf") for v in values):
+        raise argparse.ArgumentTypeError(f"expected comma-separated positive factors, e.g. 0.8,1,1.25, got {text!r}")
+    return values
 
 
 def check_pose_cli_values(args: argparse.Namespace) -> None:
@@ -206,8 +233,11 @@ def check_pose_cli_values(args: argparse.Namespace) -> None:
         raise InputError(f"--consensus-max-depth: expected a positive number of metres, got {args.consensus_max_depth}")
     if args.pose_refine_max_depth is not None and not 0 < args.pose_refine_max_depth < float("inf"):
         raise InputError(f"--pose-refine-max-depth: expected a positive number of metres, got {args.pose_refine_max_depth}")
+    if not 0 < args.pose_network_scale < float("inf"):
+        raise InputError(f"--pose-network-scale: expected a positive factor, got {args.pose_network_scale}")
     for flag, given in (("--pose-refine-decay", args.pose_refine_decay), ("--pose-refine-mask", args.pose_refine_mask != "none"),
-                        ("--pose-refine-max-depth", args.pose_refine_max_depth is not None)):
+                        ("--pose-refine-max-depth", args.pose_refine_max_depth is not None),
+                        ("--pose-refine-starts", args.pose_refine_starts is not None)):
         if given and not args.pose_refine:
             raise InputError(f"{flag} applies to --pose-refine")
 
@@ -221,6 +251,8 @@ def refine_options_for_cli(args: argparse.Namespace) -> dict:
         options["automask"] = True
     if args.pose_refine_max_depth is not None:
         options["max_depth_m"] = args.pose_refine_max_depth
+    if args.pose_refine_starts is not None:
+        options["starts"] = args.pose_refine_starts
     return options
 
 
@@ -251,7 +283,7 @@ def run_pose_cli(args: argparse.Namespace, pose_net: torch.nn.Module, depth_net:
     snippets = dict(snippet_length=5, max_snippets=args.max_frames, frame_step=args.pose_frame_step,
                     first_frame=args.pose_from, stride=args.pose_stride, depth_net=depth_net,
                     automask=args.consensus_mask == "auto", max_depth_m=args.consensus_max_depth, refine=args.pose_refine,
-                    refine_options=refine_options_for_cli(args))
+                    refine_options=refine_options_for_cli(args), network_scale=args.pose_network_scale)
     out = {"pose_by_drive": evaluate_pose_by_drive(pose_net, args.data, drives=args.drives, height=height, width=width,
                                                    **snippets)}
     for name, p in out["pose_by_drive"].items():

@@ -13,6 +13,8 @@ and its numbers are in docs/results.md).
 """
 from __future__ import annotations
 
+from typing import Sequence
+
 import torch
 
 from .geometry import check_shape, invert_pose, pose_vec2mat
@@ -20,20 +22,22 @@ from .losses import photometric_error
 from .pose_scale import check_snippet
 from .warp import inverse_warp
 
-__all__ = ["STEPS", "LR_TRANSLATION_M", "LR_ROTATION_RAD", "SSIM_WEIGHT", "LR_DECAY", "refine_motions", "refine_trajectory"]
+__all__ = ["STEPS", "LR_TRANSLATION_M", "LR_ROTATION_RAD", "SSIM_WEIGHT", "LR_DECAY", "TRANSLATION_STARTS",
+           "refine_motions", "refine_trajectory"]
 
 STEPS = 100               #: Adam steps per snippet
 LR_TRANSLATION_M = 0.01   #: Adam's learning rate on the translation correction (metres)
 LR_ROTATION_RAD = 0.001   #: ... and on the rotation correction (radians)
 SSIM_WEIGHT = 0.85        #: the photometric error's SSIM share (eq. 8; as the depth consensus)
 LR_DECAY = False          #: decay both rates to zero along a half cosine (see docs/results.md)
+TRANSLATION_STARTS = (1.0,)  #: factors on the starting translation to refine from (see docs/results.md)
 
 
 def refine_motions(tgt: torch.Tensor, src: torch.Tensor, depth_tgt_m: torch.Tensor, T_src_tgt: torch.Tensor,
                    K: torch.Tensor, steps: int = STEPS, lr_translation_m: float = LR_TRANSLATION_M,
                    lr_rotation_rad: float = LR_ROTATION_RAD, ssim_weight: float = SSIM_WEIGHT,
                    lr_decay: bool = LR_DECAY, max_depth_m: float | None = None,
-                   automask: bool = False) -> torch.Tensor:
+                   automask: bool = False, starts: Sequence[float] = TRANSLATION_STARTS) -> torch.Tensor:
     """``B`` motions ``T_src_tgt`` (``B x 4 x 4``, target-camera points into the source camera) refined so
     that ``src`` warped into ``tgt`` with ``depth_tgt_m`` (``B x 1 x H x W`` metres) and ``K`` (``3 x 3`` or
     ``B x 3 x 3``) matches ``tgt`` best. The refined motion is ``[R(dr) R0, t0 + dt]``: a rotation
@@ -44,6 +48,9 @@ def refine_motions(tgt: torch.Tensor, src: torch.Tensor, depth_tgt_m: torch.Tens
     rule that judged them is in docs/results.md): ``max_depth_m`` keeps the pixels whose depth is below
     it, ``automask`` those that ``src`` warped with the starting motion reconstructs better than ``src``
     unwarped (monodepth2's auto-mask, once, at the start: the sky and what moves with the camera leave).
+    ``starts``: the factors on the starting motion's translation to refine from (default: the motion
+    as given); with several, each pair keeps the refined motion of lowest mean error over the pixel set
+    of the motion as given (the rule that judged three starts is in docs/results.md).
     Returns the refined ``B x 4 x 4`` motions (no gradient)."""
     B = tgt.shape[0]
     check_shape("tgt", tgt, (B, 3, "H", "W"))
@@ -54,6 +61,9 @@ def refine_motions(tgt: torch.Tensor, src: torch.Tensor, depth_tgt_m: torch.Tens
         raise ValueError(f"refine_motions: steps must be >= 0, got {steps}")
     if max_depth_m is not None and not 0 < float(max_depth_m) < float("inf"):
         raise ValueError(f"refine_motions: max_depth_m must be a positive number of metres or None, got {max_depth_m}")
+    starts = tuple(float(f) for f in starts)
+    if not starts or not all(0 < f < float("inf") for f in starts):
+        raise ValueError(f"refine_motions: starts must be positive translation factors, got {starts}")
     tgt, src, depth = (t.detach().float().clone() for t in (tgt, src, depth_tgt_m))  # inference tensors -> plain
     T0 = T_src_tgt.detach().float().clone()
     Kb = K.detach().float().expand(B, 3, 3).clone()
@@ -64,33 +74,43 @@ def refine_motions(tgt: torch.Tensor, src: torch.Tensor, depth_tgt_m: torch.Tens
         if automask:
             warped0, _ = inverse_warp(src, depth, T0, Kb, padding_mode="border")
             valid = valid * (photometric_error(tgt, warped0, ssim_weight) < photometric_error(tgt, src, ssim_weight)).to(valid)
+    S = len(starts)
+    tile = lambda t: t.repeat(S, *([1] * (t.dim() - 1)))  # noqa: E731  (start-major: row k * B + b)
+    T_start = tile(T0)
+    T_start[:, :3, 3] *= torch.tensor(starts, dtype=T0.dtype, device=T0.device).repeat_interleave(B)[:, None]
+    tgt, src, depth, Kb, valid = (tile(t) for t in (tgt, src, depth, Kb, valid))
     n_valid = valid.flatten(1).sum(dim=1).clamp_min(1.0)
-    d_t = torch.zeros(B, 3, device=tgt.device, requires_grad=True)
-    d_r = torch.zeros(B, 3, device=tgt.device, requires_grad=True)
+    d_t = torch.zeros(S * B, 3, device=tgt.device, requires_grad=True)
+    d_r = torch.zeros(S * B, 3, device=tgt.device, requires_grad=True)
     opt = torch.optim.Adam([{"params": [d_t], "lr": float(lr_translation_m)},
                             {"params": [d_r], "lr": float(lr_rotation_rad)}])
     schedule = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=max(int(steps), 1)) if lr_decay else None
 
     def motion() -> torch.Tensor:
         R_corr = pose_vec2mat(torch.cat([torch.zeros_like(d_r), d_r], dim=1))[:, :3, :3]
-        T = torch.zeros_like(T0)
-        T[:, :3, :3] = R_corr @ T0[:, :3, :3]
-        T[:, :3, 3] = T0[:, :3, 3] + d_t
+        T = torch.zeros_like(T_start)
+        T[:, :3, :3] = R_corr @ T_start[:, :3, :3]
+        T[:, :3, 3] = T_start[:, :3, 3] + d_t
         T[:, 3, 3] = 1.0
         return T
+
+    def pair_errors() -> torch.Tensor:
+        warped, _ = inverse_warp(src, depth, motion(), Kb, padding_mode="border")
+        return (photometric_error(tgt, warped, ssim_weight) * valid).flatten(1).sum(dim=1) / n_valid
 
     with torch.enable_grad():
         for _ in range(int(steps)):
             opt.zero_grad(set_to_none=True)
-            warped, _ = inverse_warp(src, depth, motion(), Kb, padding_mode="border")
-            err = photometric_error(tgt, warped, ssim_weight) * valid
-            loss = (err.flatten(1).sum(dim=1) / n_valid).sum()
-            loss.backward()
+            pair_errors().sum().backward()
             opt.step()
             if schedule is not None:
                 schedule.step()
     with torch.no_grad():
-        return motion().to(T_src_tgt.dtype)
+        refined = motion()
+        if S > 1:  # per pair, the start whose refined motion fits best
+            best = pair_errors().view(S, B).argmin(dim=0)
+            refined = refined.view(S, B, 4, 4)[best, torch.arange(B, device=best.device)]
+        return refined.to(T_src_tgt.dtype)
 
 
 def refine_trajectory(frames: torch.Tensor, depth_m: torch.Tensor, T_0_i: torch.Tensor, K: torch.Tensor,
