@@ -197,7 +197,7 @@ def add_pose_cli_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--pose-refine-max-depth", type=float, default=None, metavar="M",
                         help="with --pose-refine: the refinement scores only the pixels whose predicted depth is below M "
                              "metres (default: every pixel)")
-    parser.add_argument("--pose-refine-starts", type=_factors, default=None, metavar="F,F,...",
+    parser.add_argument("--pose-refine-starts", default=None, metavar="F,F,...",
                         help="with --pose-refine: refine each motion from its translation times each factor (e.g. 0.8,1,1.25) "
                              "and keep the best-fitting result (default: 1, the network's motion as it is)")
     parser.add_argument("--pose-network-scale", type=float, default=1.0, metavar="F",
@@ -208,14 +208,16 @@ def add_pose_cli_arguments(parser: argparse.ArgumentParser) -> None:
                              "metres (default: every pixel)")
 
 
-def _factors(text: str) -> tuple[float, ...]:
-    """``--pose-refine-starts``: comma-separated positive factors."""
+def _factors(option: str, text: str) -> tuple[float, ...]:
+    """Comma-separated positive factors, or an :class:`~vdepth.errors.InputError` naming ``option``."""
+    from .errors import InputError
+
     try:
         values = tuple(float(v) for v in text.split(","))
     except ValueError:
         values = ()
     if not values or not all(0 < v < float("inf") for v in values):
-        raise argparse.ArgumentTypeError(f"expected comma-separated positive factors, e.g. 0.8,1,1.25, got {text!r}")
+        raise InputError(f"{option}: expected comma-separated positive factors, e.g. 0.8,1,1.25, got {text!r}")
     return values
 
 
@@ -233,6 +235,8 @@ def check_pose_cli_values(args: argparse.Namespace) -> None:
         raise InputError(f"--consensus-max-depth: expected a positive number of metres, got {args.consensus_max_depth}")
     if args.pose_refine_max_depth is not None and not 0 < args.pose_refine_max_depth < float("inf"):
         raise InputError(f"--pose-refine-max-depth: expected a positive number of metres, got {args.pose_refine_max_depth}")
+    if args.pose_refine_starts is not None:
+        _factors("--pose-refine-starts", args.pose_refine_starts)
     if not 0 < args.pose_network_scale < float("inf"):
         raise InputError(f"--pose-network-scale: expected a positive factor, got {args.pose_network_scale}")
     for flag, given in (("--pose-refine-decay", args.pose_refine_decay), ("--pose-refine-mask", args.pose_refine_mask != "none"),
@@ -252,7 +256,7 @@ def refine_options_for_cli(args: argparse.Namespace) -> dict:
     if args.pose_refine_max_depth is not None:
         options["max_depth_m"] = args.pose_refine_max_depth
     if args.pose_refine_starts is not None:
-        options["starts"] = args.pose_refine_starts
+        options["starts"] = _factors("--pose-refine-starts", args.pose_refine_starts)
     return options
 
 
