@@ -285,3 +285,18 @@ def test_compare_sfmlearner_depth_scores_one_checkpoint_or_an_ensemble_of_ours(t
     anchor = {drive: {"n_frames": 3, "median_scaled": {"abs_rel": 0.3}}}
     assert bench.result_lines(anchor, both, None, paths)[0]["ours"] == paths
     assert bench.result_lines(anchor, one, None, paths[:1])[0]["ours"] == paths[0]
+
+
+def test_gpu_step_script_runs_each_variant_in_its_own_process():
+    """bench/gpu_step.sh (the paper preset's step with and without bf16 and channels_last), dry-run on the
+    CPU at a small size: a line naming the device, then one train_step line per variant, in order."""
+    env = {**os.environ, "DEVICE": "cpu", "HEIGHT": "64", "WIDTH": "192", "BATCH": "1", "STEPS": "1", "WARMUP": "0",
+           "PYTHON": sys.executable}
+    out = subprocess.run(["bash", str(BENCH / "gpu_step.sh")], env=env, capture_output=True, text=True,
+                         check=True, timeout=300).stdout
+    lines = [json.loads(line) for line in out.splitlines() if line.startswith("{")]
+    assert lines[0]["bench"] == "gpu_step" and lines[0]["device"] == "cpu"
+    steps = lines[1:]
+    assert [s["channels_last"] for s in steps] == [False, True, False, True]
+    assert all(s["bench"] == "train_step" and (s["height"], s["width"], s["batch"]) == (64, 192, 1) for s in steps)
+    assert all(s["depth_params"] > 10e6 and s["ms_per_step"] > 0 and s["peak_rss_mb"] > 0 for s in steps)  # the paper preset's networks
