@@ -9,7 +9,8 @@ scored are those that land inside frame ``i + 1`` at the start (a fixed set, so 
 comparable while the motion moves). Images and the depth network only, no ground truth.
 :func:`vdepth.pose_eval.evaluate_pose` reports its ATE beside the network's own (``refine=True``), and
 ``vdepth demo`` makes it its pose headline (chosen by a rule on drive 0009's held-out frames; the rule
-and its numbers are in docs/results.md).
+and its numbers are in docs/results.md). Adam's path depends on round-off: with another thread count
+the ATE of a drive moves by a few millimetres (0.1593 against 0.1627 m on one drive, docs/results.md).
 """
 from __future__ import annotations
 
