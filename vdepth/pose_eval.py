@@ -159,7 +159,8 @@ def pose_line(name: str, p: dict) -> str:
         how = (", auto-masked" if opts.get("automask") else "") + \
             (f", pixels nearer than {opts['max_depth_m']:g} m" if opts.get("max_depth_m") is not None else "") + \
             (", rates decayed" if opts.get("lr_decay") else "") + \
-            (f", started at {'/'.join(f'{f:g}' for f in opts['starts'])}x" if opts.get("starts") else "")
+            (f", started at {'/'.join(f'{f:g}' for f in opts['starts'])}x" if opts.get("starts") else "") + \
+            (f", inside the {opts['crop']} crop" if opts.get("crop") else "")
         line += (f"; refined by direct alignment{how}: scale-aligned {r['mean']:.4f} m, unscaled {r['mean_unscaled']:.4f} "
                  f"+- {r['std_unscaled']:.4f} m, scale ratio {r['scale_ratio']['median']:.3f}")
     return line
@@ -197,6 +198,9 @@ def add_pose_cli_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--pose-refine-max-depth", type=float, default=None, metavar="M",
                         help="with --pose-refine: the refinement scores only the pixels whose predicted depth is below M "
                              "metres (default: every pixel)")
+    parser.add_argument("--pose-refine-crop", choices=["none", "garg"], default="none",
+                        help="with --pose-refine: the refinement scores every pixel (none, the default) or only those inside "
+                             "the Garg crop (garg: the evaluation crop of the Eigen-split tables, below the sky)")
     parser.add_argument("--pose-refine-starts", default=None, metavar="F,F,...",
                         help="with --pose-refine: refine each motion from its translation times each factor (e.g. 0.8,1,1.25) "
                              "and keep the best-fitting result (default: 1, the network's motion as it is)")
@@ -241,7 +245,8 @@ def check_pose_cli_values(args: argparse.Namespace) -> None:
         raise InputError(f"--pose-network-scale: expected a positive factor, got {args.pose_network_scale}")
     for flag, given in (("--pose-refine-decay", args.pose_refine_decay), ("--pose-refine-mask", args.pose_refine_mask != "none"),
                         ("--pose-refine-max-depth", args.pose_refine_max_depth is not None),
-                        ("--pose-refine-starts", args.pose_refine_starts is not None)):
+                        ("--pose-refine-starts", args.pose_refine_starts is not None),
+                        ("--pose-refine-crop", args.pose_refine_crop != "none")):
         if given and not args.pose_refine:
             raise InputError(f"{flag} applies to --pose-refine")
 
@@ -257,6 +262,8 @@ def refine_options_for_cli(args: argparse.Namespace) -> dict:
         options["max_depth_m"] = args.pose_refine_max_depth
     if args.pose_refine_starts is not None:
         options["starts"] = _factors("--pose-refine-starts", args.pose_refine_starts)
+    if args.pose_refine_crop != "none":
+        options["crop"] = args.pose_refine_crop
     return options
 
 

@@ -20,6 +20,7 @@ import torch
 
 from .geometry import check_shape, invert_pose, pose_vec2mat
 from .losses import photometric_error
+from .metrics import crop_mask
 from .pose_scale import check_snippet
 from .warp import inverse_warp
 
@@ -38,7 +39,8 @@ def refine_motions(tgt: torch.Tensor, src: torch.Tensor, depth_tgt_m: torch.Tens
                    K: torch.Tensor, steps: int = STEPS, lr_translation_m: float = LR_TRANSLATION_M,
                    lr_rotation_rad: float = LR_ROTATION_RAD, ssim_weight: float = SSIM_WEIGHT,
                    lr_decay: bool = LR_DECAY, max_depth_m: float | None = None,
-                   automask: bool = False, starts: Sequence[float] = TRANSLATION_STARTS) -> torch.Tensor:
+                   automask: bool = False, starts: Sequence[float] = TRANSLATION_STARTS,
+                   crop: str | Sequence[float] | None = None) -> torch.Tensor:
     """``B`` motions ``T_src_tgt`` (``B x 4 x 4``, target-camera points into the source camera) refined so
     that ``src`` warped into ``tgt`` with ``depth_tgt_m`` (``B x 1 x H x W`` metres) and ``K`` (``3 x 3`` or
     ``B x 3 x 3``) matches ``tgt`` best. The refined motion is ``[R(dr) R0, t0 + dt]``: a rotation
@@ -48,7 +50,9 @@ def refine_motions(tgt: torch.Tensor, src: torch.Tensor, depth_tgt_m: torch.Tens
     over the ``steps`` (else they stay fixed). Two options shrink the pixel set (both off by default; the
     rule that judged them is in docs/results.md): ``max_depth_m`` keeps the pixels whose depth is below
     it, ``automask`` those that ``src`` warped with the starting motion reconstructs better than ``src``
-    unwarped (monodepth2's auto-mask, once, at the start: the sky and what moves with the camera leave).
+    unwarped (monodepth2's auto-mask, once, at the start: the sky and what moves with the camera leave);
+    ``crop`` (:func:`vdepth.metrics.crop_mask`'s names or fractions, e.g. ``"garg"``) keeps the pixels
+    inside that part of the image.
     ``starts``: the factors on the starting motion's translation to refine from (default: the motion
     as given); with several, each pair keeps the refined motion of lowest mean error over the pixel set
     of the motion as given (the rule that judged three starts is in docs/results.md).
@@ -65,6 +69,8 @@ def refine_motions(tgt: torch.Tensor, src: torch.Tensor, depth_tgt_m: torch.Tens
     starts = tuple(float(f) for f in starts)
     if not starts or not all(0 < f < float("inf") for f in starts):
         raise ValueError(f"refine_motions: starts must be positive translation factors, got {starts}")
+    if crop is not None:
+        crop_mask(1, 1, crop)  # a bad crop is refused before any work
     tgt, src, depth = (t.detach().float().clone() for t in (tgt, src, depth_tgt_m))  # inference tensors -> plain
     T0 = T_src_tgt.detach().float().clone()
     Kb = K.detach().float().expand(B, 3, 3).clone()
@@ -72,6 +78,9 @@ def refine_motions(tgt: torch.Tensor, src: torch.Tensor, depth_tgt_m: torch.Tens
         _, valid = inverse_warp(src, depth, T0, Kb)
         if max_depth_m is not None:
             valid = valid * (depth < float(max_depth_m)).to(valid)
+        if crop is not None:
+            inside = torch.from_numpy(crop_mask(tgt.shape[2], tgt.shape[3], crop)).to(valid)
+            valid = valid * inside
         if automask:
             warped0, _ = inverse_warp(src, depth, T0, Kb, padding_mode="border")
             valid = valid * (photometric_error(tgt, warped0, ssim_weight) < photometric_error(tgt, src, ssim_weight)).to(valid)
