@@ -50,11 +50,12 @@ def test_refinement_corrects_a_rotation(snippet):
     assert float(angle(refined, T_next_cur).max()) < np.radians(0.1)
 
 
-@pytest.mark.parametrize("option", [{"automask": True}, {"max_depth_m": 25.0}])
+@pytest.mark.parametrize("option", [{"automask": True}, {"max_depth_m": 25.0}, {"crop": "garg"}])
 def test_a_sticker_that_moves_with_the_camera_pulls_the_motion_short_unless_left_out(snippet, option):
     """A textured band over the top 20 rows of every frame, the same pixels in each (as the sky or a car
     driving along does), given a finite depth of 30 m: scored, it pulls the refined translations towards
-    standing still; the auto-mask (it fits best unwarped) and a 25 m depth limit leave it out, and the
+    standing still; the auto-mask (it fits best unwarped), a 25 m depth limit and the Garg crop (rows from
+    40.8% of the height down) leave it out, and the
     refined trajectory is metric again. On the clean snippet neither option costs accuracy."""
     frames, depth, K, T = snippet
     stuck, stuck_depth = frames.clone(), depth.clone()
@@ -112,6 +113,8 @@ def test_bad_inputs_are_refused(snippet):
         refine_trajectory(frames, depth[:, :, :-1], T, K)
     with pytest.raises(ValueError, match="steps"):
         refine_motions(frames[:-1], frames[1:], depth[:-1], T[1:], K, steps=-1)
+    with pytest.raises(ValueError, match="crop"):
+        refine_motions(frames[:-1], frames[1:], depth[:-1], T[1:], K, crop="sky")
     for bad in (0.0, -3.0, float("inf")):
         with pytest.raises(ValueError, match="max_depth_m"):
             refine_motions(frames[:-1], frames[1:], depth[:-1], T[1:], K, max_depth_m=bad)
