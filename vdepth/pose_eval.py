@@ -160,7 +160,8 @@ def pose_line(name: str, p: dict) -> str:
             (f", pixels nearer than {opts['max_depth_m']:g} m" if opts.get("max_depth_m") is not None else "") + \
             (", rates decayed" if opts.get("lr_decay") else "") + \
             (f", started at {'/'.join(f'{f:g}' for f in opts['starts'])}x" if opts.get("starts") else "") + \
-            (f", inside the {opts['crop']} crop" if opts.get("crop") else "")
+            (f", inside the {opts['crop']} crop" if opts.get("crop") else "") + \
+            (f", the worst {opts['trim']:.0%} trimmed" if opts.get("trim") else "")
         line += (f"; refined by direct alignment{how}: scale-aligned {r['mean']:.4f} m, unscaled {r['mean_unscaled']:.4f} "
                  f"+- {r['std_unscaled']:.4f} m, scale ratio {r['scale_ratio']['median']:.3f}")
     return line
@@ -201,6 +202,9 @@ def add_pose_cli_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--pose-refine-crop", choices=["none", "garg"], default="none",
                         help="with --pose-refine: the refinement scores every pixel (none, the default) or only those inside "
                              "the Garg crop (garg: the evaluation crop of the Eigen-split tables, below the sky)")
+    parser.add_argument("--pose-refine-trim", type=float, default=0.0, metavar="F",
+                        help="with --pose-refine: halfway through, drop the share F of each pair's pixels that fit worst "
+                             "(a trimmed estimator; default 0: none)")
     parser.add_argument("--pose-refine-starts", default=None, metavar="F,F,...",
                         help="with --pose-refine: refine each motion from its translation times each factor (e.g. 0.8,1,1.25) "
                              "and keep the best-fitting result (default: 1, the network's motion as it is)")
@@ -241,12 +245,15 @@ def check_pose_cli_values(args: argparse.Namespace) -> None:
         raise InputError(f"--pose-refine-max-depth: expected a positive number of metres, got {args.pose_refine_max_depth}")
     if args.pose_refine_starts is not None:
         _factors("--pose-refine-starts", args.pose_refine_starts)
+    if not 0 <= args.pose_refine_trim < 1:
+        raise InputError(f"--pose-refine-trim: expected a fraction in [0, 1), got {args.pose_refine_trim}")
     if not 0 < args.pose_network_scale < float("inf"):
         raise InputError(f"--pose-network-scale: expected a positive factor, got {args.pose_network_scale}")
     for flag, given in (("--pose-refine-decay", args.pose_refine_decay), ("--pose-refine-mask", args.pose_refine_mask != "none"),
                         ("--pose-refine-max-depth", args.pose_refine_max_depth is not None),
                         ("--pose-refine-starts", args.pose_refine_starts is not None),
-                        ("--pose-refine-crop", args.pose_refine_crop != "none")):
+                        ("--pose-refine-crop", args.pose_refine_crop != "none"),
+                        ("--pose-refine-trim", args.pose_refine_trim != 0)):
         if given and not args.pose_refine:
             raise InputError(f"{flag} applies to --pose-refine")
 
@@ -264,6 +271,8 @@ def refine_options_for_cli(args: argparse.Namespace) -> dict:
         options["starts"] = _factors("--pose-refine-starts", args.pose_refine_starts)
     if args.pose_refine_crop != "none":
         options["crop"] = args.pose_refine_crop
+    if args.pose_refine_trim:
+        options["trim"] = args.pose_refine_trim
     return options
 
 

@@ -40,7 +40,7 @@ def refine_motions(tgt: torch.Tensor, src: torch.Tensor, depth_tgt_m: torch.Tens
                    lr_rotation_rad: float = LR_ROTATION_RAD, ssim_weight: float = SSIM_WEIGHT,
                    lr_decay: bool = LR_DECAY, max_depth_m: float | None = None,
                    automask: bool = False, starts: Sequence[float] = TRANSLATION_STARTS,
-                   crop: str | Sequence[float] | None = None) -> torch.Tensor:
+                   crop: str | Sequence[float] | None = None, trim: float = 0.0) -> torch.Tensor:
     """``B`` motions ``T_src_tgt`` (``B x 4 x 4``, target-camera points into the source camera) refined so
     that ``src`` warped into ``tgt`` with ``depth_tgt_m`` (``B x 1 x H x W`` metres) and ``K`` (``3 x 3`` or
     ``B x 3 x 3``) matches ``tgt`` best. The refined motion is ``[R(dr) R0, t0 + dt]``: a rotation
@@ -52,7 +52,8 @@ def refine_motions(tgt: torch.Tensor, src: torch.Tensor, depth_tgt_m: torch.Tens
     it, ``automask`` those that ``src`` warped with the starting motion reconstructs better than ``src``
     unwarped (monodepth2's auto-mask, once, at the start: the sky and what moves with the camera leave);
     ``crop`` (:func:`vdepth.metrics.crop_mask`'s names or fractions, e.g. ``"garg"``) keeps the pixels
-    inside that part of the image.
+    inside that part of the image; ``trim`` (a fraction, 0 = off) drops, halfway through the steps, that
+    share of each pair's pixels with the largest error at the motion reached (a trimmed estimator).
     ``starts``: the factors on the starting motion's translation to refine from (default: the motion
     as given); with several, each pair keeps the refined motion of lowest mean error over the pixel set
     of the motion as given (the rule that judged three starts is in docs/results.md).
@@ -71,6 +72,8 @@ def refine_motions(tgt: torch.Tensor, src: torch.Tensor, depth_tgt_m: torch.Tens
         raise ValueError(f"refine_motions: starts must be positive translation factors, got {starts}")
     if crop is not None:
         crop_mask(1, 1, crop)  # a bad crop is refused before any work
+    if not 0.0 <= float(trim) < 1.0:
+        raise ValueError(f"refine_motions: trim must be a fraction in [0, 1), got {trim}")
     tgt, src, depth = (t.detach().float().clone() for t in (tgt, src, depth_tgt_m))  # inference tensors -> plain
     T0 = T_src_tgt.detach().float().clone()
     Kb = K.detach().float().expand(B, 3, 3).clone()
@@ -104,12 +107,21 @@ def refine_motions(tgt: torch.Tensor, src: torch.Tensor, depth_tgt_m: torch.Tens
         T[:, 3, 3] = 1.0
         return T
 
-    def pair_errors() -> torch.Tensor:
+    def pixel_errors() -> torch.Tensor:
         warped, _ = inverse_warp(src, depth, motion(), Kb, padding_mode="border")
-        return (photometric_error(tgt, warped, ssim_weight) * valid).flatten(1).sum(dim=1) / n_valid
+        return photometric_error(tgt, warped, ssim_weight)
+
+    def pair_errors() -> torch.Tensor:
+        return (pixel_errors() * valid).flatten(1).sum(dim=1) / n_valid
 
     with torch.enable_grad():
-        for _ in range(int(steps)):
+        for step in range(int(steps)):
+            if trim > 0 and step == int(steps) // 2:  # keep each pair's best-fitting (1 - trim) of its pixels
+                with torch.no_grad():
+                    err = torch.where(valid > 0, pixel_errors(), torch.full_like(valid, float("nan"))).flatten(1)
+                    bound = torch.nanquantile(err, 1.0 - float(trim), dim=1)
+                    valid = valid * (err <= bound[:, None]).view_as(valid).to(valid)
+                    n_valid = valid.flatten(1).sum(dim=1).clamp_min(1.0)
             opt.zero_grad(set_to_none=True)
             pair_errors().sum().backward()
             opt.step()
