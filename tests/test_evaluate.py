@@ -667,12 +667,12 @@ def test_cli_writes_json(tmp_path, capsys):
     assert "refined by direct alignment, auto-masked, pixels nearer than 25 m:" in capsys.readouterr().out
     rc = cli.main(["evaluate", "--checkpoint", str(ckpt), "--data", str(tmp_path / "world"), "--max-frames", "3",
                    "--device", "cpu", "--pose", "--pose-refine", "--pose-refine-starts", "0.8,1,1.25",
-                   "--pose-refine-crop", "garg", "--pose-network-scale", "0.5", "--out", str(out)])
+                   "--pose-refine-crop", "garg", "--pose-refine-trim", "0.2", "--pose-network-scale", "0.5", "--out", str(out)])
     pose = json.loads(out.read_text())["pose"]
-    assert rc == 0 and pose["refined"]["options"] == {"starts": [0.8, 1.0, 1.25], "crop": "garg"}
+    assert rc == 0 and pose["refined"]["options"] == {"starts": [0.8, 1.0, 1.25], "crop": "garg", "trim": 0.2}
     assert pose["network_scale"] == 0.5
     printed = capsys.readouterr().out
-    assert "started at 0.8/1/1.25x, inside the garg crop" in printed and "the network's translations times 0.5" in printed
+    assert "started at 0.8/1/1.25x, inside the garg crop, the worst 20% trimmed" in printed and "the network's translations times 0.5" in printed
     rc = cli.main(["evaluate", "--checkpoint", str(ckpt), "--data", str(tmp_path / "world"), "--max-frames", "3",
                    "--device", "cpu", "--pose", "--consensus-max-depth", "30", "--out", str(out)])
     assert rc == 0 and json.loads(out.read_text())["pose"]["consensus"]["max_depth_m"] == 30.0
@@ -688,7 +688,8 @@ def test_cli_writes_json(tmp_path, capsys):
                           ("--consensus-max-depth", "inf"), ("--depth-bands", "8,0"), ("--depth-bands", "5"),
                           ("--pose-refine-decay", None), ("--pose-refine-mask", "auto"), ("--pose-refine-max-depth", "25"),
                           ("--pose-refine-max-depth", "0"), ("--pose-refine-starts", "1,2"),
-                          ("--pose-refine-starts", "1,-2"), ("--pose-network-scale", "0"), ("--pose-refine-crop", "garg")):
+                          ("--pose-refine-starts", "1,-2"), ("--pose-network-scale", "0"), ("--pose-refine-crop", "garg"),
+                          ("--pose-refine-trim", "0.2"), ("--pose-refine-trim", "1")):
         rc = cli.main(["evaluate", "--checkpoint", str(ckpt), "--data", str(tmp_path / "world"), "--pose", option]
                       + ([] if value is None else [value]))
         assert rc == 2 and option in capsys.readouterr().err

@@ -68,6 +68,22 @@ def test_a_sticker_that_moves_with_the_camera_pulls_the_motion_short_unless_left
     assert unscaled(refine_trajectory(frames, depth, start, K, **option)) < 0.03
 
 
+def test_trimming_leaves_out_a_patch_of_wrong_depth(snippet):
+    """A textured patch (a tenth of each frame) given half its true depth pulls the refinement off; dropping
+    each pair's worst-fitting 20% of pixels halfway brings it back to within a third of that error, and on
+    the clean snippet trimming costs nothing."""
+    frames, depth, K, T = snippet
+    wrong = depth.clone()
+    wrong[:, :, 5:25, 20:80] *= 0.5
+    start = rescale_translations(T, 0.8)
+    unscaled = lambda X: pose_ate(X.numpy(), T.numpy(), align_scale=False)  # noqa: E731
+    plain, trimmed = (unscaled(refine_trajectory(frames, wrong, start, K, trim=f)) for f in (0.0, 0.2))
+    assert plain > 0.04 and trimmed < plain / 3
+    assert unscaled(refine_trajectory(frames, depth, start, K, trim=0.2)) < 0.015
+    with pytest.raises(ValueError, match="trim"):
+        refine_motions(frames[:-1], frames[1:], depth[:-1], T[1:], K, trim=1.0)
+
+
 def test_several_starts_keep_each_pairs_best_fitting_refinement(snippet):
     """With starts (1, 2) each pair's motion is the one of the two single-start refinements (each scored on
     the pixel set of the motion as given) whose error over that set is lower; from half the true motion with too few steps to
