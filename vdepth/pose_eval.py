@@ -191,21 +191,23 @@ def add_pose_cli_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--pose-refine", action="store_true",
                         help="with --pose: also the trajectories refined by direct alignment with the metric depth "
                              "(vdepth.pose_refine: each consecutive motion, all six degrees of freedom)")
-    parser.add_argument("--pose-refine-decay", action="store_true",
+    refine = parser.add_argument_group("pose refinement options (with --pose --pose-refine; none is the default, "
+                                       "docs/results.md has the rule that judged each)")
+    refine.add_argument("--pose-refine-decay", action="store_true",
                         help="with --pose-refine: the refinement's learning rates decay to zero along a half cosine")
-    parser.add_argument("--pose-refine-mask", choices=["none", "auto"], default="none",
+    refine.add_argument("--pose-refine-mask", choices=["none", "auto"], default="none",
                         help="with --pose-refine: the refinement scores every pixel valid at the start (none, the default) "
                              "or only those the starting motion reconstructs better than the unwarped frame (auto: monodepth2's auto-mask)")
-    parser.add_argument("--pose-refine-max-depth", type=float, default=None, metavar="M",
+    refine.add_argument("--pose-refine-max-depth", type=float, default=None, metavar="M",
                         help="with --pose-refine: the refinement scores only the pixels whose predicted depth is below M "
                              "metres (default: every pixel)")
-    parser.add_argument("--pose-refine-crop", choices=["none", "garg"], default="none",
+    refine.add_argument("--pose-refine-crop", choices=["none", "garg"], default="none",
                         help="with --pose-refine: the refinement scores every pixel (none, the default) or only those inside "
                              "the Garg crop (garg: the evaluation crop of the Eigen-split tables, below the sky)")
-    parser.add_argument("--pose-refine-trim", type=float, default=0.0, metavar="F",
+    refine.add_argument("--pose-refine-trim", type=float, default=0.0, metavar="F",
                         help="with --pose-refine: halfway through, drop the share F of each pair's pixels that fit worst "
                              "(a trimmed estimator; default 0: none)")
-    parser.add_argument("--pose-refine-starts", default=None, metavar="F,F,...",
+    refine.add_argument("--pose-refine-starts", default=None, metavar="F,F,...",
                         help="with --pose-refine: refine each motion from its translation times each factor (e.g. 0.8,1,1.25) "
                              "and keep the best-fitting result (default: 1, the network's motion as it is)")
     parser.add_argument("--pose-network-scale", type=float, default=1.0, metavar="F",
