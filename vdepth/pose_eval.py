@@ -241,16 +241,15 @@ def check_pose_cli_values(args: argparse.Namespace) -> None:
         raise InputError(f"--pose-from: expected a frame index >= 0, got {args.pose_from}")
     if args.pose_stride is not None and args.pose_stride < 1:
         raise InputError(f"--pose-stride: expected an integer >= 1 (frames between snippet starts), got {args.pose_stride}")
-    if args.consensus_max_depth is not None and not 0 < args.consensus_max_depth < float("inf"):
-        raise InputError(f"--consensus-max-depth: expected a positive number of metres, got {args.consensus_max_depth}")
-    if args.pose_refine_max_depth is not None and not 0 < args.pose_refine_max_depth < float("inf"):
-        raise InputError(f"--pose-refine-max-depth: expected a positive number of metres, got {args.pose_refine_max_depth}")
+    for flag, value, what in (("--consensus-max-depth", args.consensus_max_depth, "number of metres"),
+                              ("--pose-refine-max-depth", args.pose_refine_max_depth, "number of metres"),
+                              ("--pose-network-scale", args.pose_network_scale, "factor")):
+        if value is not None and not 0 < value < float("inf"):
+            raise InputError(f"{flag}: expected a positive {what}, got {value}")
     if args.pose_refine_starts is not None:
         _factors("--pose-refine-starts", args.pose_refine_starts)
     if not 0 <= args.pose_refine_trim < 1:
         raise InputError(f"--pose-refine-trim: expected a fraction in [0, 1), got {args.pose_refine_trim}")
-    if not 0 < args.pose_network_scale < float("inf"):
-        raise InputError(f"--pose-network-scale: expected a positive factor, got {args.pose_network_scale}")
     for flag, given in (("--pose-refine-decay", args.pose_refine_decay), ("--pose-refine-mask", args.pose_refine_mask != "none"),
                         ("--pose-refine-max-depth", args.pose_refine_max_depth is not None),
                         ("--pose-refine-starts", args.pose_refine_starts is not None),

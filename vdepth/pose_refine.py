@@ -70,8 +70,7 @@ def refine_motions(tgt: torch.Tensor, src: torch.Tensor, depth_tgt_m: torch.Tens
     starts = tuple(float(f) for f in starts)
     if not starts or not all(0 < f < float("inf") for f in starts):
         raise ValueError(f"refine_motions: starts must be positive translation factors, got {starts}")
-    if crop is not None:
-        crop_mask(1, 1, crop)  # a bad crop is refused before any work
+    inside = None if crop is None else torch.from_numpy(crop_mask(tgt.shape[2], tgt.shape[3], crop))  # refused if bad
     if not 0.0 <= float(trim) < 1.0:
         raise ValueError(f"refine_motions: trim must be a fraction in [0, 1), got {trim}")
     tgt, src, depth = (t.detach().float().clone() for t in (tgt, src, depth_tgt_m))  # inference tensors -> plain
@@ -81,9 +80,8 @@ def refine_motions(tgt: torch.Tensor, src: torch.Tensor, depth_tgt_m: torch.Tens
         _, valid = inverse_warp(src, depth, T0, Kb)
         if max_depth_m is not None:
             valid = valid * (depth < float(max_depth_m)).to(valid)
-        if crop is not None:
-            inside = torch.from_numpy(crop_mask(tgt.shape[2], tgt.shape[3], crop)).to(valid)
-            valid = valid * inside
+        if inside is not None:
+            valid = valid * inside.to(valid)
         if automask:
             warped0, _ = inverse_warp(src, depth, T0, Kb, padding_mode="border")
             valid = valid * (photometric_error(tgt, warped0, ssim_weight) < photometric_error(tgt, src, ssim_weight)).to(valid)
