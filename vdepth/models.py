@@ -8,8 +8,10 @@ from .nets import DepthNet, PoseMaskNet
 
 __all__ = ["ARCHITECTURE_FIELDS", "build_depth_net", "build_models"]
 
-# what the weights mean: the layers (base_channels, n_levels, residual, coord_channel, encoder) and the output's scale (max_disp)
-ARCHITECTURE_FIELDS = ("base_channels", "n_levels", "residual", "coord_channel", "max_disp", "encoder")
+# what the weights mean: the layers (base_channels, n_levels, residual, coord_channel, encoder, decoder_activation)
+# and the output's scale (max_disp)
+ARCHITECTURE_FIELDS = ("base_channels", "n_levels", "residual", "coord_channel", "max_disp", "encoder",
+                       "decoder_activation")
 
 
 def build_depth_net(cfg: Config) -> DepthNet:
@@ -20,7 +22,7 @@ def build_depth_net(cfg: Config) -> DepthNet:
         raise ConfigError(f"model.residual: expected 'none', 'full' or 'detach', got {m.residual!r}")
     return DepthNet(max_disp=m.max_disp, init_disp=m.init_disp, base_channels=m.base_channels, n_levels=m.n_levels,
                     residual=residual, coord_channel=m.coord_channel, encoder=m.encoder,
-                    imagenet_input=bool(m.encoder_weights))
+                    imagenet_input=bool(m.encoder_weights), decoder_activation=m.decoder_activation)
 
 
 def build_models(cfg: Config) -> tuple[DepthNet, PoseMaskNet | None]:

@@ -69,20 +69,26 @@ def disparity_to_depth_m(disp_frac: torch.Tensor, focal_px, baseline_m, min_disp
     return f * b / (disp_frac * W).clamp(min=min_disp_px)
 
 
-def _conv_bn(c_in: int, c_out: int, k: int, stride: int = 1) -> nn.Sequential:
+# the decoder's activation (DepthNet(decoder_activation=...)): DispNetS's ReLU, or monodepth's ELU, whose
+# gradient is never zero (a pixel at which every ReLU of the last decoder layer is off gets the head's bias
+# alone, the untrained network's disparity, and no gradient to move it: docs/results.md, "a floor at 31 m")
+DECODER_ACTIVATIONS = {"relu": nn.ReLU, "elu": nn.ELU}
+
+
+def _conv_bn(c_in: int, c_out: int, k: int, stride: int = 1, activation: str = "relu") -> nn.Sequential:
     return nn.Sequential(
         nn.Conv2d(c_in, c_out, k, stride=stride, padding=k // 2, bias=False),
         nn.BatchNorm2d(c_out),
-        nn.ReLU(inplace=True),
+        DECODER_ACTIVATIONS[activation](inplace=True),
     )
 
 
-def _upconv_bn(c_in: int, c_out: int) -> nn.Sequential:
+def _upconv_bn(c_in: int, c_out: int, activation: str = "relu") -> nn.Sequential:
     """x2 up-sampling: a 4x4 stride-2 transposed convolution (exactly doubles the size)."""
     return nn.Sequential(
         nn.ConvTranspose2d(c_in, c_out, 4, stride=2, padding=1, bias=False),
         nn.BatchNorm2d(c_out),
-        nn.ReLU(inplace=True),
+        DECODER_ACTIVATIONS[activation](inplace=True),
     )
 
 
@@ -128,12 +134,20 @@ class DepthNet(nn.Module):
             weights trained on ImageNet, ``vdepth.resnet.load_resnet_weights``) instead of subtracting
             0.45. The mean and std are buffers (``input_mean``, ``input_std``), so a checkpoint carries
             the normalisation its weights were trained with.
+        decoder_activation: ``"relu"`` (DispNetS's) or ``"elu"`` (monodepth's) after every up-convolution
+            and decoder convolution; the encoder keeps its ReLUs. With ReLU, where all the last decoder
+            layer's features are zero the head outputs its bias alone (about ``init_disp``) and passes no
+            gradient back: a depth floor the far field and the sky stay on (not in the paper).
     """
 
     def __init__(self, max_disp: float = 0.3, init_disp: float = 0.01, base_channels: int = 32,
                  n_levels: int = 6, init_std: float = 0.0, residual: bool | str = False,
-                 coord_channel: bool = False, encoder: str = "dispnet", imagenet_input: bool = False):
+                 coord_channel: bool = False, encoder: str = "dispnet", imagenet_input: bool = False,
+                 decoder_activation: str = "relu"):
         super().__init__()
+        if decoder_activation not in DECODER_ACTIVATIONS:
+            raise ValueError(f"DepthNet: decoder_activation must be one of {sorted(DECODER_ACTIVATIONS)}, "
+                             f"got {decoder_activation!r}")
         if encoder != "dispnet" and encoder not in RESNET_ENCODERS:
             raise ValueError(f"DepthNet: encoder must be one of {['dispnet', *sorted(RESNET_ENCODERS)]}, got {encoder!r}")
         if encoder != "dispnet" and coord_channel:
@@ -175,8 +189,8 @@ class DepthNet(nn.Module):
             skip = chans[n_levels - 2 - j] if j < n_levels - 1 else 0
             res_index = n_levels - 1 - j  # output resolution 1/2^res_index
             with_disp = res_index < 3  # disparities of the coarser scale feed the finer ones
-            self.up.append(_upconv_bn(c_in, c))
-            self.iconv.append(_conv_bn(c + skip + (2 if with_disp else 0), c, 3))
+            self.up.append(_upconv_bn(c_in, c, decoder_activation))
+            self.iconv.append(_conv_bn(c + skip + (2 if with_disp else 0), c, 3, activation=decoder_activation))
             if res_index < 4:
                 self.pred.append(nn.Conv2d(c, 2, 3, padding=1))
             c_in = c
