@@ -77,7 +77,7 @@ def test_fold_batch_norm_equals_the_eval_network_and_leaves_it_alone():
         assert torch.allclose(fold_batch_norm(n64)(x.double()).disp_left[0], n64(x.double()).disp_left[0], rtol=0, atol=1e-13)
 
 
-@pytest.mark.parametrize("kw", [{}, {"residual": True, "coord_channel": True}])
+@pytest.mark.parametrize("kw", [{}, {"residual": True, "coord_channel": True}, {"decoder_activation": "elu"}])
 def test_inference_copy_equals_depthnet(kw):
     net = _net(**kw).double()
     x = torch.rand(3, 3, 40, 70, dtype=torch.float64)  # not multiples of 16: the network pads and crops
@@ -157,6 +157,31 @@ def test_export_cli_graph_and_outputs(tmp_path, checkpoint, onnx_libs, capsys):
     assert cli.main(["export", "--checkpoint", str(tmp_path / "missing.pt"), "--out", str(out)]) == 2
     assert "missing.pt" in capsys.readouterr().err
 
+
+
+def test_export_of_an_elu_decoder_equals_torch(tmp_path, onnx_libs):
+    """A checkpoint with ``model.decoder_activation = "elu"`` loads as an ELU decoder (the field is part of
+    the architecture it records) and exports to the same function."""
+    from vdepth.export import export_onnx
+    from vdepth.onnx_backend import OnnxDepthNet
+    from vdepth.train import load_depth_net
+
+    torch.manual_seed(0)
+    net = _randomise(DepthNet(base_channels=8, n_levels=4, decoder_activation="elu"))
+    path = tmp_path / "elu.pt"
+    torch.save({"config": {"data": {"root": str(tmp_path), "height": 32, "width": 96},
+                           "model": {"base_channels": 8, "n_levels": 4, "decoder_activation": "elu"}},
+                "depth_net": net.state_dict(), "pose_net": None}, path)
+    loaded, cfg = load_depth_net(path)
+    assert cfg.model.decoder_activation == "elu" and any(isinstance(m, nn.ELU) for m in loaded.modules())
+    out = tmp_path / "elu.onnx"
+    export_onnx(loaded, out, 32, 96)
+    x = torch.rand(2, 3, 32, 96, generator=torch.Generator().manual_seed(3))
+    with torch.no_grad():
+        ref = loaded(x)
+    got = OnnxDepthNet(out, threads=1)(x)
+    assert ref.disp_left[0].std() > 5e-3
+    assert torch.allclose(got.disp_left[0], ref.disp_left[0], atol=1e-4, rtol=0)
 
 
 @pytest.mark.parametrize("opset", [11, 13])

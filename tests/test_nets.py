@@ -280,6 +280,42 @@ def test_depthnet_gradient_reaches_every_parameter(kwargs):
         assert p.grad.abs().sum() > 0, f"zero gradient at {name}"
 
 
+def test_decoder_activation_elu_replaces_the_decoders_relus_only():
+    relu, elu = DepthNet(base_channels=BASE), DepthNet(base_channels=BASE, decoder_activation="elu")
+    for seq in [*elu.up, *elu.iconv]:
+        assert isinstance(seq[-1], nn.ELU), seq
+    for stage in elu.enc:
+        assert all(isinstance(block[-1], nn.ReLU) for block in stage), "the encoder keeps its ReLUs"
+    n_decoder = len(elu.up) + len(elu.iconv)
+    assert sum(isinstance(m, nn.ELU) for m in elu.modules()) == n_decoder
+    assert sum(isinstance(m, nn.ReLU) for m in relu.modules()) == sum(isinstance(m, nn.ReLU) for m in elu.modules()) + n_decoder
+    # the same weights either way (a checkpoint's shapes do not say which; model.decoder_activation does)
+    assert relu.state_dict().keys() == elu.state_dict().keys()
+
+
+@pytest.mark.parametrize("activation", ["relu", "elu"])
+def test_decoder_floor_where_the_last_layer_is_off(activation):
+    """With every feature of the last decoder layer below zero, a ReLU decoder predicts the head's bias
+    alone (the untrained disparity, ``init_disp``) and passes no gradient below the head: the depth floor
+    of docs/results.md. An ELU decoder still varies with the image and passes gradient back."""
+    net = DepthNet(base_channels=BASE, init_disp=0.01, decoder_activation=activation).eval()
+    last_bn = net.iconv[-1][1]
+    with torch.no_grad():
+        last_bn.bias.fill_(-3.0)   # pre-activations about -3 everywhere
+        last_bn.weight.fill_(0.1)  # ... give or take a little of the features
+        net.pred[-1].weight.normal_(0.0, 0.5)  # a head that reads them strongly
+    x = rand_images(2, 64, 128).requires_grad_(True)
+    disp = net(x).disp_left[0]
+    disp.sum().backward()
+    if activation == "relu":
+        assert torch.allclose(disp, torch.full_like(disp, disp.flatten()[0].item()), rtol=0, atol=1e-9)
+        assert disp.flatten()[0].item() == pytest.approx(0.3 * torch.sigmoid(net.pred[-1].bias[0]).item(), abs=1e-7)
+        assert last_bn.weight.grad.abs().max() == 0 and x.grad.abs().max() == 0
+    else:
+        assert disp.std() > 1e-5
+        assert last_bn.weight.grad.abs().max() > 1e-3 and x.grad.abs().max() > 0
+
+
 # ================================================================================================
 # DepthNet: exceptions
 
@@ -290,6 +326,7 @@ def test_depthnet_gradient_reaches_every_parameter(kwargs):
     ({"init_disp": 0.0}, "init_disp"),
     ({"n_levels": 3}, "n_levels"),
     ({"residual": "x"}, "residual"),
+    ({"decoder_activation": "tanh"}, "decoder_activation"),
 ])
 def test_depthnet_rejects_bad_arguments(kwargs, field):
     with pytest.raises(ValueError, match=field):

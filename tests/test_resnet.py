@@ -15,6 +15,7 @@ from pathlib import Path
 
 import pytest
 import torch
+import torch.nn as nn
 import torch.nn.functional as F
 
 from vdepth import train
@@ -303,6 +304,14 @@ def test_config_encoder_choices_and_errors(tmp_path):
         _config(tmp_path, "model.encoder_weights=x.pth")
     with pytest.raises(train.ConfigError, match=r"model\.coord_channel"):
         _config(tmp_path, "model.encoder=resnet18", "model.coord_channel=true")
+
+
+def test_config_decoder_activation_builds_it_under_every_encoder(tmp_path):
+    for encoder in ("dispnet", "resnet18"):
+        depth_net, _ = train.build_models(_config(tmp_path, f"model.encoder={encoder}", "model.decoder_activation=elu"))
+        assert all(isinstance(seq[-1], nn.ELU) for seq in [*depth_net.up, *depth_net.iconv])
+    with pytest.raises(train.ConfigError, match=r"model\.decoder_activation.*'relu', 'elu'.*'gelu'"):
+        _config(tmp_path, "model.decoder_activation=gelu")
 
 
 def test_fit_trains_a_resnet18_from_imagenet_format_weights(tmp_path):

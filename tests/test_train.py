@@ -311,6 +311,8 @@ def test_init_checkpoint_starts_from_the_pretrained_average(tmp_path, tiny_world
         train.fit(world_config(tmp_path / "wide", tiny_world, **{"model.init_checkpoint": path, "model.base_channels": 8}))
     with pytest.raises(ValueError, match=r"model\.max_disp: 0\.3 there, 0\.2 here"):  # the output's scale is part of it
         train.fit(world_config(tmp_path / "disp", tiny_world, **{"model.init_checkpoint": path, "model.max_disp": 0.2}))
+    with pytest.raises(ValueError, match=r"model\.decoder_activation: 'relu' there, 'elu' here"):  # same shapes, another function
+        train.fit(world_config(tmp_path / "elu", tiny_world, **{"model.init_checkpoint": path, "model.decoder_activation": "elu"}))
     with pytest.raises(FileNotFoundError, match="nothing.pt"):
         train.fit(world_config(tmp_path / "none", tiny_world, **{"model.init_checkpoint": str(tmp_path / "nothing.pt")}))
 
