@@ -69,17 +69,17 @@ def disparity_to_depth_m(disp_frac: torch.Tensor, focal_px, baseline_m, min_disp
     return f * b / (disp_frac * W).clamp(min=min_disp_px)
 
 
-# the decoder's activation (DepthNet(decoder_activation=...)): DispNetS's ReLU, or monodepth's ELU, whose
-# gradient is never zero (a pixel at which every ReLU of the last decoder layer is off gets the head's bias
-# alone, the untrained network's disparity, and no gradient to move it: docs/results.md, "a floor at 31 m")
-DECODER_ACTIVATIONS = {"relu": nn.ReLU, "elu": nn.ELU}
+# the layers' activations by name: DispNetS's ReLU everywhere but where DepthNet(decoder_activation="elu") puts
+# monodepth's ELU in the decoder, whose gradient is never zero (a pixel at which every ReLU of the last decoder
+# layer is off gets the head's bias alone, the untrained network's disparity, and no gradient to move it)
+ACTIVATIONS = {"relu": nn.ReLU, "elu": nn.ELU}
 
 
 def _conv_bn(c_in: int, c_out: int, k: int, stride: int = 1, activation: str = "relu") -> nn.Sequential:
     return nn.Sequential(
         nn.Conv2d(c_in, c_out, k, stride=stride, padding=k // 2, bias=False),
         nn.BatchNorm2d(c_out),
-        DECODER_ACTIVATIONS[activation](inplace=True),
+        ACTIVATIONS[activation](inplace=True),
     )
 
 
@@ -88,7 +88,7 @@ def _upconv_bn(c_in: int, c_out: int, activation: str = "relu") -> nn.Sequential
     return nn.Sequential(
         nn.ConvTranspose2d(c_in, c_out, 4, stride=2, padding=1, bias=False),
         nn.BatchNorm2d(c_out),
-        DECODER_ACTIVATIONS[activation](inplace=True),
+        ACTIVATIONS[activation](inplace=True),
     )
 
 
@@ -145,8 +145,8 @@ class DepthNet(nn.Module):
                  coord_channel: bool = False, encoder: str = "dispnet", imagenet_input: bool = False,
                  decoder_activation: str = "relu"):
         super().__init__()
-        if decoder_activation not in DECODER_ACTIVATIONS:
-            raise ValueError(f"DepthNet: decoder_activation must be one of {sorted(DECODER_ACTIVATIONS)}, "
+        if decoder_activation not in ACTIVATIONS:
+            raise ValueError(f"DepthNet: decoder_activation must be one of {sorted(ACTIVATIONS)}, "
                              f"got {decoder_activation!r}")
         if encoder != "dispnet" and encoder not in RESNET_ENCODERS:
             raise ValueError(f"DepthNet: encoder must be one of {['dispnet', *sorted(RESNET_ENCODERS)]}, got {encoder!r}")
