@@ -416,6 +416,42 @@ def test_evaluate_drives_depth_bands_find_a_scale_error(tmp_path):
     assert "depth_bands" not in E.evaluate_drives(OracleNet(), tmp_path, height=16, width=48)
 
 
+def test_depth_ceiling_closed_form_and_errors():
+    from vdepth.metrics import depth_ceiling
+
+    res = depth_ceiling([np.array([[10.0, 9.9], [5.0, 9.7]]), np.array([10.0])])
+    assert res == {"largest_m": 10.0, "share_within": 0.6, "within": 0.02, "n_pixels": 5}  # 10, 9.9, 10 of 5
+    assert depth_ceiling([np.array([10.0, 9.7])], within=0.05)["share_within"] == 1.0
+    for bad in ([], [np.array([1.0, 0.0])], [np.array([np.inf])]):
+        with pytest.raises(ValueError, match="depth_ceiling"):
+            depth_ceiling(bad)
+    with pytest.raises(ValueError, match="within"):
+        depth_ceiling([np.array([1.0])], within=1.5)
+
+
+class CeilingNet(OracleNet):
+    """The oracle below the middle row; above it the disparity a dead decoder gives: one constant."""
+
+    def forward(self, img):
+        d = super().forward(img).disp_left[0].clone()
+        d[..., : d.shape[-2] // 2, :] = 0.01
+        return DepthOutput([d], [d])
+
+
+def test_evaluate_drives_depth_ceiling_finds_a_plateau(tmp_path):
+    make_world(tmp_path)
+    plain = E.evaluate_drives(OracleNet(), tmp_path, height=16, width=48, depth_bands=(0, 1000), max_depth=1000,
+                              keep_examples=12)
+    # uniform frames: the darkest one (level 40) is the farthest; the next darkest (45) is 5 % nearer
+    n = plain["settings"]["n_frames"]
+    assert n >= 6 and plain["depth_ceiling"]["share_within"] == pytest.approx(1 / n)
+    assert plain["depth_ceiling"]["largest_m"] == pytest.approx(max(e["depth"].max() for e in plain["examples"]), rel=1e-5)
+    assert plain["depth_ceiling"]["n_pixels"] == n * 16 * 48
+    capped = E.evaluate_drives(CeilingNet(), tmp_path, height=16, width=48, depth_bands=(0, 1000), max_depth=1000)
+    assert capped["depth_ceiling"]["share_within"] == pytest.approx(0.5)  # the upper half of every frame
+    assert capped["depth_ceiling"]["largest_m"] > 2 * plain["depth_ceiling"]["largest_m"]
+
+
 def test_shift_down():
     a = np.arange(12, dtype=np.float32).reshape(4, 3)
     assert np.array_equal(E.shift_down(a, 1, repeat_edge=False), [[0, 0, 0], [0, 1, 2], [3, 4, 5], [6, 7, 8]])

@@ -26,9 +26,10 @@ from .image import resize_image, shift_down
 from .inference import (DEFAULT_POST_PROCESS, POST_PROCESS_MODES, config_input_size, disparity_to_gt_depth,
                         flip_blend_masks, image_tensor, load_for_inference, net_device_dtype, predict_disparity,
                         predict_snippet_trajectory)
-from .metrics import (CROPS, METRIC_NAMES, constant_depth_baseline, crop_mask, depth_metrics, image_depth_metrics,
-                      mean_metrics, mean_pose_ate, pose_ate, pose_scale_ratio, ratio_by_depth_band, row_oracle_baseline,
-                      row_oracle_depth, summary, valid_pairs)
+from .metrics import (CROPS, METRIC_NAMES, constant_depth_baseline, crop_mask, depth_ceiling, depth_metrics,
+                      image_depth_metrics, mean_metrics, mean_pose_ate, pose_ate, pose_scale_ratio, ratio_by_depth_band,
+                      row_oracle_baseline, row_oracle_depth, summary, valid_pairs)
+from .nets import disparity_to_depth_m
 from .per_drive import format_metrics_table
 from .pose_eval import (add_pose_cli_arguments, check_pose_cli_values, evaluate_pose, evaluate_pose_by_drive,
                         pose_line, pose_net_for_cli, read_poses, run_pose_cli)
@@ -155,7 +156,9 @@ def evaluate_drives(depth_net: torch.nn.Module, root, drives: Sequence[str] | No
     when negative) at the ground truth's resolution, as a camera whose principal point sits that much
     lower would see the scene (the image's edge row repeated, the ground truth's uncovered rows empty).
     ``depth_bands`` (depth edges in metres, e.g. ``(0, 8, 15, 25, 40, 80)``): also ``"depth_bands"``, the
-    metric prediction's :func:`vdepth.metrics.ratio_by_depth_band` over every scored pixel of every frame.
+    metric prediction's :func:`vdepth.metrics.ratio_by_depth_band` over every scored pixel of every frame,
+    and ``"depth_ceiling"``, :func:`vdepth.metrics.depth_ceiling` over every pixel of the prediction at the
+    network's resolution (where a depth the network cannot pass shows as a share piled up at its largest).
 
     ``median_scaling``: False = metric depth only (the full method's claim), True = median-scaled
     only (scale-less baselines), ``"both"`` = both side by side. The constant-depth baseline (each
@@ -180,7 +183,7 @@ def evaluate_drives(depth_net: torch.nn.Module, root, drives: Sequence[str] | No
     device, dtype = net_device_dtype(depth_net)
     calibs: dict = {}
     frames_out, examples, skipped = [], [], []
-    band_gt, band_pred = [], []
+    band_gt, band_pred, whole_depths = [], [], []
 
     def flush(batch):
         # resized as uint8, then scaled to [0, 1]: exactly what SnippetDataset feeds the network in training
@@ -200,6 +203,9 @@ def evaluate_drives(depth_net: torch.nn.Module, root, drives: Sequence[str] | No
                 g_valid, p_valid = valid_pairs(gt, depth, min_depth, max_depth, crop)
                 band_gt.append(g_valid)
                 band_pred.append(p_valid)
+                # the whole prediction before resizing: f b / (d W) with the focal length at the network's width
+                focal_net = b["focal"] * d.shape[-1] / gt.shape[1]
+                whole_depths.append(disparity_to_depth_m(d[None].float(), focal_net, b["baseline"]).cpu().numpy())
             if "median_scaled" in modes:
                 rec["median_scaled"] = image_depth_metrics(gt, depth, min_depth, max_depth, crop, True)
             rec["constant_gt_median"] = image_depth_metrics(gt, np.ones_like(gt), min_depth, max_depth, crop, True)
@@ -254,6 +260,7 @@ def evaluate_drives(depth_net: torch.nn.Module, root, drives: Sequence[str] | No
         result["median_ratio"] = summary(f["median_scaled"]["ratio"] for f in frames_out)
     if depth_bands is not None:
         result["depth_bands"] = ratio_by_depth_band(band_gt, band_pred, depth_bands)
+        result["depth_ceiling"] = depth_ceiling(whole_depths)
     if keep_examples:
         result["examples"] = examples
     return result
@@ -309,7 +316,8 @@ def add_cli_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--depth-bands", default=None, metavar="EDGES",
                         help="also print where along the depth range the scale is off: median of LiDAR / predicted depth "
                              "over all scored pixels, per band of LiDAR depth between these comma-separated metres, "
-                             "e.g. 0,8,15,25,40,80 (vdepth.metrics.ratio_by_depth_band)")
+                             "e.g. 0,8,15,25,40,80 (vdepth.metrics.ratio_by_depth_band); and the largest predicted "
+                             "depth with the share of all pixels at it, where a ceiling shows (vdepth.metrics.depth_ceiling)")
     parser.add_argument("--device", default=None, help="torch device (default: cuda if available, else cpu)")
     parser.add_argument("--out", default=None, help="write the results as JSON here")
 
@@ -418,6 +426,10 @@ def run_cli(args: argparse.Namespace) -> int:
         for b in bands["bands"]:
             ratio = "no pixels" if b["median_ratio"] is None else f"{b['median_ratio']:.3f}"
             print(f"  LiDAR {b['lo_m']:g}-{b['hi_m']:g} m: {ratio} ({100 * b['share']:.0f}% of the pixels)")
+        top = result["depth_ceiling"]
+        print(f"largest predicted depth {top['largest_m']:.1f} m over all {top['n_pixels']} pixels at the network's "
+              f"resolution; {100 * top['share_within']:.1f}% of them within {100 * top['within']:g}% of it "
+              f"(a large share: a ceiling the prediction piles up at)")
     if pose_net is not None:
         result.update(run_pose_cli(args, pose_net, net, int(height), int(width)))
     if args.out:

@@ -30,6 +30,7 @@ __all__ = [
     "depth_metrics",
     "valid_pairs",
     "ratio_by_depth_band",
+    "depth_ceiling",
     "mean_metrics",
     "constant_depth_baseline",
     "row_oracle_depth",
@@ -144,6 +145,23 @@ def ratio_by_depth_band(gt_values, pred_values, edges: Sequence[float]) -> dict:
         bands.append({"lo_m": lo, "hi_m": hi, "median_ratio": float(np.median(r[s])) if s.any() else None,
                       "share": float(s.mean())})
     return {"pooled_median_ratio": float(np.median(r)), "n_pixels": int(g.size), "bands": bands}
+
+
+def depth_ceiling(depth_values, within: float = 0.02) -> dict:
+    """The largest predicted depth over every pixel of every image pooled (``depth_values``: a list of
+    arrays in metres, the whole prediction, not only where there is ground truth) and the share of the
+    pixels within ``within`` (a fraction) of it. A large share is a ceiling the prediction piles up at
+    and does not pass: a decoder whose last layer is off everywhere there outputs its head's bias, the
+    untrained disparity, wherever it cannot see (``vdepth.nets.DepthNet``, ``decoder_activation``).
+    Returns ``{"largest_m", "share_within", "within", "n_pixels"}``."""
+    if not 0.0 < within < 1.0:
+        raise ValueError(f"depth_ceiling: within must be a fraction in (0, 1), got {within}")
+    z = np.concatenate([np.asarray(v, dtype=np.float64).ravel() for v in depth_values]) if len(depth_values) else np.zeros(0)
+    if z.size == 0 or not np.isfinite(z).all() or (z <= 0).any():
+        raise ValueError(f"depth_ceiling: expected at least one depth, all finite and > 0 m, got {z.size} values")
+    largest = float(z.max())
+    return {"largest_m": largest, "share_within": float((z >= (1.0 - within) * largest).mean()), "within": float(within),
+            "n_pixels": int(z.size)}
 
 
 def image_depth_metrics(gt, pred, min_depth: float = 1e-3, max_depth: float = 80.0,
