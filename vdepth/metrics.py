@@ -151,8 +151,8 @@ def depth_ceiling(depth_values, within: float = 0.02) -> dict:
     """The largest predicted depth over every pixel of every image pooled (``depth_values``: a list of
     arrays in metres, the whole prediction, not only where there is ground truth) and the share of the
     pixels within ``within`` (a fraction) of it. A large share is a ceiling the prediction piles up at
-    and does not pass: a decoder whose last layer is off everywhere there outputs its head's bias, the
-    untrained disparity, wherever it cannot see (``vdepth.nets.DepthNet``, ``decoder_activation``).
+    and does not pass, e.g. a ReLU decoder's untrained disparity where its last layer is off
+    (``vdepth.nets.DepthNet``, ``decoder_activation``).
     Returns ``{"largest_m", "share_within", "within", "n_pixels"}``."""
     if not 0.0 < within < 1.0:
         raise ValueError(f"depth_ceiling: within must be a fraction in (0, 1), got {within}")
