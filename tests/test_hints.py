@@ -188,3 +188,31 @@ def test_build_datasets_adds_hints_to_training_items_only(tmp_path):
     for off in (["loss.hint_weight=0"], ["loss.hint_weight=1.0", "loss.use_stereo=false"]):
         train, _ = build_datasets(load_config(None, base + off))
         assert "hint_disp" not in train[0]
+
+
+@pytest.mark.parametrize("scale_mode", ["upsample", "downscale"])
+def test_hints_below_the_minimum_disparity_are_dropped_but_exact_ones_kept(scale_mode):
+    """loss.hint_min_px: a hint under that many pixels at the batch's width is no hint at any scale;
+    an exact (pasted occluder) hint is used whatever its disparity."""
+    H, W = 32, 64
+    edge = torch.full((2, 1, H, W), 1.1 / W)          # 1.1 px: at SGBM's range edge
+    far = torch.full((2, 1, H, W), 3.0 / W)           # 3 px: a usable hint
+    cfg = dict(scale_mode=scale_mode, hint_weight=1.0)
+    assert total(*_batch_and_outputs(edge), LossConfig(**cfg))["hint"].item() > 0
+    assert total(*_batch_and_outputs(edge), LossConfig(**cfg, hint_min_px=1.25))["hint"].item() == 0.0
+    kept = total(*_batch_and_outputs(far), LossConfig(**cfg, hint_min_px=1.25))["hint"].item()
+    assert kept > 0 and kept == pytest.approx(total(*_batch_and_outputs(far), LossConfig(**cfg))["hint"].item())
+    # half the image at the edge, half usable: only the usable half is pulled
+    mixed = torch.cat([edge[..., : W // 2], far[..., W // 2:]], dim=-1)
+    batch, depth, pose = _batch_and_outputs(mixed)
+    only_far = far.clone()
+    only_far[..., : W // 2] = 0.0
+    expected = total(*_batch_and_outputs(only_far), LossConfig(**cfg))["hint"].item()
+    assert total(batch, depth, pose, LossConfig(**cfg, hint_min_px=1.25))["hint"].item() == pytest.approx(expected)
+    # exact hints at the edge stay
+    batch, depth, pose = _batch_and_outputs(edge)
+    batch["hint_exact"] = torch.ones_like(edge)
+    with_exact = total(batch, depth, pose, LossConfig(**cfg, hint_min_px=1.25))["hint"].item()
+    assert with_exact > 0 and with_exact == pytest.approx(total(batch, depth, pose, LossConfig(**cfg))["hint"].item())
+    with pytest.raises(ValueError, match="hint_min_px"):
+        LossConfig(hint_min_px=-1.0)

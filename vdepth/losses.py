@@ -279,6 +279,8 @@ class LossConfig:
     scale_mode: str = "upsample"    # "upsample": disparities upsampled to full resolution; "downscale": images and K downscaled
     padding_mode: str = "border"    # grid_sample padding for both warps
     hint_weight: float = 0.0        # depth hints from SGBM on the training pair (Watson et al. 2019; not in the paper), 0: off
+    hint_min_px: float = 0.0        # hints below this disparity in pixels at the training resolution are not used (SGBM's
+                                    # sub-pixel fit piles up at its range's 1 px edge); exact hints always are; 0: every matched hint
     mask_reg_sources: str = "mean"  # L_reg over the S sources: "mean" (library; lambda_e = S x the paper's for the same threshold) or "sum" (eq. 9/11 as written: the paper's lambda_e as it is)
     lr_units: str = "width"         # L_lr's disparity unit: "width" (fractions of image width, monodepth's code, which lambda_c = 0.5 comes from) or "pixels"
     temporal_reduce: str = "sum"    # eq. 7/9 over the sources: "sum" (the paper) or "min": each pixel scored by its best source, x S (monodepth2; not in the paper)
@@ -297,6 +299,8 @@ class LossConfig:
             raise ValueError(f"LossConfig.mask_reg_sources: expected 'mean' or 'sum', got {self.mask_reg_sources!r}")
         if not self.hint_weight >= 0:
             raise ValueError(f"LossConfig.hint_weight: expected a weight >= 0, got {self.hint_weight}")
+        if not self.hint_min_px >= 0:
+            raise ValueError(f"LossConfig.hint_min_px: expected pixels >= 0, got {self.hint_min_px}")
         if not (self.use_temporal or self.use_stereo):
             raise ValueError("LossConfig: at least one of use_temporal and use_stereo must be true")
 
@@ -359,6 +363,11 @@ def total(batch: dict, depth: DepthOutput, pose: PoseMaskOutput | None, cfg: Los
     hint = batch.get("hint_disp") if cfg.use_stereo and cfg.hint_weight > 0 else None
     if hint is not None:
         terms["hint"] = zero
+        if cfg.hint_min_px > 0:  # in pixels of the full-resolution batch, before any scale resizes the hint
+            keep = hint * W >= cfg.hint_min_px
+            if batch.get("hint_exact") is not None:
+                keep = keep | (batch["hint_exact"] > 0)
+            hint = torch.where(keep, hint, torch.zeros_like(hint))
     weighted_smooth = zero
     resized: dict[tuple[str, tuple[int, int]], torch.Tensor] = {}
 
