@@ -429,7 +429,7 @@ def run_cli(args: argparse.Namespace) -> int:
         top = result["depth_ceiling"]
         print(f"largest predicted depth {top['largest_m']:.1f} m over all {top['n_pixels']} pixels at the network's "
               f"resolution; {100 * top['share_within']:.1f}% of them within {100 * top['within']:g}% of it "
-              f"(a large share: a ceiling the prediction piles up at)")
+              f"(a large share would be a ceiling the prediction piles up at)")
     if pose_net is not None:
         result.update(run_pose_cli(args, pose_net, net, int(height), int(width)))
     if args.out:
