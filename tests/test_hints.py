@@ -188,6 +188,12 @@ def test_build_datasets_adds_hints_to_training_items_only(tmp_path):
     for off in (["loss.hint_weight=0"], ["loss.hint_weight=1.0", "loss.use_stereo=false"]):
         train, _ = build_datasets(load_config(None, base + off))
         assert "hint_disp" not in train[0]
+    assert base_ds.hint_upsample == 1
+    train2, _ = build_datasets(load_config(None, base + ["loss.hint_weight=1.0", "data.hint_upsample=2"]))
+    ds2 = train2.dataset if hasattr(train2, "dataset") else train2
+    assert ds2.hint_upsample == 2 and tuple(train2[0]["hint_disp"].shape) == (1, 32, 96)
+    with pytest.raises(ValueError, match="hint_upsample"):
+        load_config(None, base + ["data.hint_upsample=0"])
 
 
 @pytest.mark.parametrize("scale_mode", ["upsample", "downscale"])
@@ -216,3 +222,33 @@ def test_hints_below_the_minimum_disparity_are_dropped_but_exact_ones_kept(scale
     assert with_exact > 0 and with_exact == pytest.approx(total(batch, depth, pose, LossConfig(**cfg))["hint"].item())
     with pytest.raises(ValueError, match="hint_min_px"):
         LossConfig(hint_min_px=-1.0)
+
+
+def _synthetic_pair(H, W):
+    scene = build_drive(seed=0, drive_index=0, n_frames=5)
+    left, right = render_view(scene, 2, 2, H, W), render_view(scene, 2, 3, H, W)
+    to_t = lambda v: torch.from_numpy(np.ascontiguousarray(v.image.transpose(2, 0, 1))).float()  # noqa: E731
+    true_frac = torch.from_numpy(intrinsics_for_size(H, W)[0, 0] * BASELINE_M / left.depth / W).float()
+    return to_t(left), to_t(right), true_frac
+
+
+def test_hint_on_the_pair_upsampled_is_the_finer_match_sampled_back():
+    """stereo_hint(upsample=2): SGBM on the pair resized twice, disparity a fraction of the finer width,
+    every other pixel; on the synthetic world it is closer to the exact disparity than the plain hint."""
+    import cv2
+
+    from vdepth.data.sgbm import sgbm_disparity
+
+    H, W = 64, 192
+    left, right, true_frac = _synthetic_pair(H, W)
+    plain, fine = stereo_hint(left, right), stereo_hint(left, right, upsample=2)
+    assert fine.shape == plain.shape == (1, H, W)
+    to_hwc = lambda t: np.ascontiguousarray(t.numpy().transpose(1, 2, 0))  # noqa: E731
+    big = [cv2.resize(to_hwc(t), (2 * W, 2 * H), interpolation=cv2.INTER_LINEAR) for t in (left, right)]
+    expected = sgbm_disparity(*big, hint_num_disparities(2 * W))[1::2, 1::2] / (2 * W)
+    assert np.allclose(fine[0].numpy(), expected, atol=1e-7)
+    both = (plain[0] > 0) & (fine[0] > 0) & (true_frac > 0)
+    err = lambda h: ((h[0][both] - true_frac[both]).abs() * W).mean().item()  # noqa: E731
+    assert both.float().mean() > 0.5 and err(fine) < err(plain)
+    with pytest.raises(ValueError, match="upsample"):
+        stereo_hint(left, right, upsample=0)

@@ -71,6 +71,7 @@ class DataConfig:
     occluders_max: int = 1           # plates drawn per item, each with occluder_prob (nearer ones pasted over farther ones)
     occluder_plain_prob: float = 0.0  # fraction of the occluders that are plain (untextured, like a van's side; vdepth.data.occluder)
     camera_height_m: float = 1.65    # camera height above the road the occluders stand on (KITTI's, and the synthetic world's)
+    hint_upsample: int = 1           # with loss.hint_weight: SGBM matches the training pair upsampled this many times (vdepth.data.hints)
     cache: bool = True               # keep decoded, resized frames in memory
     on_error: str = "raise"          # "raise" on a bad snippet, or "skip" it (and report how many)
     synthetic_dir: str = ""          # where root="synthetic" writes its world; "" = <out_dir>/synthetic_world
@@ -107,6 +108,8 @@ class DataConfig:
                              f"{self.zoom_prob}, {self.zoom_max}")
         if self.occluders_max < 1:
             raise ValueError(f"data.occluders_max: expected at least 1 plate per item, got {self.occluders_max}")
+        if self.hint_upsample < 1:
+            raise ValueError(f"data.hint_upsample: expected a whole factor >= 1, got {self.hint_upsample}")
         if not 0.0 <= self.occluder_plain_prob <= 1.0:
             raise ValueError(f"data.occluder_plain_prob: expected a probability in [0, 1], got "
                              f"{self.occluder_plain_prob}")

@@ -33,23 +33,38 @@ def hint_num_disparities(width: int) -> int:
     return 16 * max(1, math.ceil(HINT_MAX_DISP_FRAC * int(width) / 16))
 
 
-def stereo_hint(left: torch.Tensor, right: torch.Tensor, block_size: int = 5) -> torch.Tensor:
+def stereo_hint(left: torch.Tensor, right: torch.Tensor, block_size: int = 5, upsample: int = 1) -> torch.Tensor:
     """SGBM disparity of a rectified pair (``3 x H x W`` float in [0, 1]) as ``1 x H x W`` width fractions,
-    0 where there is no match."""
+    0 where there is no match.
+
+    ``upsample`` k > 1: SGBM matches the pair resized (bilinear) to ``kH x kW``, and the map is sampled back
+    at every k-th pixel (the one nearest each pixel's centre; a hole is never blended with a match). SGBM's
+    sub-pixel fit locks onto whole pixels, so a whole pixel of the finer pair is 1/k of one here.
+    """
     if left.ndim != 3 or left.shape[0] != 3 or tuple(left.shape) != tuple(right.shape):
         raise ValueError(f"stereo_hint: expected two 3 x H x W images of one size, got {tuple(left.shape)} and "
                          f"{tuple(right.shape)}")
-    width = left.shape[-1]
+    if int(upsample) != upsample or upsample < 1:
+        raise ValueError(f"stereo_hint: upsample must be a whole factor >= 1, got {upsample}")
+    k = int(upsample)
+    height, width = left.shape[-2:]
     to_hwc = lambda t: np.ascontiguousarray(t.detach().cpu().numpy().transpose(1, 2, 0))  # noqa: E731
-    disp_px = sgbm_disparity(to_hwc(left), to_hwc(right), hint_num_disparities(width), block_size)
-    return torch.from_numpy(disp_px / float(width)).unsqueeze(0)
+    left_hwc, right_hwc = to_hwc(left), to_hwc(right)
+    if k > 1:
+        import cv2
+
+        size = (k * width, k * height)
+        left_hwc, right_hwc = (cv2.resize(im, size, interpolation=cv2.INTER_LINEAR) for im in (left_hwc, right_hwc))
+    disp_px = sgbm_disparity(left_hwc, right_hwc, hint_num_disparities(k * width), block_size)
+    disp_px = disp_px[k // 2::k, k // 2::k]  # pixels of the finer pair: a fraction of k * width
+    return torch.from_numpy(np.ascontiguousarray(disp_px) / float(k * width)).unsqueeze(0)
 
 
-def add_stereo_hint(item: dict) -> dict:
+def add_stereo_hint(item: dict, upsample: int = 1) -> dict:
     """``item`` (with ``tgt`` and ``right``, optionally ``occluder_disp``) plus ``hint_disp`` and
-    ``hint_exact`` (see the module docstring); the input is not modified."""
+    ``hint_exact`` (see the module docstring; ``upsample``: :func:`stereo_hint`'s); the input is not modified."""
     out = dict(item)
-    hint = stereo_hint(item["tgt"], item["right"])
+    hint = stereo_hint(item["tgt"], item["right"], upsample=upsample)
     exact = torch.zeros_like(hint)
     plate = item.get("occluder_disp")
     if plate is not None:

@@ -128,7 +128,8 @@ class SnippetDataset(Dataset):
     def __init__(self, root, height: int, width: int, drives: Iterable[str] | None = None, snippet_length: int = 3,
                  static_frames=None, min_motion: float | None = None, train_fraction: float = 1.0, seed: int = 0,
                  augment: Augment | None = None, cache: bool = True, on_error: str = "raise",
-                 stereo_hints: bool = False, with_gt: bool = True, frame_strides: Sequence[int] = (1,)):
+                 stereo_hints: bool = False, with_gt: bool = True, frame_strides: Sequence[int] = (1,),
+                 hint_upsample: int = 1):
         if on_error not in ("raise", "skip"):
             raise DataError(f"on_error: expected 'raise' or 'skip', got {on_error!r}")
         if snippet_length < 3 or snippet_length % 2 == 0:
@@ -146,6 +147,9 @@ class SnippetDataset(Dataset):
         self.snippet_length = snippet_length
         self.augment = augment
         self.stereo_hints = bool(stereo_hints)
+        if int(hint_upsample) != hint_upsample or hint_upsample < 1:
+            raise DataError(f"hint_upsample: expected a whole factor >= 1, got {hint_upsample}")
+        self.hint_upsample = int(hint_upsample)
         self.cache = cache
         self.on_error = on_error
         self.seed = int(seed)
@@ -377,7 +381,7 @@ class SnippetDataset(Dataset):
             g = torch.Generator().manual_seed(int(state[0]) << 32 | int(state[1]))
             item = self.augment(item, g)
         if self.stereo_hints:
-            item = add_stereo_hint(item)
+            item = add_stereo_hint(item, self.hint_upsample)
         return item
 
 
