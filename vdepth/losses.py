@@ -280,7 +280,7 @@ class LossConfig:
     padding_mode: str = "border"    # grid_sample padding for both warps
     hint_weight: float = 0.0        # depth hints from SGBM on the training pair (Watson et al. 2019; not in the paper), 0: off
     hint_min_px: float = 0.0        # hints below this disparity in pixels at the training resolution are not used (SGBM's
-                                    # sub-pixel fit piles up at its range's 1 px edge); exact hints always are; 0: every matched hint
+                                    # sub-pixel fit locks onto whole pixels: the far field piles up at 1 px); exact hints always are; 0: all
     mask_reg_sources: str = "mean"  # L_reg over the S sources: "mean" (library; lambda_e = S x the paper's for the same threshold) or "sum" (eq. 9/11 as written: the paper's lambda_e as it is)
     lr_units: str = "width"         # L_lr's disparity unit: "width" (fractions of image width, monodepth's code, which lambda_c = 0.5 comes from) or "pixels"
     temporal_reduce: str = "sum"    # eq. 7/9 over the sources: "sum" (the paper) or "min": each pixel scored by its best source, x S (monodepth2; not in the paper)
