@@ -22,13 +22,20 @@ def test_search_range_is_a_multiple_of_16_covering_the_fraction():
         assert n % 16 == 0 and 0.15 * w <= n < 0.15 * w + 16
 
 
-def test_hint_matches_the_synthetic_worlds_exact_disparity():
-    H, W = 96, 320
+def _synthetic_pair(H, W):
+    """A synthetic stereo pair (``3 x H x W`` tensors) and its exact left disparity as width fractions."""
     scene = build_drive(seed=0, drive_index=0, n_frames=5)
     left, right = render_view(scene, 2, 2, H, W), render_view(scene, 2, 3, H, W)
     to_t = lambda v: torch.from_numpy(np.ascontiguousarray(v.image.transpose(2, 0, 1))).float()  # noqa: E731
-    hint_px = stereo_hint(to_t(left), to_t(right))[0].numpy() * W
-    true_px = intrinsics_for_size(H, W)[0, 0] * BASELINE_M / left.depth
+    true_frac = torch.from_numpy(intrinsics_for_size(H, W)[0, 0] * BASELINE_M / left.depth / W).float()
+    return to_t(left), to_t(right), true_frac
+
+
+def test_hint_matches_the_synthetic_worlds_exact_disparity():
+    H, W = 96, 320
+    left, right, true_frac = _synthetic_pair(H, W)
+    hint_px = stereo_hint(left, right)[0].numpy() * W
+    true_px = true_frac.numpy() * W
     valid = hint_px > 0
     assert valid[:, hint_num_disparities(W):].mean() > 0.5
     assert not valid[:, :hint_num_disparities(W)].any()  # the band the right camera cannot match over the range
@@ -222,14 +229,6 @@ def test_hints_below_the_minimum_disparity_are_dropped_but_exact_ones_kept(scale
     assert with_exact > 0 and with_exact == pytest.approx(total(batch, depth, pose, LossConfig(**cfg))["hint"].item())
     with pytest.raises(ValueError, match="hint_min_px"):
         LossConfig(hint_min_px=-1.0)
-
-
-def _synthetic_pair(H, W):
-    scene = build_drive(seed=0, drive_index=0, n_frames=5)
-    left, right = render_view(scene, 2, 2, H, W), render_view(scene, 2, 3, H, W)
-    to_t = lambda v: torch.from_numpy(np.ascontiguousarray(v.image.transpose(2, 0, 1))).float()  # noqa: E731
-    true_frac = torch.from_numpy(intrinsics_for_size(H, W)[0, 0] * BASELINE_M / left.depth / W).float()
-    return to_t(left), to_t(right), true_frac
 
 
 def test_hint_on_the_pair_upsampled_is_the_finer_match_sampled_back():

@@ -147,9 +147,7 @@ class SnippetDataset(Dataset):
         self.snippet_length = snippet_length
         self.augment = augment
         self.stereo_hints = bool(stereo_hints)
-        if int(hint_upsample) != hint_upsample or hint_upsample < 1:
-            raise DataError(f"hint_upsample: expected a whole factor >= 1, got {hint_upsample}")
-        self.hint_upsample = int(hint_upsample)
+        self.hint_upsample = hint_upsample  # checked by vdepth.data.hints.stereo_hint (and data.hint_upsample by the config)
         self.cache = cache
         self.on_error = on_error
         self.seed = int(seed)
