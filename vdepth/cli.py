@@ -1,4 +1,4 @@
-"""The ``vdepth`` command: ``vdepth prepare | train | evaluate | predict | export | ablate | crossval | demo``.
+"""The ``vdepth`` command: ``vdepth prepare | train | evaluate | adapt | predict | export | ablate | crossval | demo``.
 
 Each sub-command lives in the module that owns the work; that module exposes
 ``add_cli_arguments(parser)`` and ``run_cli(args) -> int``. This file only dispatches, and imports
@@ -23,6 +23,7 @@ COMMANDS = {
     "prepare": ("vdepth.data.prepare", "prepare data: resize KITTI drives into snippets, export LiDAR ground truth, write the synthetic world"),
     "train": ("vdepth.train", "train depth + pose networks from a TOML config"),
     "evaluate": ("vdepth.evaluate", "evaluate a checkpoint against LiDAR or exact ground truth"),
+    "adapt": ("vdepth.adapt", "adapt checkpoints on a drive's own left video before predicting it (test-time, beyond the paper)"),
     "predict": ("vdepth.predict", "image, folder or video -> disparity images and metric depth"),
     "export": ("vdepth.export", "a checkpoint's depth network -> ONNX (for predict --backend onnxruntime)"),
     "ablate": ("vdepth.ablate", "train and evaluate the ablations with one budget and seed"),

@@ -339,7 +339,7 @@ def total(batch: dict, depth: DepthOutput, pose: PoseMaskOutput | None, cfg: Los
     """Eq. 11, ``L_final = L_syth + sum lambda_s L_smooth + lambda_e sum L_reg``, summed over 4 scales.
 
     ``batch`` holds ``tgt`` (left t), ``srcs`` (``B x S x 3 x H x W``, left t-1, t+1), ``right``
-    (right t), ``K`` (``B x 3 x 3`` at H x W) and ``baseline`` (``B``, metres), optionally
+    (right t; only when ``cfg.use_stereo``), ``K`` (``B x 3 x 3`` at H x W) and ``baseline`` (``B``, metres), optionally
     ``temporal_weight`` (``B x 1 x H x W``, multiplies eq. 7/9 per pixel: 0 on pasted occluders,
     ``vdepth.data.occluder``) and ``hint_disp``, ``hint_exact`` (``B x 1 x H x W``, ``vdepth.data.hints``:
     :func:`hint_loss`, weighted by ``cfg.hint_weight``). Disparity consensus: the
@@ -353,7 +353,10 @@ def total(batch: dict, depth: DepthOutput, pose: PoseMaskOutput | None, cfg: Los
     (:func:`vdepth.warp.inverse_warp_sources`), and each resized image is made once per call. The
     result equals the term-by-term composition up to round-off (``tests/test_losses.py``).
     """
-    tgt, right, K = batch["tgt"], batch["right"], batch["K"]
+    tgt, right, K = batch["tgt"], batch.get("right"), batch["K"]
+    if cfg.use_stereo and right is None:
+        raise ValueError("total: use_stereo needs the right image (batch['right']); a drive of left frames "
+                         "alone trains with use_stereo = False")
     srcs = batch["srcs"]
     baseline = batch["baseline"].reshape(-1)
     temporal_weight = batch.get("temporal_weight")
@@ -394,7 +397,8 @@ def total(batch: dict, depth: DepthOutput, pose: PoseMaskOutput | None, cfg: Los
         else:
             h, w = dl.shape[-2:]
             K_r = scale_intrinsics(K, w / W, h / H)
-        img_l, img_r = image_at("tgt", (h, w)), image_at("right", (h, w))
+        img_l = image_at("tgt", (h, w))
+        img_r = image_at("right", (h, w)) if cfg.use_stereo else None
         dl_px, dr_px = dl * w, dr * w
         if cfg.use_stereo:
             err_l, err_r, l_lr = _stereo_terms(img_l, img_r, dl_px, dr_px, cfg.ssim_weight, cfg.padding_mode)

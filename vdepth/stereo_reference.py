@@ -18,7 +18,8 @@ from .errors import DataError, InputError
 
 from .data.sgbm import sgbm_depth, sgbm_disparity  # re-exported: the matcher lives in the data layer
 
-__all__ = ["sgbm_disparity", "sgbm_depth", "depth_against_sgbm", "drive_against_sgbm", "run_against_sgbm"]
+__all__ = ["sgbm_disparity", "sgbm_depth", "depth_against_sgbm", "drive_against_sgbm", "run_against_sgbm",
+           "parse_frame_range"]
 
 
 def depth_against_sgbm(depth_net, images_left: Sequence[np.ndarray], images_right: Sequence[np.ndarray],
@@ -72,7 +73,8 @@ def drive_against_sgbm(depth_net, drive, frames: Sequence[str], height: int, wid
     return {"frames": [frames[0], frames[-1]], **result}
 
 
-def _frame_range(text: str | None) -> tuple[int, int] | None:
+def parse_frame_range(text: str | None) -> tuple[int, int] | None:
+    """``"92-107"`` -> ``(92, 107)`` (a ``--frames`` argument, inclusive); None -> None."""
     if text is None:
         return None
     parts = text.split("-")
@@ -90,7 +92,7 @@ def run_against_sgbm(args, net, height: int, width: int) -> dict:
             or (args.min_depth, args.max_depth) != (1e-3, 80.0):
         raise InputError("--reference sgbm: scored with the Garg crop in [1e-3, 80] m, metric and median-scaled; "
                          "--split, --pose, --median-scaling, --metric-only, --crop and the depth range do not apply")
-    span = _frame_range(args.frames)
+    span = parse_frame_range(args.frames)
     drives = find_drives(args.data)
     by_name = {d.name: d for d in drives}
     names = args.drives or [d.name for d in drives if d.has_right]

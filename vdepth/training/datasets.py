@@ -27,30 +27,40 @@ from ..errors import DataError
 from ..config import Config, ConfigError, expand_path
 from .distributed import barrier, rank
 
-__all__ = ["build_datasets", "build_holdout_dataset", "training_root", "mixed_drive_names", "holdout_frames_by_drive",
+__all__ = ["LeftOnlySnippets", "build_datasets", "build_holdout_dataset", "training_root", "mixed_drive_names", "holdout_frames_by_drive",
            "snippet_info", "set_epoch", "EpochIndexed", "EpochSampler", "Loaders", "make_loaders", "ignore_sigint"]
 
 
-class _LeftOnlySnippets(Dataset):
-    """Validation snippets of drives without a right camera (e.g. the LiDAR clip ``sfnd``).
+class LeftOnlySnippets(Dataset):
+    """Snippets of left frames alone: validation on drives without a right camera (e.g. the LiDAR clip
+    ``sfnd``) and the test-time adaptation of :mod:`vdepth.adapt` on any drive.
 
     Items have the SnippetDataset keys except ``right``: ``tgt``, ``srcs``, ``K``, ``baseline``,
-    ``focal`` and ``gt_depth`` (1 x H0 x W0, zeros where the frame has no ground truth).
+    ``focal`` and, with ``with_gt``, ``gt_depth`` (1 x H0 x W0, zeros where the frame has no ground truth).
+    ``frame_strides``: the frame steps of the snippets (SnippetDataset's); ``frames``: ``(first, last)``
+    frame numbers, inclusive, that every frame of a snippet lies within (None: the whole drive).
     """
 
-    def __init__(self, root: str, height: int, width: int, drives: list[str], snippet_length: int = 3):
+    def __init__(self, root: str, height: int, width: int, drives: list[str], snippet_length: int = 3,
+                 frame_strides=(1,), frames: tuple[int, int] | None = None, with_gt: bool = True):
         from ..data.kitti import find_drives, get_drive, read_calib
         from ..data.snippets import snippets_of_drive
 
         all_drives = find_drives(root)
         self.root, self.height, self.width = root, int(height), int(width)
+        self.with_gt = bool(with_gt)
         self.drives = [get_drive(all_drives, n) for n in drives]
         self.calibs = {d.date: read_calib(Path(root) / d.date) for d in self.drives}
-        self.snippets = [(d, ids) for d in self.drives for ids in snippets_of_drive(d, snippet_length)]
+        inside = (lambda ids: True) if frames is None else \
+            (lambda ids: all(frames[0] <= int(i) <= frames[1] for i in ids))
+        self.snippets = [(d, ids) for k in frame_strides for d in self.drives
+                         for ids in snippets_of_drive(d, snippet_length, k) if inside(ids)]
         self._frames: dict[str, torch.Tensor] = {}  # resized frames (uint8), read once
         self._gt: dict[str, torch.Tensor] = {}
         if not self.snippets:
-            raise DataError(f"{root}: drives {drives} hold no snippet of {snippet_length} frames")
+            span = "" if frames is None else f" within frames {frames[0]}-{frames[1]}"
+            raise DataError(f"{root}: drives {drives} hold no snippet of {snippet_length} frames{span} "
+                            f"(frame steps {list(frame_strides)})")
 
     def __len__(self) -> int:
         return len(self.snippets)
@@ -76,14 +86,16 @@ class _LeftOnlySnippets(Dataset):
             imgs.append(self._frames[path].float() / 255)
         mid = len(ids) // 2
         K = scale_intrinsics(torch.from_numpy(calib.K_02), self.width / W0, self.height / H0).float()
-        key = f"{d.rel}/{ids[mid]}"
-        if key not in self._gt:
-            gt = load_gt_depth(d, ids[mid], calib, cam=2)
-            gt = np.zeros((H0, W0), np.float32) if gt is None else gt
-            self._gt[key] = torch.from_numpy(np.ascontiguousarray(gt, dtype=np.float32)).unsqueeze(0)
-        return {"tgt": imgs[mid], "srcs": torch.stack(imgs[:mid] + imgs[mid + 1:]), "K": K,
-                "baseline": torch.tensor(calib.baseline_m, dtype=torch.float32), "focal": K[0, 0].clone(),
-                "gt_depth": self._gt[key].clone()}
+        item = {"tgt": imgs[mid], "srcs": torch.stack(imgs[:mid] + imgs[mid + 1:]), "K": K,
+                "baseline": torch.tensor(calib.baseline_m, dtype=torch.float32), "focal": K[0, 0].clone()}
+        if self.with_gt:
+            key = f"{d.rel}/{ids[mid]}"
+            if key not in self._gt:
+                gt = load_gt_depth(d, ids[mid], calib, cam=2)
+                gt = np.zeros((H0, W0), np.float32) if gt is None else gt
+                self._gt[key] = torch.from_numpy(np.ascontiguousarray(gt, dtype=np.float32)).unsqueeze(0)
+            item["gt_depth"] = self._gt[key].clone()
+        return item
 
 
 def _split_targets(path: str, where: str) -> tuple[list[str], set[tuple[str, str]]]:
@@ -266,7 +278,7 @@ def build_datasets(cfg: Config, train_gt: bool = False) -> tuple[Dataset, Datase
         if stereo:
             parts.append(SnippetDataset(root, drives=stereo, seed=cfg.runtime.seed, augment=None, **common))
         if mono:
-            parts.append(_LeftOnlySnippets(root, d.height, d.width, mono, d.snippet_length))
+            parts.append(LeftOnlySnippets(root, d.height, d.width, mono, d.snippet_length))
         if len(parts) > 1:
             raise ConfigError(f"data.val_drives: mixes drives with a right camera ({stereo}) and without ({mono}); "
                               f"validate on one kind at a time")

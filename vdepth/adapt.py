@@ -1,0 +1,178 @@
+"""``vdepth adapt``: test-time adaptation of trained networks on a drive's own video (beyond the paper).
+
+Before a drive is predicted, each network of a checkpoint (depth and pose/mask) is trained further on that
+drive's left frames alone: the temporal half of eq. 11 (eq. 4-9 with the explainability mask and its
+regulariser, eq. 10 smoothness; ``loss.use_stereo = false``, so no right image, no hints, no L_lr) with
+the checkpoint's own weights and frame steps, Adam, no augmentation, no weight average. It reads the
+drive's images, never its depth: the adapted networks' scores are a protocol of their own (the network
+has seen the test video), reported beside the networks' own, never instead of them. Struct2depth (Casser
+et al., AAAI 2019) calls this online refinement.
+
+The scale: the temporal loss alone fixes none (depth and translation may grow together), so the adapted
+depth keeps the metres the stereo training gave only as far as the few steps leave it; the metric
+scores measure that drift.
+
+Writes one checkpoint per input (``<out>/adapted_<i>.pt``, atomically), each with its config, both
+networks and an ``"adapted"`` record (source checkpoint, drive, frames, steps, learning rate, batch,
+seed, the loss of the first and last steps): a rerun skips the members already written, so an
+interrupted job resumes. ``vdepth evaluate --checkpoint <out>/adapted_*.pt`` scores them.
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import random
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from .checkpoint import atomic_save, checkpoint_paths, inference_state, load_checkpoint, load_weights
+from .config import config_from_dict
+from .errors import CheckpointError, InputError, OutputError, writable_folder
+from .models import build_models
+
+__all__ = ["AdaptSettings", "adapt_checkpoint", "adapt_checkpoints", "add_cli_arguments", "run_cli"]
+
+
+@dataclasses.dataclass(frozen=True)
+class AdaptSettings:
+    """How a network adapts to a drive (the values of the rule in docs/results.md)."""
+
+    steps: int = 100           # optimiser steps
+    lr: float = 1e-4           # Adam's learning rate (a tenth of the KITTI preset's training)
+    batch_size: int = 4        # snippets per step
+    seed: int = 0              # the order of the snippets
+
+    def __post_init__(self):
+        if int(self.steps) < 1:
+            raise InputError(f"adapt steps: expected a positive number of steps, got {self.steps}")
+        if not float(self.lr) > 0:
+            raise InputError(f"adapt lr: expected a learning rate > 0, got {self.lr}")
+        if int(self.batch_size) < 1:
+            raise InputError(f"adapt batch size: expected at least one snippet per step, got {self.batch_size}")
+
+
+def _snippets(root, drive: str, frames, cfg):
+    from .training.datasets import LeftOnlySnippets
+
+    return LeftOnlySnippets(str(root), cfg.data.height, cfg.data.width, [drive], cfg.data.snippet_length,
+                            frame_strides=cfg.data.frame_strides, frames=frames, with_gt=False)
+
+
+def adapt_checkpoint(path, root, drive: str, frames: tuple[int, int] | None = None,
+                     settings: AdaptSettings = AdaptSettings(), log=None) -> dict:
+    """The checkpoint at ``path`` adapted to ``drive``'s left frames (``frames``: first and last frame
+    numbers, inclusive; None: all), as a checkpoint dict :func:`vdepth.checkpoint.load_depth_net` reads.
+    Starts from the weights evaluation uses (the weight average when the run kept one)."""
+    from .data.snippets import collate_snippets
+    from .losses import total
+    from .training.step import forward_nets
+
+    ckpt = load_checkpoint(path)
+    cfg = config_from_dict(ckpt["config"], source=f"{path} (config)")
+    if inference_state(ckpt, "pose_net") is None:
+        raise CheckpointError(f"{path}: holds no pose network; adapting on a drive's video needs one "
+                              f"(a run with loss.use_temporal = true)")
+    loss_cfg = dataclasses.replace(cfg.loss, use_stereo=False, use_temporal=True, hint_weight=0.0)
+    depth_net, pose_net = build_models(cfg)
+    load_weights(depth_net, inference_state(ckpt, "depth_net"), path)
+    load_weights(pose_net, inference_state(ckpt, "pose_net"), path, "pose_net")
+    data = _snippets(root, drive, frames, cfg)
+
+    torch.manual_seed(settings.seed)
+    random.seed(settings.seed)
+    order_rng = np.random.default_rng(settings.seed)
+    params = list(depth_net.parameters()) + list(pose_net.parameters())
+    optimizer = torch.optim.Adam(params, lr=float(settings.lr))
+    depth_net.train()
+    pose_net.train()
+    order: list[int] = []
+    losses: list[float] = []
+    for step in range(int(settings.steps)):
+        if len(order) < settings.batch_size:  # one pass over the snippets in a new order, then the next
+            order += order_rng.permutation(len(data)).tolist()
+        batch = collate_snippets([data[i] for i in order[:settings.batch_size]])
+        del order[:settings.batch_size]
+        depth, pose = forward_nets(depth_net, pose_net, batch)
+        loss = total(batch, depth, pose, loss_cfg)["total"]
+        if not torch.isfinite(loss):
+            raise FloatingPointError(f"{path}: the adaptation loss on {drive} became {loss.item()} at step {step}")
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        optimizer.step()
+        losses.append(float(loss.detach()))
+        if log is not None and (step + 1) % 25 == 0:
+            log(f"{Path(path).name}: step {step + 1}/{settings.steps}, loss {np.mean(losses[-25:]):.4f}")
+    depth_net.eval()
+    pose_net.eval()
+    first = float(np.mean(losses[: min(10, len(losses))]))
+    last = float(np.mean(losses[-min(10, len(losses)):]))
+    return {"config": ckpt["config"], "depth_net": depth_net.state_dict(), "pose_net": pose_net.state_dict(),
+            "adapted": {"from": str(path), "drive": drive, "frames": None if frames is None else list(frames),
+                        "snippets": len(data), **dataclasses.asdict(settings),
+                        "loss_first_10_steps": first, "loss_last_10_steps": last}}
+
+
+def adapt_checkpoints(paths, root, drive: str, out, frames: tuple[int, int] | None = None,
+                      settings: AdaptSettings = AdaptSettings(), log=None) -> list[Path]:
+    """Each checkpoint of ``paths`` adapted to ``drive`` (:func:`adapt_checkpoint`) and written to
+    ``out/adapted_<i>.pt``; one already there for the same source, drive, frames and settings is kept
+    (a rerun resumes). Returns the written paths, in the order of ``paths``."""
+    reason = writable_folder(out, "--out")
+    if reason:
+        raise OutputError(reason)
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    written = []
+    for i, path in enumerate(checkpoint_paths(paths)):
+        target = out / f"adapted_{i}.pt"
+        want = {"from": str(path), "drive": drive, "frames": None if frames is None else list(frames),
+                **dataclasses.asdict(settings)}
+        if target.is_file():
+            have = load_checkpoint(target).get("adapted", {})
+            if all(have.get(k) == v for k, v in want.items()):
+                if log is not None:
+                    log(f"{target}: already adapted, kept")
+                written.append(target)
+                continue
+        t0 = time.time()
+        ckpt = adapt_checkpoint(path, root, drive, frames, settings, log)
+        ckpt["adapted"]["seconds"] = round(time.time() - t0, 1)
+        atomic_save(ckpt, target)
+        if log is not None:
+            rec = ckpt["adapted"]
+            log(f"{target}: {rec['snippets']} snippets, loss {rec['loss_first_10_steps']:.4f} -> "
+                f"{rec['loss_last_10_steps']:.4f}, {rec['seconds']} s")
+        written.append(target)
+    return written
+
+
+def add_cli_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--checkpoint", nargs="+", required=True, metavar="PT",
+                        help="checkpoint(s) to adapt (an ensemble's members: each adapts alone)")
+    parser.add_argument("--data", required=True, help="KITTI-layout root holding the drive")
+    parser.add_argument("--drive", required=True, help="the drive whose left frames the networks adapt on")
+    parser.add_argument("--frames", default=None, metavar="FIRST-LAST",
+                        help="only snippets within these frame numbers, inclusive (default: the whole drive)")
+    parser.add_argument("--steps", type=int, default=AdaptSettings.steps, help="optimiser steps (default %(default)s)")
+    parser.add_argument("--lr", type=float, default=AdaptSettings.lr, help="Adam's learning rate (default %(default)s)")
+    parser.add_argument("--batch-size", type=int, default=AdaptSettings.batch_size,
+                        help="snippets per step (default %(default)s)")
+    parser.add_argument("--seed", type=int, default=AdaptSettings.seed, help="seed of the snippet order (default %(default)s)")
+    parser.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's)")
+    parser.add_argument("--out", required=True, help="folder for adapted_<i>.pt (a rerun resumes)")
+
+
+def run_cli(args: argparse.Namespace) -> int:
+    from .stereo_reference import parse_frame_range
+
+    if args.threads is not None:
+        torch.set_num_threads(max(1, int(args.threads)))
+    settings = AdaptSettings(args.steps, args.lr, args.batch_size, args.seed)
+    written = adapt_checkpoints(args.checkpoint, args.data, args.drive, args.out, parse_frame_range(args.frames),
+                                settings, log=lambda m: print(f"[vdepth adapt] {m}", flush=True))
+    print(json.dumps({"adapted": [str(p) for p in written]}))
+    return 0
