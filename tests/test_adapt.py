@@ -141,3 +141,22 @@ def test_cli_adapts_and_prints_the_paths(trained, tmp_path, capsys):
     rc = cli.main(["adapt", "--checkpoint", str(ckpt_path), "--data", str(world), "--drive", DRIVE,
                    "--frames", "4-1", "--out", str(tmp_path / "d")])
     assert rc == 2 and "FIRST <= LAST" in capsys.readouterr().err
+
+
+def test_max_passes_caps_the_steps_and_sees_each_snippet_once(trained, monkeypatch):
+    settings = adapt.AdaptSettings(steps=100, batch_size=4, max_passes=1)
+    assert [settings.steps_for(n) for n in (24, 141, 222, 312, 1000)] == [6, 36, 56, 78, 100]
+    assert adapt.AdaptSettings(steps=100, batch_size=4).steps_for(24) == 100
+    with pytest.raises(InputError, match="max passes"):
+        adapt.AdaptSettings(max_passes=0)
+    world, ckpt_path = trained
+    from vdepth.data import snippets as snippets_module
+
+    seen = []  # the snippets each step draws
+    real_collate = snippets_module.collate_snippets
+    monkeypatch.setattr(snippets_module, "collate_snippets", lambda items: seen.append(len(items)) or real_collate(items))
+    # 6 snippets, batch 4, one pass: a step of 4, then one of the 2 left
+    out = adapt.adapt_checkpoint(ckpt_path, world, DRIVE, settings=adapt.AdaptSettings(steps=100, lr=1e-5, batch_size=4,
+                                                                                          max_passes=1))
+    assert seen == [4, 2]
+    assert out["adapted"]["steps_taken"] == 2 and out["adapted"]["snippets_seen"] == 6

@@ -22,6 +22,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import math
 import random
 import time
 from pathlib import Path
@@ -45,6 +46,13 @@ class AdaptSettings:
     lr: float = 1e-4           # Adam's learning rate (a tenth of the KITTI preset's training)
     batch_size: int = 4        # snippets per step
     seed: int = 0              # the order of the snippets
+    max_passes: float | None = None  # at most this many passes over the drive's snippets (1: each seen once); None: steps alone
+
+    def steps_for(self, n_snippets: int) -> int:
+        """The steps taken on a drive of ``n_snippets``: ``steps``, or fewer when ``max_passes`` caps them."""
+        if self.max_passes is None:
+            return int(self.steps)
+        return max(1, min(int(self.steps), math.ceil(float(self.max_passes) * n_snippets / int(self.batch_size))))
 
     def __post_init__(self):
         if int(self.steps) < 1:
@@ -53,6 +61,8 @@ class AdaptSettings:
             raise InputError(f"adapt lr: expected a learning rate > 0, got {self.lr}")
         if int(self.batch_size) < 1:
             raise InputError(f"adapt batch size: expected at least one snippet per step, got {self.batch_size}")
+        if self.max_passes is not None and not float(self.max_passes) > 0:
+            raise InputError(f"adapt max passes: expected a number of passes > 0, got {self.max_passes}")
 
 
 def _snippets(root, drive: str, frames, cfg):
@@ -91,11 +101,20 @@ def adapt_checkpoint(path, root, drive: str, frames: tuple[int, int] | None = No
     pose_net.train()
     order: list[int] = []
     losses: list[float] = []
-    for step in range(int(settings.steps)):
-        if len(order) < settings.batch_size:  # one pass over the snippets in a new order, then the next
+    n_steps = settings.steps_for(len(data))
+    # the snippets one pass after another, each pass in a new order; under max_passes the last step takes
+    # only what the cap leaves (a pass of 141 snippets: 35 steps of 4, then one of 1)
+    items_left = n_steps * settings.batch_size if settings.max_passes is None else \
+        min(n_steps * settings.batch_size, math.ceil(float(settings.max_passes) * len(data)))
+    seen = 0
+    for step in range(n_steps):
+        if len(order) < settings.batch_size:
             order += order_rng.permutation(len(data)).tolist()
-        batch = collate_snippets([data[i] for i in order[:settings.batch_size]])
-        del order[:settings.batch_size]
+        take = min(settings.batch_size, items_left)
+        batch = collate_snippets([data[i] for i in order[:take]])
+        del order[:take]
+        items_left -= take
+        seen += take
         depth, pose = forward_nets(depth_net, pose_net, batch)
         loss = total(batch, depth, pose, loss_cfg)["total"]
         if not torch.isfinite(loss):
@@ -105,14 +124,14 @@ def adapt_checkpoint(path, root, drive: str, frames: tuple[int, int] | None = No
         optimizer.step()
         losses.append(float(loss.detach()))
         if log is not None and (step + 1) % 25 == 0:
-            log(f"{Path(path).name}: step {step + 1}/{settings.steps}, loss {np.mean(losses[-25:]):.4f}")
+            log(f"{Path(path).name}: step {step + 1}/{n_steps}, loss {np.mean(losses[-25:]):.4f}")
     depth_net.eval()
     pose_net.eval()
     first = float(np.mean(losses[: min(10, len(losses))]))
     last = float(np.mean(losses[-min(10, len(losses)):]))
     return {"config": ckpt["config"], "depth_net": depth_net.state_dict(), "pose_net": pose_net.state_dict(),
             "adapted": {"from": str(path), "drive": drive, "frames": None if frames is None else list(frames),
-                        "snippets": len(data), **dataclasses.asdict(settings),
+                        "snippets": len(data), "steps_taken": n_steps, "snippets_seen": seen, **dataclasses.asdict(settings),
                         "loss_first_10_steps": first, "loss_last_10_steps": last}}
 
 
@@ -144,7 +163,7 @@ def adapt_checkpoints(paths, root, drive: str, out, frames: tuple[int, int] | No
         atomic_save(ckpt, target)
         if log is not None:
             rec = ckpt["adapted"]
-            log(f"{target}: {rec['snippets']} snippets, loss {rec['loss_first_10_steps']:.4f} -> "
+            log(f"{target}: {rec['snippets']} snippets, {rec['steps_taken']} steps, loss {rec['loss_first_10_steps']:.4f} -> "
                 f"{rec['loss_last_10_steps']:.4f}, {rec['seconds']} s")
         written.append(target)
     return written
@@ -161,6 +180,8 @@ def add_cli_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--lr", type=float, default=AdaptSettings.lr, help="Adam's learning rate (default %(default)s)")
     parser.add_argument("--batch-size", type=int, default=AdaptSettings.batch_size,
                         help="snippets per step (default %(default)s)")
+    parser.add_argument("--max-passes", type=float, default=None, metavar="P",
+                        help="at most P passes over the drive's snippets (1: each seen once; default: --steps alone)")
     parser.add_argument("--seed", type=int, default=AdaptSettings.seed, help="seed of the snippet order (default %(default)s)")
     parser.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's)")
     parser.add_argument("--out", required=True, help="folder for adapted_<i>.pt (a rerun resumes)")
@@ -171,7 +192,7 @@ def run_cli(args: argparse.Namespace) -> int:
 
     if args.threads is not None:
         torch.set_num_threads(max(1, int(args.threads)))
-    settings = AdaptSettings(args.steps, args.lr, args.batch_size, args.seed)
+    settings = AdaptSettings(args.steps, args.lr, args.batch_size, args.seed, args.max_passes)
     written = adapt_checkpoints(args.checkpoint, args.data, args.drive, args.out, parse_frame_range(args.frames),
                                 settings, log=lambda m: print(f"[vdepth adapt] {m}", flush=True))
     print(json.dumps({"adapted": [str(p) for p in written]}))
