@@ -160,3 +160,36 @@ def test_max_passes_caps_the_steps_and_sees_each_snippet_once(trained, monkeypat
                                                                                           max_passes=1))
     assert seen == [4, 2]
     assert out["adapted"]["steps_taken"] == 2 and out["adapted"]["snippets_seen"] == 6
+
+
+def _batchnorm_buffers(state: dict) -> dict:
+    return {k: v for k, v in state.items() if k.endswith(("running_mean", "running_var", "num_batches_tracked"))}
+
+
+def test_keep_bn_stats_leaves_the_running_statistics(trained):
+    world, ckpt_path = trained
+    source = _batchnorm_buffers(load_checkpoint(ckpt_path)["depth_net_ema"])
+    assert source
+    kept = adapt.adapt_checkpoint(ckpt_path, world, DRIVE, settings=adapt.AdaptSettings(steps=3, batch_size=2,
+                                                                                           keep_bn_stats=True))
+    moved = adapt.adapt_checkpoint(ckpt_path, world, DRIVE, settings=adapt.AdaptSettings(steps=3, batch_size=2))
+    assert all(torch.equal(v, _batchnorm_buffers(kept["depth_net"])[k]) for k, v in source.items())
+    assert not all(torch.equal(v, _batchnorm_buffers(moved["depth_net"])[k]) for k, v in source.items())
+    weights = [k for k in kept["depth_net"] if k.endswith(".weight")]
+    assert any(not torch.equal(kept["depth_net"][k], load_checkpoint(ckpt_path)["depth_net_ema"][k]) for k in weights)
+
+
+def test_keep_scale_puts_the_median_depth_back_onto_the_unadapted_networks(trained, tmp_path):
+    world, ckpt_path = trained
+    settings = adapt.AdaptSettings(steps=20, lr=1e-3, batch_size=2, keep_scale=True)
+    [out] = adapt.adapt_checkpoints([ckpt_path], world, DRIVE, tmp_path / "s", settings=settings)
+    rec = load_checkpoint(out)["adapted"]
+    assert rec["depth_scale"] != pytest.approx(1.0, abs=1e-4)  # the 20 steps moved the scale; the factor undoes it
+    source_net, source_cfg = load_depth_net(ckpt_path)
+    adapted_net, adapted_cfg = load_depth_net(out)
+    assert adapted_cfg.model.max_disp == pytest.approx(source_cfg.model.max_disp / rec["depth_scale"])
+    data = LeftOnlySnippets(str(world), 64, 128, [DRIVE], frame_strides=source_cfg.data.frame_strides, with_gt=False)
+    assert adapt.depth_scale_kept(source_net, adapted_net, data) == pytest.approx(1.0, abs=1e-5)
+    unscaled = adapt.adapt_checkpoint(ckpt_path, world, DRIVE, settings=dataclasses.replace(settings, keep_scale=False))
+    assert unscaled["adapted"]["depth_scale"] == 1.0
+    assert unscaled["config"]["model"]["max_disp"] == source_cfg.model.max_disp

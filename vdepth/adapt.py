@@ -9,17 +9,22 @@ has seen the test video), reported beside the networks' own, never instead of th
 et al., AAAI 2019) calls this online refinement.
 
 The scale: the temporal loss alone fixes none (depth and translation may grow together), so the adapted
-depth keeps the metres the stereo training gave only as far as the few steps leave it; the metric
-scores measure that drift.
+depth keeps the metres the stereo training gave only as far as the steps leave it. ``keep_scale`` puts
+them back: the adapted depth times the factor that makes its median over the drive's frames the unadapted
+network's (:func:`depth_scale_kept`; images only), written into the checkpoint as ``model.max_disp``
+(disparity is ``max_disp * sigmoid(x)``), so every reader of the checkpoint sees the rescaled depth.
+``keep_bn_stats`` normalises with the trained batch-norm statistics instead of those of the drive's
+small batches, and leaves them. ``max_passes`` caps the steps at that many passes over the drive's snippets.
 
 Writes one checkpoint per input (``<out>/adapted_<i>.pt``, atomically), each with its config, both
 networks and an ``"adapted"`` record (source checkpoint, drive, frames, steps, learning rate, batch,
-seed, the loss of the first and last steps): a rerun skips the members already written, so an
+seed, the loss of the first and last steps, the depth scale): a rerun skips the members already written, so an
 interrupted job resumes. ``vdepth evaluate --checkpoint <out>/adapted_*.pt`` scores them.
 """
 from __future__ import annotations
 
 import argparse
+import copy
 import dataclasses
 import json
 import math
@@ -35,7 +40,7 @@ from .config import config_from_dict
 from .errors import CheckpointError, InputError, OutputError, writable_folder
 from .models import build_models
 
-__all__ = ["AdaptSettings", "adapt_checkpoint", "adapt_checkpoints", "add_cli_arguments", "run_cli"]
+__all__ = ["AdaptSettings", "depth_scale_kept", "adapt_checkpoint", "adapt_checkpoints", "add_cli_arguments", "run_cli"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -47,6 +52,8 @@ class AdaptSettings:
     batch_size: int = 4        # snippets per step
     seed: int = 0              # the order of the snippets
     max_passes: float | None = None  # at most this many passes over the drive's snippets (1: each seen once); None: steps alone
+    keep_bn_stats: bool = False  # batch norm normalises with the trained running statistics and leaves them (affine weights train)
+    keep_scale: bool = False     # rescale the adapted depth so its median over the drive's frames is the unadapted network's
 
     def steps_for(self, n_snippets: int) -> int:
         """The steps taken on a drive of ``n_snippets``: ``steps``, or fewer when ``max_passes`` caps them."""
@@ -70,6 +77,31 @@ def _snippets(root, drive: str, frames, cfg):
 
     return LeftOnlySnippets(str(root), cfg.data.height, cfg.data.width, [drive], cfg.data.snippet_length,
                             frame_strides=cfg.data.frame_strides, frames=frames, with_gt=False)
+
+
+def _keep_batchnorm_statistics(net: torch.nn.Module) -> None:
+    """Batch-norm layers in eval mode inside a training network: the running statistics normalise and stay."""
+    for m in net.modules():
+        if isinstance(m, torch.nn.modules.batchnorm._BatchNorm):
+            m.eval()
+
+
+@torch.no_grad()
+def depth_scale_kept(unadapted: torch.nn.Module, adapted: torch.nn.Module, data) -> float:
+    """The factor on the adapted network's depth that puts its median back onto the unadapted one's: the
+    median over the targets of ``data``'s snippets of median(unadapted depth) / median(adapted depth).
+    Depth is ``f b / (d W)`` for both, so the ratio of depths is the inverse ratio of disparities."""
+    targets = {}
+    for i in range(len(data)):
+        rel, ids = data.snippet_info(i)
+        targets.setdefault((rel, ids[len(ids) // 2]), i)
+    ratios = []
+    for i in targets.values():
+        img = data[i]["tgt"].unsqueeze(0)
+        d0 = 1.0 / unadapted(img).disp_left[0].clamp(min=1e-12)
+        d1 = 1.0 / adapted(img).disp_left[0].clamp(min=1e-12)
+        ratios.append(float(d0.median() / d1.median()))
+    return float(np.median(ratios))
 
 
 def adapt_checkpoint(path, root, drive: str, frames: tuple[int, int] | None = None,
@@ -97,8 +129,12 @@ def adapt_checkpoint(path, root, drive: str, frames: tuple[int, int] | None = No
     order_rng = np.random.default_rng(settings.seed)
     params = list(depth_net.parameters()) + list(pose_net.parameters())
     optimizer = torch.optim.Adam(params, lr=float(settings.lr))
+    unadapted = copy.deepcopy(depth_net).eval() if settings.keep_scale else None
     depth_net.train()
     pose_net.train()
+    if settings.keep_bn_stats:
+        _keep_batchnorm_statistics(depth_net)
+        _keep_batchnorm_statistics(pose_net)
     order: list[int] = []
     losses: list[float] = []
     n_steps = settings.steps_for(len(data))
@@ -127,12 +163,18 @@ def adapt_checkpoint(path, root, drive: str, frames: tuple[int, int] | None = No
             log(f"{Path(path).name}: step {step + 1}/{n_steps}, loss {np.mean(losses[-25:]):.4f}")
     depth_net.eval()
     pose_net.eval()
+    config = ckpt["config"]
+    scale = 1.0
+    if settings.keep_scale:  # disparity = max_disp * sigmoid(x): depth times s is max_disp / s
+        scale = depth_scale_kept(unadapted, depth_net, data)
+        config = copy.deepcopy(config)
+        config["model"]["max_disp"] = float(cfg.model.max_disp) / scale
     first = float(np.mean(losses[: min(10, len(losses))]))
     last = float(np.mean(losses[-min(10, len(losses)):]))
-    return {"config": ckpt["config"], "depth_net": depth_net.state_dict(), "pose_net": pose_net.state_dict(),
+    return {"config": config, "depth_net": depth_net.state_dict(), "pose_net": pose_net.state_dict(),
             "adapted": {"from": str(path), "drive": drive, "frames": None if frames is None else list(frames),
                         "snippets": len(data), "steps_taken": n_steps, "snippets_seen": seen, **dataclasses.asdict(settings),
-                        "loss_first_10_steps": first, "loss_last_10_steps": last}}
+                        "loss_first_10_steps": first, "loss_last_10_steps": last, "depth_scale": scale}}
 
 
 def adapt_checkpoints(paths, root, drive: str, out, frames: tuple[int, int] | None = None,
@@ -182,6 +224,10 @@ def add_cli_arguments(parser: argparse.ArgumentParser) -> None:
                         help="snippets per step (default %(default)s)")
     parser.add_argument("--max-passes", type=float, default=None, metavar="P",
                         help="at most P passes over the drive's snippets (1: each seen once; default: --steps alone)")
+    parser.add_argument("--keep-bn-stats", action="store_true",
+                        help="batch norm keeps the trained running statistics (its affine weights still adapt)")
+    parser.add_argument("--keep-scale", action="store_true",
+                        help="rescale the adapted depth so its median over the drive's frames is the unadapted network's")
     parser.add_argument("--seed", type=int, default=AdaptSettings.seed, help="seed of the snippet order (default %(default)s)")
     parser.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's)")
     parser.add_argument("--out", required=True, help="folder for adapted_<i>.pt (a rerun resumes)")
@@ -192,7 +238,8 @@ def run_cli(args: argparse.Namespace) -> int:
 
     if args.threads is not None:
         torch.set_num_threads(max(1, int(args.threads)))
-    settings = AdaptSettings(args.steps, args.lr, args.batch_size, args.seed, args.max_passes)
+    settings = AdaptSettings(args.steps, args.lr, args.batch_size, args.seed, args.max_passes, args.keep_bn_stats,
+                             args.keep_scale)
     written = adapt_checkpoints(args.checkpoint, args.data, args.drive, args.out, parse_frame_range(args.frames),
                                 settings, log=lambda m: print(f"[vdepth adapt] {m}", flush=True))
     print(json.dumps({"adapted": [str(p) for p in written]}))
