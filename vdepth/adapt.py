@@ -37,7 +37,7 @@ import torch
 
 from .checkpoint import atomic_save, checkpoint_paths, inference_state, load_checkpoint, load_weights
 from .config import config_from_dict
-from .errors import CheckpointError, InputError, OutputError, writable_folder
+from .errors import CheckpointError, DataError, InputError, OutputError, writable_folder
 from .models import build_models
 
 __all__ = ["AdaptSettings", "depth_scale_kept", "adapt_checkpoint", "adapt_checkpoints", "add_cli_arguments", "run_cli"]
@@ -167,8 +167,14 @@ def adapt_checkpoint(path, root, drive: str, frames: tuple[int, int] | None = No
     scale = 1.0
     if settings.keep_scale:  # disparity = max_disp * sigmoid(x): depth times s is max_disp / s
         scale = depth_scale_kept(unadapted, depth_net, data)
+        max_disp = float(cfg.model.max_disp) / scale
+        if not 0.0 < max_disp <= 1.0:  # the config's bound: a disparity is at most the image width
+            raise DataError(f"{path}: adapted on {drive}, the depth moved {1 / scale:.3g}x from the unadapted network's; "
+                            f"keeping the scale needs model.max_disp = {max_disp:.3g}, beyond (0, 1]. The adaptation "
+                            f"failed on this drive (a camera that barely moves gives the temporal loss no depth); "
+                            f"nothing written")
         config = copy.deepcopy(config)
-        config["model"]["max_disp"] = float(cfg.model.max_disp) / scale
+        config["model"]["max_disp"] = max_disp
     first = float(np.mean(losses[: min(10, len(losses))]))
     last = float(np.mean(losses[-min(10, len(losses)):]))
     return {"config": config, "depth_net": depth_net.state_dict(), "pose_net": pose_net.state_dict(),
