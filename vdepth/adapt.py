@@ -45,15 +45,21 @@ __all__ = ["AdaptSettings", "depth_scale_kept", "adapt_checkpoint", "adapt_check
 
 @dataclasses.dataclass(frozen=True)
 class AdaptSettings:
-    """How a network adapts to a drive (the values of the rule in docs/results.md)."""
+    """How a network adapts to a drive (the defaults: the first variant judged in docs/results.md).
+
+    ``max_passes``: at most this many passes over the drive's snippets (1: each seen once; None: ``steps``
+    alone). ``keep_bn_stats``: batch norm normalises with the trained running statistics and leaves them
+    (its affine weights still train). ``keep_scale``: the adapted depth rescaled so that its median over
+    the drive's frames is the unadapted network's (:func:`depth_scale_kept`).
+    """
 
     steps: int = 100           # optimiser steps
     lr: float = 1e-4           # Adam's learning rate (a tenth of the KITTI preset's training)
     batch_size: int = 4        # snippets per step
     seed: int = 0              # the order of the snippets
-    max_passes: float | None = None  # at most this many passes over the drive's snippets (1: each seen once); None: steps alone
-    keep_bn_stats: bool = False  # batch norm normalises with the trained running statistics and leaves them (affine weights train)
-    keep_scale: bool = False     # rescale the adapted depth so its median over the drive's frames is the unadapted network's
+    max_passes: float | None = None
+    keep_bn_stats: bool = False
+    keep_scale: bool = False
 
     def steps_for(self, n_snippets: int) -> int:
         """The steps taken on a drive of ``n_snippets``: ``steps``, or fewer when ``max_passes`` caps them."""

@@ -27,8 +27,8 @@ from ..errors import DataError
 from ..config import Config, ConfigError, expand_path
 from .distributed import barrier, rank
 
-__all__ = ["LeftOnlySnippets", "build_datasets", "build_holdout_dataset", "training_root", "mixed_drive_names", "holdout_frames_by_drive",
-           "snippet_info", "set_epoch", "EpochIndexed", "EpochSampler", "Loaders", "make_loaders", "ignore_sigint"]
+__all__ = ["LeftOnlySnippets", "build_datasets", "build_holdout_dataset", "training_root", "mixed_drive_names",
+           "holdout_frames_by_drive", "snippet_info", "set_epoch", "EpochIndexed", "EpochSampler", "Loaders", "make_loaders", "ignore_sigint"]
 
 
 class LeftOnlySnippets(Dataset):
