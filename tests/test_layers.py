@@ -35,7 +35,7 @@ LAYERS: list[tuple[str, list[str]]] = [
                   "vdepth.training.ema", "vdepth.training.logs", "vdepth.training.step",
                   "vdepth.training.validation", "vdepth.train"]),
     ("using a trained model", ["vdepth.inference", "vdepth.per_drive", "vdepth.pose_scale", "vdepth.pose_refine", "vdepth.pose_eval", "vdepth.evaluate", "vdepth.predict", "vdepth.stereo_reference",
-                               "vdepth.make3d_eval", "vdepth.export", "vdepth.onnx_backend"]),
+                               "vdepth.make3d_eval", "vdepth.export", "vdepth.onnx_backend", "vdepth.adapt"]),
     ("jobs a user starts", ["vdepth.run_folder", "vdepth.runs", "vdepth.members", "vdepth.demo_eval", "vdepth.crossval", "vdepth.demo_report", "vdepth.demo", "vdepth.ablate", "vdepth.cli"]),
 ]
 
