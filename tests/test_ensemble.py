@@ -230,3 +230,22 @@ def test_an_ensemble_is_evaluated_only_and_never_puts_its_members_in_training_mo
         ens.train()
     with pytest.raises(RuntimeError, match="not trained"):
         PoseEnsemble([_ConstPose(0.1), _ConstPose(0.2)]).train(True)
+
+
+def test_a_five_frame_pose_ensemble_runs_on_five_frame_snippets():
+    """The ensemble carries its members' n_src, so a trajectory of 5 frames goes to the 5-frame networks at
+    once (not as the triples of a 3-frame network, which a 5-frame one refuses); mixed members are refused."""
+    from vdepth.inference import predict_snippet_trajectory
+    from vdepth.nets import PoseMaskNet
+
+    torch.manual_seed(0)
+    members = [PoseMaskNet(n_frames=5, init_std=0.01).eval(), PoseMaskNet(n_frames=5, init_std=0.01).eval()]
+    ensemble = PoseEnsemble(members)
+    assert ensemble.n_src == 4
+    frames = torch.rand(5, 3, 32, 64)
+    with torch.no_grad():
+        T = predict_snippet_trajectory(ensemble, frames)
+    assert T.shape == (5, 4, 4) and torch.allclose(T[0], torch.eye(4, dtype=T.dtype))
+    assert PoseEnsemble([PoseMaskNet(n_frames=3), PoseMaskNet(n_frames=3)]).n_src == 2
+    with pytest.raises(ValueError, match="different numbers of source frames"):
+        PoseEnsemble([PoseMaskNet(n_frames=3), PoseMaskNet(n_frames=5)])

@@ -73,7 +73,15 @@ class DepthEnsemble(_Ensemble):
 class PoseEnsemble(_Ensemble):
     """Pose networks as one: the mean of the members' pose vectors ``B x (N-1) x 6`` and, when every
     member predicts them, of their masks at each scale. Same call and output as
-    :class:`vdepth.nets.PoseMaskNet`."""
+    :class:`vdepth.nets.PoseMaskNet`, including ``n_src`` (the members must share it: a 5-frame ensemble
+    is run on 5-frame snippets, not on the triples of a 3-frame one)."""
+
+    def __init__(self, members: Sequence[nn.Module]):
+        super().__init__(members)
+        n_src = {int(getattr(m, "n_src", 2)) for m in self.members}
+        if len(n_src) != 1:
+            raise ValueError(f"PoseEnsemble: members take different numbers of source frames {sorted(n_src)}")
+        self.n_src = n_src.pop()
 
     def forward(self, tgt: torch.Tensor, srcs: torch.Tensor) -> PoseMaskOutput:
         outs = [m(tgt, srcs) for m in self.members]
