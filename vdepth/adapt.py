@@ -6,7 +6,10 @@ regulariser, eq. 10 smoothness; ``loss.use_stereo = false``, so no right image, 
 the checkpoint's own weights and frame steps, Adam, no augmentation, no weight average. It reads the
 drive's images, never its depth: the adapted networks' scores are a protocol of their own (the network
 has seen the test video), reported beside the networks' own, never instead of them. Struct2depth (Casser
-et al., AAAI 2019) calls this online refinement.
+et al., AAAI 2019) calls this online refinement. Measured on the KITTI protocol (docs/results.md, four
+variants): it lowers a training drive left out of training, and raises the held-out frames of a road the
+network knows and a standing traffic jam (a camera that barely moves gives the temporal loss no depth);
+no preset uses it.
 
 The scale: the temporal loss alone fixes none (depth and translation may grow together), so the adapted
 depth keeps the metres the stereo training gave only as far as the steps leave it. ``keep_scale`` puts
