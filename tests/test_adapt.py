@@ -199,7 +199,7 @@ def test_keep_scale_refuses_a_factor_the_checkpoint_cannot_hold(trained, tmp_pat
     """A depth that moved 4x (sfnd, a standing traffic jam) would need max_disp > 1: an error, nothing written."""
     world, ckpt_path = trained
     monkeypatch.setattr(adapt, "depth_scale_kept", lambda *a: 0.25)  # 0.3 / 0.25 = 1.2 > 1
-    with pytest.raises(DataError, match=r"max_disp = 1\.2, beyond \(0, 1\].*nothing written"):
+    with pytest.raises(DataError, match=r"model.max_disp: expected a value > 0 and <= 1, got 1\.2.*nothing written"):
         adapt.adapt_checkpoints([ckpt_path], world, DRIVE, tmp_path / "x",
                                 settings=adapt.AdaptSettings(steps=1, batch_size=2, keep_scale=True))
     assert not list((tmp_path / "x").glob("*.pt*"))

@@ -31,7 +31,6 @@ import copy
 import dataclasses
 import json
 import math
-import random
 import time
 from pathlib import Path
 
@@ -134,7 +133,6 @@ def adapt_checkpoint(path, root, drive: str, frames: tuple[int, int] | None = No
     data = _snippets(root, drive, frames, cfg)
 
     torch.manual_seed(settings.seed)
-    random.seed(settings.seed)
     order_rng = np.random.default_rng(settings.seed)
     params = list(depth_net.parameters()) + list(pose_net.parameters())
     optimizer = torch.optim.Adam(params, lr=float(settings.lr))
@@ -176,14 +174,15 @@ def adapt_checkpoint(path, root, drive: str, frames: tuple[int, int] | None = No
     scale = 1.0
     if settings.keep_scale:  # disparity = max_disp * sigmoid(x): depth times s is max_disp / s
         scale = depth_scale_kept(unadapted, depth_net, data)
-        max_disp = float(cfg.model.max_disp) / scale
-        if not 0.0 < max_disp <= 1.0:  # the config's bound: a disparity is at most the image width
-            raise DataError(f"{path}: adapted on {drive}, the depth moved {1 / scale:.3g}x from the unadapted network's; "
-                            f"keeping the scale needs model.max_disp = {max_disp:.3g}, beyond (0, 1]. The adaptation "
-                            f"failed on this drive (a camera that barely moves gives the temporal loss no depth); "
-                            f"nothing written")
         config = copy.deepcopy(config)
-        config["model"]["max_disp"] = max_disp
+        config["model"]["max_disp"] = float(cfg.model.max_disp) / scale
+        try:  # the config's own checks: the checkpoint must be one vdepth reads back
+            config_from_dict(config, source="the adapted config")
+        except ValueError as e:
+            raise DataError(f"{path}: adapted on {drive}, the depth moved {1 / scale:.3g}x from the unadapted "
+                            f"network's, and keeping the scale fails the config's checks ({e}). The adaptation "
+                            f"failed on this drive (a camera that barely moves gives the temporal loss no depth); "
+                            f"nothing written") from None
     first = float(np.mean(losses[: min(10, len(losses))]))
     last = float(np.mean(losses[-min(10, len(losses)):]))
     return {"config": config, "depth_net": depth_net.state_dict(), "pose_net": pose_net.state_dict(),
