@@ -251,3 +251,101 @@ def test_hint_on_the_pair_upsampled_is_the_finer_match_sampled_back():
     assert both.float().mean() > 0.5 and err(fine) < err(plain)
     with pytest.raises(ValueError, match="upsample"):
         stereo_hint(left, right, upsample=0)
+
+
+def _uint8_hwc(t: torch.Tensor) -> np.ndarray:
+    return np.ascontiguousarray((t.numpy().transpose(1, 2, 0) * 255.0 + 0.5).clip(0, 255).astype(np.uint8))
+
+
+def test_hints_at_original_resolution_are_closer_than_the_training_pairs_for_both_cameras():
+    """data.hint_resolution="original": SGBM on the pair as stored (here 3x the training size), read at the
+    training pixels' centres. Both cameras' hints are nearer the synthetic world's exact disparity than SGBM on
+    the training pair, the right one (the mirrored pair, mirrored back) included."""
+    from vdepth.data.hints import hints_at_original_resolution
+    from vdepth.image import resize_image
+
+    H0, W0, H, W = 192, 576, 64, 192
+    scene = build_drive(seed=0, drive_index=0, n_frames=5)
+    views = {cam: render_view(scene, 2, cam, H0, W0) for cam in (2, 3)}
+    f0 = intrinsics_for_size(H0, W0)[0, 0]
+    raw = {cam: _uint8_hwc(torch.from_numpy(np.ascontiguousarray(v.image.transpose(2, 0, 1))).float())
+           for cam, v in views.items()}
+    hint_left, hint_right = hints_at_original_resolution(raw[2], raw[3], H, W)
+    assert hint_left.shape == hint_right.shape == (1, H, W) and hint_left.dtype == torch.float32
+    ys = np.round((np.arange(H) + 0.5) * H0 / H - 0.5).astype(int)
+    xs = np.round((np.arange(W) + 0.5) * W0 / W - 0.5).astype(int)
+    small = {cam: torch.from_numpy(resize_image(raw[cam], H, W).transpose(2, 0, 1).copy()).float() / 255.0
+             for cam in (2, 3)}
+    mirror = lambda t: t.flip(-1)  # noqa: E731
+    plain = {2: stereo_hint(small[2], small[3]), 3: mirror(stereo_hint(mirror(small[3]), mirror(small[2])))}
+    for cam, hint in ((2, hint_left), (3, hint_right)):
+        true_frac = torch.from_numpy(f0 * BASELINE_M / views[cam].depth[np.ix_(ys, xs)] / W0).float()
+        both = (hint[0] > 0) & (plain[cam][0] > 0)
+        err = lambda h: ((h[0][both] - true_frac[both]).abs() * W).median().item()  # noqa: E731
+        assert both.float().mean() > 0.5, cam
+        assert err(hint) < 0.2 and err(hint) < 0.5 * err(plain[cam]), (cam, err(hint), err(plain[cam]))
+    left_only, none = hints_at_original_resolution(raw[2], raw[3], H, W, with_right=False)
+    assert none is None and torch.equal(left_only, hint_left)
+    with pytest.raises(ValueError, match="one size"):
+        hints_at_original_resolution(raw[2], raw[3][:, :-8], H, W)
+
+
+@pytest.mark.parametrize("flip", [0.0, 1.0])
+def test_dataset_matches_hints_on_the_stored_pair_once_per_frame(tmp_path, flip):
+    root = make_tiny_kitti(tmp_path, n_frames=5, height=48, width=96)  # stored 96 wide: left(x) = right(x - 3)
+    aug = Augment(flip_prob=flip, color_prob=0.0)
+    ds = SnippetDataset(root, 24, 48, augment=aug, stereo_hints=True, hint_resolution="original")
+    item = ds[0]
+    assert item["hint_disp"].shape == (1, 24, 48) and "hint_disp_right" not in item and "hint_exact" in item
+    frac = item["hint_disp"][0].numpy()
+    valid = frac > 0
+    assert valid.mean() > 0.4 and np.median(np.abs(frac[valid] * 96 - 3.0)) < 0.25  # 3 px of 96, either camera
+    (key, (left, right)), = ds._hints.items()  # matched once, kept: the target frame of snippet 0
+    assert (right is None) == (flip == 0.0)
+    again = ds[0]
+    assert torch.equal(again["hint_disp"], item["hint_disp"]) and len(ds._hints) == 1
+    with pytest.raises(Exception, match="hint_resolution"):
+        SnippetDataset(root, 24, 48, stereo_hints=True, hint_resolution="full")
+    with pytest.raises(Exception, match="hint_upsample"):
+        SnippetDataset(root, 24, 48, stereo_hints=True, hint_resolution="original", hint_upsample=2)
+
+
+def test_augment_carries_a_hint_matched_before_it_through_flip_and_zoom():
+    from vdepth.data.augment import AugmentParams, zoom_window
+
+    H, W = 16, 40
+    g = torch.Generator().manual_seed(0)
+    K = torch.from_numpy(intrinsics_for_size(H, W)).float()
+    ramp = torch.arange(W, dtype=torch.float32).expand(1, H, W) / (10 * W)  # a hint growing to the right
+    item = {"tgt": torch.rand(3, H, W, generator=g), "srcs": torch.rand(2, 3, H, W, generator=g),
+            "right": torch.rand(3, H, W, generator=g), "srcs_right": torch.rand(2, 3, H, W, generator=g), "K": K,
+            "hint_disp": ramp.clone(), "hint_disp_right": 2 * ramp}
+    aug = Augment(color_prob=0.0)
+    base = dict(color=False, gamma=1.0, brightness=1.0, channel_gains=(1.0, 1.0, 1.0))
+    flipped = aug.apply(item, AugmentParams(flip=True, **base))
+    assert torch.equal(flipped["hint_disp"], (2 * ramp).flip(-1)) and "hint_disp_right" not in flipped
+    kept = aug.apply(item, AugmentParams(flip=False, **base))
+    assert torch.equal(kept["hint_disp"], ramp) and "hint_disp_right" not in kept
+    params = AugmentParams(flip=False, zoom=True, zoom_scale=2.0, zoom_x=0.5, zoom_y=0.5, **base)
+    zoomed = aug.apply(item, params)
+    y0, x0, h, w = zoom_window(H, W, params)
+    expected = torch.nn.functional.interpolate(ramp[None, :, y0:y0 + h, x0:x0 + w], size=(H, W), mode="nearest")[0]
+    assert torch.allclose(zoomed["hint_disp"], expected * (W / w))
+    assert zoomed["hint_disp"][0, 0, 0].item() == pytest.approx(x0 / (10 * W) * W / w)  # the window's first column
+    no_right = {k: v for k, v in item.items() if k != "hint_disp_right"}
+    with pytest.raises(KeyError, match="hint_disp_right"):
+        aug.apply(no_right, AugmentParams(flip=True, **base))
+
+
+def test_hint_resolution_is_checked_and_reaches_the_training_dataset(tmp_path):
+    from vdepth.train import build_datasets, load_config
+
+    root = make_tiny_kitti(tmp_path, n_frames=8, height=32, width=96)
+    base = [f"data.root={root}", "data.height=16", "data.width=48", "data.val_fraction=0.3", "loss.hint_weight=1.0"]
+    train, _ = build_datasets(load_config(None, base + ["data.hint_resolution=original"]))
+    ds = train.dataset if hasattr(train, "dataset") else train
+    assert ds.hint_resolution == "original" and tuple(train[0]["hint_disp"].shape) == (1, 16, 48)
+    with pytest.raises(ValueError, match="data.hint_resolution"):
+        load_config(None, base + ["data.hint_resolution=full"])
+    with pytest.raises(ValueError, match="data.hint_upsample"):
+        load_config(None, base + ["data.hint_resolution=original", "data.hint_upsample=2"])

@@ -72,6 +72,8 @@ class DataConfig:
     occluder_plain_prob: float = 0.0  # fraction of the occluders that are plain (untextured, like a van's side; vdepth.data.occluder)
     camera_height_m: float = 1.65    # camera height above the road the occluders stand on (KITTI's, and the synthetic world's)
     hint_upsample: int = 1           # with loss.hint_weight: SGBM matches the training pair upsampled this many times (vdepth.data.hints)
+    hint_resolution: str = "training"  # with loss.hint_weight: SGBM matches the training pair ("training") or the pair as stored
+                                     # ("original", read at the training pixels' centres; vdepth.data.hints)
     cache: bool = True               # keep decoded, resized frames in memory
     on_error: str = "raise"          # "raise" on a bad snippet, or "skip" it (and report how many)
     synthetic_dir: str = ""          # where root="synthetic" writes its world; "" = <out_dir>/synthetic_world
@@ -110,6 +112,10 @@ class DataConfig:
             raise ValueError(f"data.occluders_max: expected at least 1 plate per item, got {self.occluders_max}")
         if self.hint_upsample < 1:
             raise ValueError(f"data.hint_upsample: expected a whole factor >= 1, got {self.hint_upsample}")
+        _check_choice("data.hint_resolution", self.hint_resolution, ("training", "original"))
+        if self.hint_resolution == "original" and self.hint_upsample != 1:
+            raise ValueError(f"data.hint_upsample: {self.hint_upsample} upsamples the training pair, but "
+                             f"data.hint_resolution = 'original' matches the pair as stored; expected 1")
         if not 0.0 <= self.occluder_plain_prob <= 1.0:
             raise ValueError(f"data.occluder_plain_prob: expected a probability in [0, 1], got "
                              f"{self.occluder_plain_prob}")

@@ -4,7 +4,8 @@ Flip (probability 0.5): every image is mirrored and the two cameras swap roles, 
 right image becomes the new left (target) view and the mirrored left image the new right one; a
 mirrored stereo pair is again a rectified pair with the same positive baseline. The temporal
 sources follow the target's camera: the dataset supplies the right camera's neighbours as
-``"srcs_right"`` for that purpose (and ``"gt_depth_right"`` when it has ground truth). The
+``"srcs_right"`` for that purpose (and ``"gt_depth_right"`` when it has ground truth, ``"hint_disp_right"``
+when it carries stereo hints matched before augmentation, ``vdepth.data.hints``). The
 principal point is mirrored, ``cx' = W - 1 - cx`` (pixel centres at integers, ``vdepth.geometry``).
 
 Colour (probability 0.5), as in monodepth [10]: ``I' = clip((I ** gamma) * brightness * c_k, 0, 1)``
@@ -187,6 +188,7 @@ class Augment:
             out = self._flip_swap(out)
         out.pop("srcs_right", None)
         out.pop("gt_depth_right", None)
+        out.pop("hint_disp_right", None)
         if params.zoom and params.zoom_scale > 1.0:
             out = _zoom(out, params)
         if params.occluders or self.occluder_prob > 0:  # the keys even without a plate: every item of a batch has them
@@ -215,6 +217,11 @@ class Augment:
                 raise KeyError("Augment: a flip makes the right camera the target, so an item with 'gt_depth' "
                                "needs 'gt_depth_right'")
             out["gt_depth"] = _hflip(item["gt_depth_right"])
+        if "hint_disp" in item:  # a hint matched before augmentation (vdepth.data.hints): the right camera's
+            if "hint_disp_right" not in item:
+                raise KeyError("Augment: a flip makes the right camera the target, so an item with 'hint_disp' "
+                               "needs 'hint_disp_right'")
+            out["hint_disp"] = _hflip(item["hint_disp_right"])
         return out
 
 
@@ -247,6 +254,8 @@ def _zoom(item: dict, params: AugmentParams) -> dict:
         out[key] = resize(item[key], "bilinear")
     if "gt_depth" in item:
         out["gt_depth"] = resize(item["gt_depth"], "nearest")
+    if "hint_disp" in item:  # a width fraction: the window's w columns now span W
+        out["hint_disp"] = resize(item["hint_disp"], "nearest") * sx
     K = item["K"].clone()
     K[0, 0], K[1, 1] = K[0, 0] * sx, K[1, 1] * sy
     K[0, 2] = (K[0, 2] - x0 + 0.5) * sx - 0.5

@@ -211,7 +211,8 @@ class CityscapesSnippets(SnippetDataset):
 _KITTI_ONLY = ("train_split", "val_split", "static_frames", "holdout_frames", "val_gt_only")
 
 
-def cityscapes_datasets(root, data, *, augment=None, stereo_hints: bool = False, hint_upsample: int = 1, seed: int = 0):
+def cityscapes_datasets(root, data, *, augment=None, stereo_hints: bool = False, hint_upsample: int = 1,
+                        hint_resolution: str = "training", seed: int = 0):
     """``(train, val)`` Cityscapes snippets for a ``vdepth.train.DataConfig`` ``data`` (``data.dataset =
     "cityscapes"``): the ``train`` split (``data.train_drives``: its cities, [] = all) with ``augment``,
     and the ``val`` split (``data.val_drives``: its cities) when ``ROOT/leftImg8bit_sequence/val`` exists,
@@ -224,7 +225,8 @@ def cityscapes_datasets(root, data, *, augment=None, stereo_hints: bool = False,
                   on_error=data.on_error)
     train = CityscapesSnippets(root, split="train", cities=data.train_drives or None, min_motion=data.min_motion,
                                train_fraction=data.train_fraction, seed=seed, augment=augment,
-                               stereo_hints=stereo_hints, hint_upsample=hint_upsample, frame_strides=data.frame_strides,
+                               stereo_hints=stereo_hints, hint_upsample=hint_upsample, hint_resolution=hint_resolution,
+                               frame_strides=data.frame_strides,
                                **common)
     val = None
     if (Path(root) / _LEFT / "val").is_dir():

@@ -7,6 +7,12 @@ same two images eq. 2 reads, after augmentation, so flips, zoom-ins and pasted o
 too) is a hint, not a label: :func:`vdepth.losses.hint_loss` pulls the prediction towards it only at
 pixels where the hint reconstructs the left image better than the prediction does.
 
+Where SGBM matches: on the training pair itself (``hint_resolution="training"``, the default), or on the
+drive's pair as stored (``"original"``, :func:`hints_at_original_resolution`: 1242 px wide on KITTI, 6.5
+times the disparity resolution of a 192 px training image), read at each training pixel's centre. The
+original-resolution hints are computed once per frame before augmentation, so :mod:`vdepth.data.augment`
+carries them through its flip (the right camera's hint) and zoom (cut and resized like the images).
+
 Items gain ``hint_disp`` (``1 x H x W``, a fraction of the width like the network's disparity;
 0 where SGBM found no match, which includes the left ``num_disparities`` columns) and ``hint_exact``
 (``1 x H x W``, 1 where the hint is known by construction: a pasted occluder, ``vdepth.data.occluder``,
@@ -22,9 +28,10 @@ import torch
 
 from .sgbm import sgbm_disparity
 
-__all__ = ["hint_num_disparities", "stereo_hint", "add_stereo_hint"]
+__all__ = ["HINT_RESOLUTIONS", "hint_num_disparities", "stereo_hint", "hints_at_original_resolution", "add_stereo_hint"]
 
 HINT_MAX_DISP_FRAC = 0.15  # search range as a fraction of the width: 48 px at 320 (depth >= ~2 m on KITTI)
+HINT_RESOLUTIONS = ("training", "original")  # where SGBM matches: the training pair, or the pair as stored
 
 
 def hint_num_disparities(width: int) -> int:
@@ -60,11 +67,41 @@ def stereo_hint(left: torch.Tensor, right: torch.Tensor, block_size: int = 5, up
     return torch.from_numpy(np.ascontiguousarray(disp_px) / float(k * width)).unsqueeze(0)
 
 
+def _sample_centres(disp_px: np.ndarray, height: int, width: int) -> torch.Tensor:
+    """``disp_px`` (``H0 x W0`` pixels) read at the centres of a ``height x width`` grid (the nearest original
+    pixel; a hole stays a hole) as ``1 x height x width`` fractions of the width."""
+    H0, W0 = disp_px.shape
+    ys = np.clip(np.round((np.arange(height) + 0.5) * H0 / height - 0.5).astype(np.int64), 0, H0 - 1)
+    xs = np.clip(np.round((np.arange(width) + 0.5) * W0 / width - 0.5).astype(np.int64), 0, W0 - 1)
+    return torch.from_numpy(np.ascontiguousarray(disp_px[np.ix_(ys, xs)]) / float(W0)).float().unsqueeze(0)
+
+
+def hints_at_original_resolution(left: np.ndarray, right: np.ndarray, height: int, width: int,
+                                 with_right: bool = True, block_size: int = 5) -> tuple[torch.Tensor, torch.Tensor | None]:
+    """SGBM on a rectified pair as stored (``H0 x W0 x 3`` uint8), read at a ``height x width`` image's pixel
+    centres: ``(left camera's hint, right camera's hint)``, each ``1 x height x width`` width fractions, 0 = no
+    match. The right camera's hint (``with_right``; else None) matches the mirrored pair, whose left view is the
+    mirrored right image (as an augmentation flip sees it), and is mirrored back, so a flip mirrors it once more."""
+    if left.ndim != 3 or left.shape[2] != 3 or left.shape != right.shape:
+        raise ValueError(f"hints_at_original_resolution: expected two H x W x 3 images of one size, got "
+                         f"{left.shape} and {right.shape}")
+    n_disp = hint_num_disparities(left.shape[1])
+    hint_left = _sample_centres(sgbm_disparity(left, right, n_disp, block_size), height, width)
+    if not with_right:
+        return hint_left, None
+    mirrored = sgbm_disparity(np.ascontiguousarray(right[:, ::-1]), np.ascontiguousarray(left[:, ::-1]), n_disp,
+                              block_size)
+    return hint_left, _sample_centres(np.ascontiguousarray(mirrored[:, ::-1]), height, width)
+
+
 def add_stereo_hint(item: dict, upsample: int = 1) -> dict:
     """``item`` (with ``tgt`` and ``right``, optionally ``occluder_disp``) plus ``hint_disp`` and
-    ``hint_exact`` (see the module docstring; ``upsample``: :func:`stereo_hint`'s); the input is not modified."""
+    ``hint_exact`` (see the module docstring; ``upsample``: :func:`stereo_hint`'s). An item that already
+    holds ``hint_disp`` (matched at the original resolution and augmented with the images) keeps it; the
+    occluder's exact disparity is written over either. The input is not modified."""
     out = dict(item)
-    hint = stereo_hint(item["tgt"], item["right"], upsample=upsample)
+    out.pop("hint_disp_right", None)
+    hint = item["hint_disp"] if "hint_disp" in item else stereo_hint(item["tgt"], item["right"], upsample=upsample)
     exact = torch.zeros_like(hint)
     plate = item.get("occluder_disp")
     if plate is not None:

@@ -27,7 +27,7 @@ from ..geometry import scale_intrinsics
 from ..image import resize_image  # re-exported: vdepth.data.snippets.resize_image
 from ..errors import DataError
 from .augment import Augment
-from .hints import add_stereo_hint
+from .hints import HINT_RESOLUTIONS, add_stereo_hint, hints_at_original_resolution
 from .kitti import (Drive, KittiCalib, camera_path, drive_camera, find_drives, frame_id, get_drive, load_gt_depth,
                     read_calib, read_image_uint8)
 
@@ -115,7 +115,8 @@ class SnippetDataset(Dataset):
     construction, all at once; unreadable or mis-sized images when first read); ``"skip"`` checks
     every frame at construction, drops the bad snippets, and counts them in :attr:`skipped`.
     ``stereo_hints``: add SGBM's disparity of the (augmented) pair as ``hint_disp``, and ``hint_exact``
-    (``vdepth.data.hints``). ``with_gt=False``: items carry no ground truth even where a drive has it
+    (``vdepth.data.hints``); ``hint_resolution="original"``: matched on the pair as stored, once per frame
+    (kept with ``cache``), and carried through the augmentation. ``with_gt=False``: items carry no ground truth even where a drive has it
     (training never reads it; projecting the scans took 11 of an item's 14 ms on drive 0009, ``bench/augment.py``).
     ``frame_strides``: the frame steps of the snippets (``(1, 2)``: every snippet of consecutive frames and
     every one of frames two apart, so the pose network sees more than one speed per drive).
@@ -129,7 +130,7 @@ class SnippetDataset(Dataset):
                  static_frames=None, min_motion: float | None = None, train_fraction: float = 1.0, seed: int = 0,
                  augment: Augment | None = None, cache: bool = True, on_error: str = "raise",
                  stereo_hints: bool = False, with_gt: bool = True, frame_strides: Sequence[int] = (1,),
-                 hint_upsample: int = 1):
+                 hint_upsample: int = 1, hint_resolution: str = "training"):
         if on_error not in ("raise", "skip"):
             raise DataError(f"on_error: expected 'raise' or 'skip', got {on_error!r}")
         if snippet_length < 3 or snippet_length % 2 == 0:
@@ -148,6 +149,13 @@ class SnippetDataset(Dataset):
         self.augment = augment
         self.stereo_hints = bool(stereo_hints)
         self.hint_upsample = hint_upsample  # checked by vdepth.data.hints.stereo_hint (and data.hint_upsample by the config)
+        if hint_resolution not in HINT_RESOLUTIONS:
+            raise DataError(f"hint_resolution: expected one of {HINT_RESOLUTIONS}, got {hint_resolution!r}")
+        if hint_resolution == "original" and hint_upsample != 1:
+            raise DataError(f"hint_upsample: {hint_upsample} upsamples the training pair; hint_resolution='original' "
+                            f"matches the pair as stored (expected hint_upsample 1)")
+        self.hint_resolution = hint_resolution
+        self._hints: dict[tuple[str, str], tuple] = {}
         self.cache = cache
         self.on_error = on_error
         self.seed = int(seed)
@@ -319,6 +327,19 @@ class SnippetDataset(Dataset):
                                f"({self._expected_size(d, 3)} vs {self._expected_size(d, 2)})")
         return left, right
 
+    def _original_hints(self, drive: Drive, fid: str) -> tuple:
+        """The left and (when a flip can happen) right camera's hints of frame ``fid``, matched on the pair as
+        stored (:func:`vdepth.data.hints.hints_at_original_resolution`), kept when ``cache``."""
+        key = (drive.rel, fid)
+        hints = self._hints.get(key)
+        if hints is None:
+            left = self._read_raw(self._image_path(drive, fid, 2), drive, 2)
+            right = self._read_raw(self._image_path(drive, fid, 3), drive, 3)
+            hints = hints_at_original_resolution(left, right, self.height, self.width, with_right=self._need_right_srcs)
+            if self.cache:
+                self._hints[key] = hints
+        return hints
+
     def _motion_of(self, di: int, ids: Sequence[str]) -> float:
         d = self.drives[di]
         frames = [self._frame(d, i, 2) for i in ids]
@@ -370,6 +391,10 @@ class SnippetDataset(Dataset):
         }
         if self.has_gt:
             item["gt_depth"] = self._gt(d, ids[mid], 2)
+        if self.stereo_hints and self.hint_resolution == "original":
+            item["hint_disp"], hint_right = self._original_hints(d, ids[mid])
+            if self.augment is not None and self._need_right_srcs:
+                item["hint_disp_right"] = hint_right
         if self.augment is not None:
             if self._need_right_srcs:
                 item["srcs_right"] = _stack_tensor([right[i] for j, i in enumerate(ids) if j != mid])

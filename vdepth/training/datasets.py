@@ -229,7 +229,8 @@ def build_datasets(cfg: Config, train_gt: bool = False) -> tuple[Dataset, Datase
         from ..data.cityscapes import cityscapes_datasets
 
         train, val = cityscapes_datasets(expand_path(d.root, "data.root"), d, augment=augment,
-                                         stereo_hints=stereo_hints, hint_upsample=d.hint_upsample, seed=cfg.runtime.seed)
+                                         stereo_hints=stereo_hints, hint_upsample=d.hint_upsample,
+                                         hint_resolution=d.hint_resolution, seed=cfg.runtime.seed)
         return train, None if val is None else _even_subset(val, d.val_max_snippets)
     root = training_root(cfg)
     drives = find_drives(root)
@@ -261,7 +262,8 @@ def build_datasets(cfg: Config, train_gt: bool = False) -> tuple[Dataset, Datase
     static = expand_path(d.static_frames, "data.static_frames") if d.static_frames else None
     train = SnippetDataset(root, drives=train_drives, static_frames=static, min_motion=d.min_motion,
                            train_fraction=d.train_fraction, seed=cfg.runtime.seed, augment=augment,
-                           stereo_hints=stereo_hints, hint_upsample=d.hint_upsample, with_gt=train_gt,
+                           stereo_hints=stereo_hints, hint_upsample=d.hint_upsample,
+                           hint_resolution=d.hint_resolution, with_gt=train_gt,
                            frame_strides=d.frame_strides, **common)
     if train_targets is not None:
         train = _filter_targets(train, train_targets, f"data.train_split {d.train_split}")
