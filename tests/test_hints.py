@@ -349,3 +349,35 @@ def test_hint_resolution_is_checked_and_reaches_the_training_dataset(tmp_path):
         load_config(None, base + ["data.hint_resolution=full"])
     with pytest.raises(ValueError, match="data.hint_upsample"):
         load_config(None, base + ["data.hint_resolution=original", "data.hint_upsample=2"])
+
+
+def test_hint_accuracy_script_scores_both_hints_against_the_lidar(tmp_path, capsys):
+    """docs/hint_accuracy.py on a tiny drive whose pair is 3 px apart everywhere and whose LiDAR points all lie
+    at the depth 3 px means: the original-resolution hint is exact there, and both lines are printed."""
+    import importlib.util
+    from pathlib import Path
+
+    from tiny_kitti import BASELINE_M, DATE, FOCAL_FRAC, R_VELO
+
+    H0, W0 = 48, 192
+    root = make_tiny_kitti(tmp_path, n_frames=3, height=H0, width=W0)
+    z_m = FOCAL_FRAC * W0 * BASELINE_M / 3.0                       # the depth of a 3 px disparity
+    rng = np.random.default_rng(0)
+    velo = root / DATE / f"{DATE}_drive_0001_sync" / "velodyne_points" / "data"
+    velo.mkdir(parents=True)
+    for i in range(3):
+        cam = np.stack([rng.uniform(-0.4, 0.4, 600) * z_m, rng.uniform(-0.15, 0.15, 600) * z_m, np.full(600, z_m)], 1)
+        np.concatenate([cam @ R_VELO, np.ones((600, 1))], 1).astype(np.float32).tofile(velo / f"{i:010d}.bin")
+    path = Path(__file__).resolve().parents[1] / "docs" / "hint_accuracy.py"
+    spec = importlib.util.spec_from_file_location("hint_accuracy", path)
+    script = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(script)
+    script.main(["--data", str(root), "--drive", f"{DATE}_drive_0001_sync", "--frames", "0-2", "--height", "24",
+                 "--width", "96"])
+    out = capsys.readouterr().out
+    assert "(3 frames), hints at 96x24" in out
+    lines = {ln.split(" pair:")[0].split()[-1]: ln for ln in out.splitlines() if " pair:" in ln}
+    assert set(lines) == {"training", "original"}
+    rel = lambda ln: float(ln.split("median relative depth error ")[1].split(",")[0])  # noqa: E731
+    cover = lambda ln: float(ln.split("with a hint ")[1].split(",")[0])  # noqa: E731
+    assert cover(lines["original"]) > 0.3 and rel(lines["original"]) < 0.02
