@@ -116,8 +116,8 @@ class SnippetDataset(Dataset):
     every frame at construction, drops the bad snippets, and counts them in :attr:`skipped`.
     ``stereo_hints``: add SGBM's disparity of the (augmented) pair as ``hint_disp``, and ``hint_exact``
     (``vdepth.data.hints``); ``hint_resolution="original"``: matched on the pair as stored, once per frame
-    (kept with ``cache``), and carried through the augmentation. ``with_gt=False``: items carry no ground truth even where a drive has it
-    (training never reads it; projecting the scans took 11 of an item's 14 ms on drive 0009, ``bench/augment.py``).
+    (kept with ``cache``), and carried through the augmentation. ``with_gt=False``: items carry no ground
+    truth even where a drive has it (training never reads it; projecting the scans took 11 of an item's 14 ms on drive 0009, ``bench/augment.py``).
     ``frame_strides``: the frame steps of the snippets (``(1, 2)``: every snippet of consecutive frames and
     every one of frames two apart, so the pose network sees more than one speed per drive).
 
