@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from vdepth.data.hints import hints_at_original_resolution, stereo_hint
+from vdepth.data.hints import centre_pixels, hints_at_original_resolution, stereo_hint
 from vdepth.data.kitti import camera_path, find_drives, get_drive, load_gt_depth, read_calib, read_image_uint8
 from vdepth.image import resize_image
 from vdepth.stereo_reference import parse_frame_range
@@ -45,9 +45,7 @@ def main(argv=None) -> None:
         gt = load_gt_depth(drive, fid, calib, cam=2)
         if gt is None:
             raise SystemExit(f"{camera_path(drive, fid, 2)}: no Velodyne scan for frame {fid}")
-        ys = np.clip(np.round((np.arange(H) + 0.5) * H0 / H - 0.5).astype(int), 0, H0 - 1)
-        xs = np.clip(np.round((np.arange(W) + 0.5) * W0 / W - 0.5).astype(int), 0, W0 - 1)
-        gt_z = gt[np.ix_(ys, xs)]
+        gt_z = gt[np.ix_(*centre_pixels((H0, W0), H, W))]  # the LiDAR at the pixels the hint is read at
         small = [torch.from_numpy(resize_image(im, H, W).transpose(2, 0, 1).copy()).float() / 255.0 for im in (left, right)]
         hints = {"training": stereo_hint(*small)[0].numpy(),
                  "original": hints_at_original_resolution(left, right, H, W, with_right=False)[0][0].numpy()}

@@ -21,6 +21,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
+from .data.hints import HINT_RESOLUTIONS
 from .errors import ConfigError
 from .losses import LossConfig
 
@@ -112,7 +113,7 @@ class DataConfig:
             raise ValueError(f"data.occluders_max: expected at least 1 plate per item, got {self.occluders_max}")
         if self.hint_upsample < 1:
             raise ValueError(f"data.hint_upsample: expected a whole factor >= 1, got {self.hint_upsample}")
-        _check_choice("data.hint_resolution", self.hint_resolution, ("training", "original"))
+        _check_choice("data.hint_resolution", self.hint_resolution, HINT_RESOLUTIONS)
         if self.hint_resolution == "original" and self.hint_upsample != 1:
             raise ValueError(f"data.hint_upsample: {self.hint_upsample} upsamples the training pair, but "
                              f"data.hint_resolution = 'original' matches the pair as stored; expected 1")

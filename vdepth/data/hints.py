@@ -28,7 +28,8 @@ import torch
 
 from .sgbm import sgbm_disparity
 
-__all__ = ["HINT_RESOLUTIONS", "hint_num_disparities", "stereo_hint", "hints_at_original_resolution", "add_stereo_hint"]
+__all__ = ["HINT_RESOLUTIONS", "hint_num_disparities", "stereo_hint", "centre_pixels", "hints_at_original_resolution",
+           "add_stereo_hint"]
 
 HINT_MAX_DISP_FRAC = 0.15  # search range as a fraction of the width: 48 px at 320 (depth >= ~2 m on KITTI)
 HINT_RESOLUTIONS = ("training", "original")  # where SGBM matches: the training pair, or the pair as stored
@@ -67,12 +68,20 @@ def stereo_hint(left: torch.Tensor, right: torch.Tensor, block_size: int = 5, up
     return torch.from_numpy(np.ascontiguousarray(disp_px) / float(k * width)).unsqueeze(0)
 
 
-def _sample_centres(disp_px: np.ndarray, height: int, width: int) -> torch.Tensor:
-    """``disp_px`` (``H0 x W0`` pixels) read at the centres of a ``height x width`` grid (the nearest original
-    pixel; a hole stays a hole) as ``1 x height x width`` fractions of the width."""
-    H0, W0 = disp_px.shape
+def centre_pixels(size_hw: tuple[int, int], height: int, width: int) -> tuple[np.ndarray, np.ndarray]:
+    """``(rows, cols)``: the pixel of an ``H0 x W0`` image (``size_hw``) nearest the centre of each row and column
+    of a ``height x width`` grid over it; ``image[np.ix_(rows, cols)]`` reads it at the grid."""
+    H0, W0 = size_hw
     ys = np.clip(np.round((np.arange(height) + 0.5) * H0 / height - 0.5).astype(np.int64), 0, H0 - 1)
     xs = np.clip(np.round((np.arange(width) + 0.5) * W0 / width - 0.5).astype(np.int64), 0, W0 - 1)
+    return ys, xs
+
+
+def _sample_centres(disp_px: np.ndarray, height: int, width: int) -> torch.Tensor:
+    """``disp_px`` (``H0 x W0`` pixels) read at the centres of a ``height x width`` grid (the nearest original
+    pixel, :func:`centre_pixels`; a hole stays a hole) as ``1 x height x width`` fractions of the width."""
+    W0 = disp_px.shape[1]
+    ys, xs = centre_pixels(disp_px.shape, height, width)
     return torch.from_numpy(np.ascontiguousarray(disp_px[np.ix_(ys, xs)]) / float(W0)).float().unsqueeze(0)
 
 
