@@ -32,7 +32,7 @@ LAYERS: list[tuple[str, list[str]]] = [
               "vdepth.synthetic", "vdepth.synthetic.*"]),
     ("a run's description and its files", ["vdepth.config", "vdepth.models", "vdepth.checkpoint"]),
     ("training", ["vdepth.training", "vdepth.training.datasets", "vdepth.training.distributed",
-                  "vdepth.training.ema", "vdepth.training.logs", "vdepth.training.step",
+                  "vdepth.training.ema", "vdepth.training.logs", "vdepth.training.step", "vdepth.training.bn_stats",
                   "vdepth.training.validation", "vdepth.train"]),
     ("using a trained model", ["vdepth.inference", "vdepth.per_drive", "vdepth.pose_scale", "vdepth.pose_refine", "vdepth.pose_eval", "vdepth.evaluate", "vdepth.predict", "vdepth.stereo_reference",
                                "vdepth.make3d_eval", "vdepth.export", "vdepth.onnx_backend", "vdepth.adapt"]),

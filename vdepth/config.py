@@ -176,6 +176,8 @@ class OptimConfig:
     grad_clip: float | None = None   # clip the global gradient norm to this (None = no clipping)
     max_nonfinite: int = 5           # this many non-finite steps in a row stop the run (each one is skipped and counted)
     ema_decay: float = 0.0           # > 0: validate, sample and evaluate an exponential moving average of the weights (not in the paper); 0 = off
+    recompute_bn: bool = False       # after the last step, measure the evaluated networks' batch-norm statistics again on one pass of
+                                     # the training snippets, not augmented (vdepth.training.bn_stats; not in the paper)
 
     def __post_init__(self):
         _check("optim", batch_size=(self.batch_size, 1), micro_batches=(self.micro_batches, 1), epochs=(self.epochs, 0),

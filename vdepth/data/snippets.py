@@ -13,6 +13,8 @@ of the snippets (the paper's "3/5 of the data" experiment). Taught in ``00_data_
 """
 from __future__ import annotations
 
+import copy
+
 import os
 import warnings
 from pathlib import Path
@@ -349,6 +351,13 @@ class SnippetDataset(Dataset):
     # ---------------------------------------------------------------------------------- items
     def __len__(self) -> int:
         return len(self.snippets)
+
+    def unaugmented(self) -> "SnippetDataset":
+        """The same snippets as the networks see them at test time: a shallow copy without augmentation
+        or hints (ground truth as this dataset has it), sharing this one's frame cache."""
+        view = copy.copy(self)
+        view.augment, view.stereo_hints, view._need_right_srcs = None, False, False
+        return view
 
     def set_epoch(self, epoch: int) -> None:
         """Select the augmentation draws of ``epoch`` (items stay reproducible for a fixed seed and epoch)."""

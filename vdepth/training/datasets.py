@@ -19,7 +19,7 @@ from typing import Iterator
 
 import numpy as np
 import torch
-from torch.utils.data import DataLoader, Dataset, Sampler, Subset
+from torch.utils.data import ConcatDataset, DataLoader, Dataset, Sampler, Subset
 from torch.utils.data.distributed import DistributedSampler
 
 from ..atomic import atomic_write_text
@@ -337,6 +337,17 @@ def holdout_frames_by_drive(cfg: Config) -> dict[str, list[str]]:
         rel, ids = snippet_info(held, i)
         frames.setdefault(rel.split("/")[-1], set()).update(ids)
     return {name: sorted(ids) for name, ids in frames.items()}
+
+
+def unaugmented(ds: Dataset) -> Dataset:
+    """The snippets of ``ds`` (under any Subsets and ConcatDatasets) as the networks see them at test time:
+    each ``SnippetDataset``'s :meth:`~vdepth.data.snippets.SnippetDataset.unaugmented` view, in the same order."""
+    if isinstance(ds, Subset):
+        return Subset(unaugmented(ds.dataset), ds.indices)
+    if isinstance(ds, ConcatDataset):
+        return ConcatDataset([unaugmented(d) for d in ds.datasets])
+    view = getattr(ds, "unaugmented", None)
+    return view() if callable(view) else ds
 
 
 def set_epoch(ds, epoch: int) -> None:
