@@ -62,7 +62,9 @@ from .config import (Config, ConfigError, DataConfig, ModelConfig, OptimConfig, 
 from .errors import OutputError, run_command, writable_folder
 from .models import build_models
 from .resnet import load_resnet_weights
-from .training.datasets import Loaders, build_datasets, build_holdout_dataset, holdout_frames_by_drive, make_loaders
+from .training.bn_stats import recompute_bn_statistics
+from .training.datasets import (Loaders, build_datasets, build_holdout_dataset, holdout_frames_by_drive, make_loaders,
+                                unaugmented)
 from .training.distributed import barrier, init_distributed, rank, select_device, world_size
 from .training.ema import build_ema
 from .training.logs import Logger, ProgressBar, StopFlag
@@ -127,8 +129,11 @@ def fit(config: Config, *, resume: str | bool | None = None, train_dataset: Data
                 if rt.val_every_epochs and c.epoch % rt.val_every_epochs == 0:
                     run.validate()
                 run.save_last()
-            if not status.startswith("signal") and run.last_val_step != c.step:
-                run.validate()
+            if not status.startswith("signal"):
+                if opt.recompute_bn:
+                    run.recompute_bn()
+                if run.last_val_step != c.step:
+                    run.validate()
             run.save_last()
         if run.bar is not None:
             run.bar.close()
@@ -187,6 +192,19 @@ class _Run:
     def save_sample(self) -> None:
         save_sample(self.state.eval_depth_net, self.sample_img.to(self.device),
                     self.out_dir / "samples" / f"disp_step{self.counters.step:07d}.png")
+
+    def recompute_bn(self) -> None:
+        """``optim.recompute_bn`` (rank 0): the evaluated networks' batch-norm statistics measured again on one
+        pass of the training snippets, not augmented (:mod:`vdepth.training.bn_stats`); validation follows."""
+        if self.is_main:
+            t = time.time()
+            seen = recompute_bn_statistics(self.state.eval_depth_net, self.state.eval_pose_net,
+                                           unaugmented(self.loaders.train_dataset), batch_size=self.cfg.optim.batch_size,
+                                           device=self.device, channels_last=self.cfg.runtime.channels_last)
+            self.logger.write({"kind": "recompute_bn", "step": self.counters.step, "snippets": seen,
+                               "seconds": round(time.time() - t, 3)})
+        self.last_val_step = -1
+        barrier()
 
     def validate(self) -> None:
         """Validate (rank 0) on the validation and holdout sets, log, keep ``best.pt``, write a sample."""
