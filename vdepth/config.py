@@ -23,6 +23,7 @@ from typing import Any
 
 from .data.hints import HINT_RESOLUTIONS
 from .errors import ConfigError
+from .nets import INPUT_NORMS
 from .losses import LossConfig
 
 __all__ = [
@@ -143,12 +144,15 @@ class ModelConfig:
     init_checkpoint: str = ""        # start from this checkpoint's weights (its moving average when it has one), e.g. a synthetic-world run; "" = random init; a resume ignores it
     encoder: str = "dispnet"         # DepthNet encoder: "dispnet" (the paper's DispNetS), "resnet18" or "resnet50" (vdepth.resnet; same decoder and heads; n_levels is then 5)
     decoder_activation: str = "relu" # DepthNet decoder: "relu" (DispNetS's) or "elu" (monodepth's: no depth floor where every ReLU is off; see nets.DepthNet)
+    input_norm: str = "fixed"        # DepthNet input: "fixed" (minus 0.45; ImageNet's with encoder_weights) or "image" (each image
+                                     # standardised over its channels and pixels: no global exposure gain reaches it; not in the paper)
     encoder_weights: str = ""        # ResNet only: a torchvision ImageNet state dict (.pth) loaded into the encoder at the start of a run, input ImageNet-normalised; "" = from scratch
 
     def __post_init__(self):
         _check("model", base_channels=(self.base_channels, 1), n_levels=(self.n_levels, 4))
         _check_choice("model.encoder", self.encoder, ("dispnet", "resnet18", "resnet50"))
         _check_choice("model.decoder_activation", self.decoder_activation, ("relu", "elu"))
+        _check_choice("model.input_norm", self.input_norm, INPUT_NORMS)
         if self.encoder == "dispnet" and self.encoder_weights:
             raise ValueError("model.encoder_weights: ImageNet weights need a ResNet model.encoder, got 'dispnet'")
         if self.encoder != "dispnet" and self.coord_channel:

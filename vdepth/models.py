@@ -22,7 +22,8 @@ def build_depth_net(cfg: Config) -> DepthNet:
         raise ConfigError(f"model.residual: expected 'none', 'full' or 'detach', got {m.residual!r}")
     return DepthNet(max_disp=m.max_disp, init_disp=m.init_disp, base_channels=m.base_channels, n_levels=m.n_levels,
                     residual=residual, coord_channel=m.coord_channel, encoder=m.encoder,
-                    imagenet_input=bool(m.encoder_weights), decoder_activation=m.decoder_activation)
+                    imagenet_input=bool(m.encoder_weights), decoder_activation=m.decoder_activation,
+                    input_norm=m.input_norm)
 
 
 def build_models(cfg: Config) -> tuple[DepthNet, PoseMaskNet | None]:

@@ -33,7 +33,7 @@ import torch.nn.functional as F
 from .geometry import check_shape
 from .resnet import IMAGENET_MEAN, IMAGENET_STD, RESNET_ENCODERS, ResNetEncoder
 
-__all__ = ["DepthOutput", "PoseMaskOutput", "DepthNet", "PoseMaskNet", "disparity_to_depth_m"]
+__all__ = ["DepthOutput", "PoseMaskOutput", "DepthNet", "PoseMaskNet", "disparity_to_depth_m", "standardise_images", "INPUT_NORMS"]
 
 
 @dataclass
@@ -73,6 +73,15 @@ def disparity_to_depth_m(disp_frac: torch.Tensor, focal_px, baseline_m, min_disp
 # monodepth's ELU in the decoder, whose gradient is never zero (a pixel at which every ReLU of the last decoder
 # layer is off gets the head's bias alone, the untrained network's disparity, and no gradient to move it)
 ACTIVATIONS = {"relu": nn.ReLU, "elu": nn.ELU}
+INPUT_NORMS = ("fixed", "image")  # DepthNet(input_norm=...)
+
+
+def standardise_images(img: torch.Tensor, min_std: float = 1e-3) -> torch.Tensor:
+    """Each image of ``B x C x H x W`` minus its mean, divided by its standard deviation (both over its
+    channels and pixels; the deviation at least ``min_std``, so a flat image gives zeros)."""
+    mean = img.mean(dim=(1, 2, 3), keepdim=True)
+    std = img.std(dim=(1, 2, 3), keepdim=True).clamp(min=min_std)
+    return (img - mean) / std
 
 
 def _conv_bn(c_in: int, c_out: int, k: int, stride: int = 1, activation: str = "relu") -> nn.Sequential:
@@ -138,13 +147,19 @@ class DepthNet(nn.Module):
             and decoder convolution; the encoder keeps its ReLUs. With ReLU, where all the last decoder
             layer's features are zero the head outputs its bias alone (about ``init_disp``) and passes no
             gradient back: a depth floor the far field and the sky stay on (not in the paper).
+        input_norm: ``"fixed"`` (the input minus 0.45, or ImageNet's mean and std with ``imagenet_input``) or
+            ``"image"``: each image standardised to zero mean and unit standard deviation over its channels and
+            pixels, so that a global exposure gain does not reach the network (not in the paper).
     """
 
     def __init__(self, max_disp: float = 0.3, init_disp: float = 0.01, base_channels: int = 32,
                  n_levels: int = 6, init_std: float = 0.0, residual: bool | str = False,
                  coord_channel: bool = False, encoder: str = "dispnet", imagenet_input: bool = False,
-                 decoder_activation: str = "relu"):
+                 decoder_activation: str = "relu", input_norm: str = "fixed"):
         super().__init__()
+        if input_norm not in INPUT_NORMS:
+            raise ValueError(f"DepthNet: input_norm must be one of {list(INPUT_NORMS)}, got {input_norm!r}")
+        self.input_norm = input_norm
         if decoder_activation not in ACTIVATIONS:
             raise ValueError(f"DepthNet: decoder_activation must be one of {sorted(ACTIVATIONS)}, "
                              f"got {decoder_activation!r}")
@@ -202,9 +217,12 @@ class DepthNet(nn.Module):
 
     def forward(self, img: torch.Tensor) -> DepthOutput:
         check_shape("img", img, ("B", 3, "H", "W"))
+        if self.input_norm == "image":
+            img = standardise_images(img)
         x, H, W = _pad_to_multiple(img, 2 ** self.n_levels)
         if self.encoder_name == "dispnet":
-            x = x - 0.45  # centre the [0, 1] input
+            if self.input_norm == "fixed":
+                x = x - 0.45  # centre the [0, 1] input
             if self.coord_channel:
                 rows = torch.linspace(-1.0, 1.0, H, device=x.device, dtype=x.dtype).view(1, 1, H, 1)
                 rows = F.pad(rows, (0, 0, 0, x.shape[-2] - H), mode="replicate")
@@ -214,7 +232,9 @@ class DepthNet(nn.Module):
                 x = stage(x)
                 feats.append(x)
         else:
-            feats = self.encoder((x - self.input_mean.to(x.dtype)) / self.input_std.to(x.dtype))
+            if self.input_norm == "fixed":
+                x = (x - self.input_mean.to(x.dtype)) / self.input_std.to(x.dtype)
+            feats = self.encoder(x)
             x = feats[-1]
         outs: list[torch.Tensor] = []
         disp, logit = None, None
