@@ -652,6 +652,23 @@ def test_format_table_and_atomic_json(tmp_path):
     assert json.loads(out.read_text()) == {"a": 1} and os.listdir(out.parent) == ["r.json"]
 
 
+def test_image_gain_darkens_or_brightens_what_the_network_sees(tmp_path):
+    """--gain: the image times the gain, clipped to [0, 1], reaches the network; the ground truth does not move.
+    OracleNet reads depth from the brightness, so it is exact at gain 1 and off by a closed form otherwise."""
+    _, levels = make_world(tmp_path)
+    kw = dict(height=16, width=48, drives=["2011_01_01_drive_0001_sync"], crop=None, median_scaling=False)
+    assert E.evaluate_drives(OracleNet(), tmp_path, image_gain=1.0, **kw)["mean"]["metric"]["abs_rel"] < 1e-5
+    for gain in (0.5, 10.0):  # 10: every grey level clips to white
+        res = E.evaluate_drives(OracleNet(), tmp_path, image_gain=gain, **kw)
+        assert res["settings"]["image_gain"] == gain
+        # depth = f b / (d W): Abs Rel = |d_true / d_seen - 1| per frame
+        want = np.mean([abs(oracle_disp(lv) / oracle_disp(min(255.0, lv * gain)) - 1.0)
+                        for (drive, _), lv in levels.items() if drive == "0001"])
+        assert res["mean"]["metric"]["abs_rel"] == pytest.approx(want, rel=1e-3)
+    with pytest.raises(ValueError, match="image_gain"):
+        E.evaluate_drives(OracleNet(), tmp_path, image_gain=0.0, **kw)
+
+
 def _checkpoint(tmp_path, root):
     from vdepth.train import build_models, config_from_dict
 
@@ -716,6 +733,13 @@ def test_cli_writes_json(tmp_path, capsys):
     rc = cli.main(["evaluate", "--checkpoint", str(ckpt), "--data", str(tmp_path / "world"), "--shift-rows", "2",
                    "--reference", "sgbm"])
     assert rc == 2 and "--shift-rows applies to" in capsys.readouterr().err
+    rc = cli.main(["evaluate", "--checkpoint", str(ckpt), "--data", str(tmp_path / "world"), "--gain", "0.5",
+                   "--reference", "sgbm"])
+    assert rc == 2 and "--gain applies to" in capsys.readouterr().err
+    rc = cli.main(["evaluate", "--checkpoint", str(ckpt), "--data", str(tmp_path / "world"), "--max-frames", "3",
+                   "--device", "cpu", "--gain", "0.5", "--out", str(out)])
+    assert rc == 0 and json.loads(out.read_text())["settings"]["image_gain"] == 0.5
+    assert "every image multiplied by 0.5" in capsys.readouterr().out
     rc = cli.main(["evaluate", "--checkpoint", str(ckpt), "--data", str(tmp_path / "world"), "--max-frames", "3",
                    "--device", "cpu", "--depth-bands", "0,20,1000", "--max-depth", "1000", "--out", str(out)])
     assert rc == 0 and len(json.loads(out.read_text())["depth_bands"]["bands"]) == 2
@@ -725,7 +749,7 @@ def test_cli_writes_json(tmp_path, capsys):
                           ("--pose-refine-decay", None), ("--pose-refine-mask", "auto"), ("--pose-refine-max-depth", "25"),
                           ("--pose-refine-max-depth", "0"), ("--pose-refine-starts", "1,2"),
                           ("--pose-refine-starts", "1,-2"), ("--pose-network-scale", "0"), ("--pose-refine-crop", "garg"),
-                          ("--pose-refine-trim", "0.2"), ("--pose-refine-trim", "1")):
+                          ("--pose-refine-trim", "0.2"), ("--pose-refine-trim", "1"), ("--gain", "0"), ("--gain", "nan")):
         rc = cli.main(["evaluate", "--checkpoint", str(ckpt), "--data", str(tmp_path / "world"), "--pose", option]
                       + ([] if value is None else [value]))
         assert rc == 2 and option in capsys.readouterr().err

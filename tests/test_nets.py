@@ -14,7 +14,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from vdepth.nets import DepthNet, DepthOutput, PoseMaskNet, PoseMaskOutput, disparity_to_depth_m
+from vdepth.nets import DepthNet, DepthOutput, PoseMaskNet, PoseMaskOutput, disparity_to_depth_m, standardise_images
 
 BASE = 4  # DepthNet base_channels: small and fast
 SIZES_64 = [(64, 64), (64, 128)]  # multiples of 64
@@ -316,6 +316,35 @@ def test_decoder_floor_where_the_last_layer_is_off(activation):
         assert last_bn.weight.grad.abs().max() > 1e-3 and x.grad.abs().max() > 0
 
 
+def test_standardise_images_per_image_over_channels_and_pixels():
+    g = torch.Generator().manual_seed(0)
+    img = torch.rand(3, 3, 8, 10, generator=g) * torch.tensor([0.2, 1.0, 3.0]).view(3, 1, 1, 1)
+    out = standardise_images(img)
+    for i in range(3):  # each image on its own, all channels together (colour ratios kept)
+        assert out[i].mean().item() == pytest.approx(0.0, abs=1e-6)
+        assert out[i].std().item() == pytest.approx(1.0, abs=1e-5)
+        torch.testing.assert_close(out[i], (img[i] - img[i].mean()) / img[i].std())
+    flat = standardise_images(torch.full((1, 3, 4, 4), 0.7))
+    assert torch.isfinite(flat).all() and flat.abs().max() < 1e-3  # a flat image: zeros (its rounding), not a division by 0
+
+
+@pytest.mark.parametrize("encoder", ["dispnet", "resnet18"])
+def test_input_norm_image_makes_the_depth_indifferent_to_a_global_gain(encoder):
+    """input_norm="image": the same disparities for an image and a darker or brighter copy (no clipping);
+    the fixed normalisation (the default) answers the exposure."""
+    torch.manual_seed(0)
+    img = torch.rand(2, 3, 64, 128) * 0.5
+    for norm, indifferent in (("image", True), ("fixed", False)):
+        net = DepthNet(base_channels=BASE, n_levels=5, encoder=encoder, input_norm=norm).eval()
+        with torch.no_grad():
+            for p in net.pred:  # heads away from their near-constant initial output, so the input shows
+                nn.init.normal_(p.weight, 0.0, 0.3)
+            ref = net(img).disp_left[0]
+            for gain in (0.5, 1.7):
+                close = torch.allclose(net(img * gain).disp_left[0], ref, rtol=1e-4, atol=1e-6)
+                assert close == indifferent, (norm, gain)
+
+
 # ================================================================================================
 # DepthNet: exceptions
 
@@ -327,6 +356,7 @@ def test_decoder_floor_where_the_last_layer_is_off(activation):
     ({"n_levels": 3}, "n_levels"),
     ({"residual": "x"}, "residual"),
     ({"decoder_activation": "tanh"}, "decoder_activation"),
+    ({"input_norm": "batch"}, "input_norm"),
 ])
 def test_depthnet_rejects_bad_arguments(kwargs, field):
     with pytest.raises(ValueError, match=field):

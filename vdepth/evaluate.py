@@ -13,6 +13,7 @@ used to define are re-exported here, so ``from vdepth.evaluate import depth_metr
 from __future__ import annotations
 
 import argparse
+import math
 import os
 from pathlib import Path
 from typing import Sequence
@@ -139,7 +140,7 @@ def evaluate_drives(depth_net: torch.nn.Module, root, drives: Sequence[str] | No
                     median_scaling: bool | str = "both", max_frames: int | None = None,
                     crop: str | Sequence[float] | None = "garg", min_depth: float = 1e-3, max_depth: float = 80.0,
                     batch_size: int = 4, keep_examples: int = 0, progress: bool = False,
-                    split_present: bool = False, shift_rows: int = 0,
+                    split_present: bool = False, shift_rows: int = 0, image_gain: float = 1.0,
                     depth_bands: Sequence[float] | None = None) -> dict:
     """Evaluate a depth network on KITTI-layout drives with ground truth (sec. IV-B; ``06_evaluation``).
 
@@ -155,6 +156,8 @@ def evaluate_drives(depth_net: torch.nn.Module, root, drives: Sequence[str] | No
     image row (the ground plane's cue): each image and its ground truth moved that many rows down (up
     when negative) at the ground truth's resolution, as a camera whose principal point sits that much
     lower would see the scene (the image's edge row repeated, the ground truth's uncovered rows empty).
+    ``image_gain``: a probe of exposure: each image, in [0, 1], multiplied by this gain and clipped to [0, 1]
+    before the network (the ground truth untouched), as a darker or brighter exposure of the same scene.
     ``depth_bands`` (depth edges in metres, e.g. ``(0, 8, 15, 25, 40, 80)``): also ``"depth_bands"``, the
     metric prediction's :func:`vdepth.metrics.ratio_by_depth_band` over every scored pixel of every frame,
     and ``"depth_ceiling"``, :func:`vdepth.metrics.depth_ceiling` over every pixel of the prediction at the
@@ -179,6 +182,9 @@ def evaluate_drives(depth_net: torch.nn.Module, root, drives: Sequence[str] | No
     modes = {"both": ("metric", "median_scaled"), True: ("median_scaled",), False: ("metric",)}[median_scaling]
     split_info: dict = {}
     shift_rows = int(shift_rows)
+    image_gain = float(image_gain)
+    if not (image_gain > 0 and math.isfinite(image_gain)):
+        raise ValueError(f"image_gain: expected a gain > 0, got {image_gain}")
     entries = _evaluation_entries(root, drives, split, max_frames, split_present, split_info)
     device, dtype = net_device_dtype(depth_net)
     calibs: dict = {}
@@ -189,6 +195,8 @@ def evaluate_drives(depth_net: torch.nn.Module, root, drives: Sequence[str] | No
         # resized as uint8, then scaled to [0, 1]: exactly what SnippetDataset feeds the network in training
         imgs = image_tensor([resize_image(b["image"], height, width).astype(np.float32) / 255.0 for b in batch],
                              device, dtype)
+        if image_gain != 1.0:
+            imgs = (imgs * image_gain).clamp(0.0, 1.0)
         disp = predict_disparity(depth_net, imgs, post_process)
         for b, d in zip(batch, disp):
             if not torch.isfinite(d).all():  # a diverged network: name the frame, not a metric's internals
@@ -252,7 +260,8 @@ def evaluate_drives(depth_net: torch.nn.Module, root, drives: Sequence[str] | No
         "settings": {"root": str(root), "drives": sorted({f["drive"] for f in frames_out}),
                      "split": None if split is None else str(split), "height": int(height), "width": int(width),
                      "post_process": post_process, "crop": crop, "min_depth": min_depth, "max_depth": max_depth,
-                     "n_frames": len(frames_out), "skipped": skipped, "shift_rows": shift_rows, **split_info},
+                     "n_frames": len(frames_out), "skipped": skipped, "shift_rows": shift_rows, "image_gain": image_gain,
+                     **split_info},
         "mean": mean,
         "frames": frames_out,
     }
@@ -313,6 +322,9 @@ def add_cli_arguments(parser: argparse.ArgumentParser) -> None:
                         help="a probe of the ground-plane cue: every image and its ground truth moved N rows down (up "
                              "when negative), as a camera with its principal point N rows lower sees the scene; the "
                              "row oracle is left out (it belongs to the unshifted drive)")
+    parser.add_argument("--gain", type=float, default=1.0, metavar="G",
+                        help="a probe of exposure: every image multiplied by G and clipped to [0, 1] before the network, "
+                             "the ground truth untouched (e.g. 0.5: a darker exposure of the same scene)")
     parser.add_argument("--depth-bands", default=None, metavar="EDGES",
                         help="also print where along the depth range the scale is off: median of LiDAR / predicted depth "
                              "over all scored pixels, per band of LiDAR depth between these comma-separated metres, "
@@ -348,6 +360,8 @@ def _check_cli_values(args: argparse.Namespace) -> None:
     if args.max_frames is not None and args.max_frames < 1:
         raise InputError(f"--max-frames: expected an integer >= 1, got {args.max_frames}")
     check_pose_cli_values(args)
+    if not check_finite("--gain", args.gain) > 0:
+        raise InputError(f"--gain: expected a gain > 0, got {args.gain}")
     _depth_band_edges(args.depth_bands)
     for option, path in (("--out", args.out), ("--figure", args.figure)):  # checked before minutes of evaluation
         if path is None:
@@ -366,7 +380,8 @@ def _check_cli_combination(args: argparse.Namespace) -> None:
         raise InputError("--median-scaling and --metric-only exclude each other")
     if args.make3d is None and (args.data is None or args.figure):
         raise InputError("needs --data ROOT (or --make3d DIR); --figure applies to --make3d")
-    for option, given in (("--shift-rows", args.shift_rows), ("--depth-bands", args.depth_bands)):
+    for option, given in (("--shift-rows", args.shift_rows), ("--depth-bands", args.depth_bands),
+                          ("--gain", args.gain != 1.0)):
         if given and (args.make3d is not None or args.reference == "sgbm"):
             raise InputError(f"{option} applies to KITTI-layout ground truth (not --make3d or --reference sgbm)")
     if args.make3d is None and args.reference != "sgbm":
@@ -400,7 +415,7 @@ def run_cli(args: argparse.Namespace) -> int:
                              width=int(width), post_process=args.post_process, median_scaling=scaling,
                              max_frames=args.max_frames, crop=None if args.crop == "none" else args.crop,
                              min_depth=args.min_depth, max_depth=args.max_depth, progress=True,
-                             split_present=args.split_present, shift_rows=args.shift_rows,
+                             split_present=args.split_present, shift_rows=args.shift_rows, image_gain=args.gain,
                              depth_bands=_depth_band_edges(args.depth_bands))
     result["settings"]["checkpoint"] = checkpoint_label(args.checkpoint)
     s = result["settings"]
@@ -416,6 +431,8 @@ def run_cli(args: argparse.Namespace) -> int:
     if args.shift_rows:
         print(f"images and ground truth moved {args.shift_rows} rows {'down' if args.shift_rows > 0 else 'up'} "
               f"(--shift-rows); no row oracle")
+    if args.gain != 1.0:
+        print(f"every image multiplied by {args.gain:g} and clipped to [0, 1] before the network (--gain)")
     if s["skipped"]:  # frames without a scan, or with an empty one
         print(f"skipped {len(s['skipped'])} frame(s) without ground truth: {', '.join(s['skipped'][:5])}"
               + (" ..." if len(s["skipped"]) > 5 else ""))
