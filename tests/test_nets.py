@@ -345,6 +345,30 @@ def test_input_norm_image_makes_the_depth_indifferent_to_a_global_gain(encoder):
                 assert close == indifferent, (norm, gain)
 
 
+def test_group_norm_replaces_every_batch_norm_and_each_image_stands_alone():
+    """norm="group": no batch norm left in either network; training and test mode give the same output, and an
+    image's disparity does not depend on the other images of its batch (with batch norm it does, in training)."""
+    torch.manual_seed(0)
+    depth, pose = DepthNet(base_channels=BASE, n_levels=5, norm="group"), PoseMaskNet(n_frames=3, norm="group")
+    for net in (depth, pose):
+        assert not any(isinstance(m, nn.modules.batchnorm._BatchNorm) for m in net.modules())
+        assert sum(isinstance(m, nn.GroupNorm) for m in net.modules()) > 5
+    img = torch.rand(3, 3, 64, 128)
+    with torch.no_grad():
+        for p in depth.pred:
+            nn.init.normal_(p.weight, 0.0, 0.3)
+        train_out = depth.train()(img).disp_left[0]
+        torch.testing.assert_close(depth.eval()(img).disp_left[0], train_out)
+        torch.testing.assert_close(depth.train()(img[:1]).disp_left[0], train_out[:1], rtol=1e-4, atol=1e-6)
+        batch_norm = DepthNet(base_channels=BASE, n_levels=5).train()
+        assert not torch.allclose(batch_norm(img[:1]).disp_left[0], batch_norm(img).disp_left[0][:1])
+        srcs = torch.rand(3, 2, 3, 64, 128)
+        torch.testing.assert_close(pose.train()(img, srcs).pose[:1], pose.train()(img[:1], srcs[:1]).pose,
+                                   rtol=1e-4, atol=1e-7)
+    with pytest.raises(ValueError, match="norm"):
+        PoseMaskNet(norm="layer")
+
+
 # ================================================================================================
 # DepthNet: exceptions
 
@@ -357,6 +381,7 @@ def test_input_norm_image_makes_the_depth_indifferent_to_a_global_gain(encoder):
     ({"residual": "x"}, "residual"),
     ({"decoder_activation": "tanh"}, "decoder_activation"),
     ({"input_norm": "batch"}, "input_norm"),
+    ({"norm": "instance"}, "norm"),
 ])
 def test_depthnet_rejects_bad_arguments(kwargs, field):
     with pytest.raises(ValueError, match=field):

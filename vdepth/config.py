@@ -23,7 +23,7 @@ from typing import Any
 
 from .data.hints import HINT_RESOLUTIONS
 from .errors import ConfigError
-from .nets import INPUT_NORMS
+from .nets import INPUT_NORMS, NORMS
 from .losses import LossConfig
 
 __all__ = [
@@ -146,6 +146,8 @@ class ModelConfig:
     decoder_activation: str = "relu" # DepthNet decoder: "relu" (DispNetS's) or "elu" (monodepth's: no depth floor where every ReLU is off; see nets.DepthNet)
     input_norm: str = "fixed"        # DepthNet input: "fixed" (minus 0.45; ImageNet's with encoder_weights) or "image" (each image
                                      # standardised over its channels and pixels: no global exposure gain reaches it; not in the paper)
+    norm: str = "batch"              # both networks' normalisation: "batch" (sec. IV-A) or "group" (group norm, the same in training and
+                                     # at test time, no running statistics; not in the paper; a ResNet encoder keeps its batch norms)
     encoder_weights: str = ""        # ResNet only: a torchvision ImageNet state dict (.pth) loaded into the encoder at the start of a run, input ImageNet-normalised; "" = from scratch
 
     def __post_init__(self):
@@ -153,6 +155,7 @@ class ModelConfig:
         _check_choice("model.encoder", self.encoder, ("dispnet", "resnet18", "resnet50"))
         _check_choice("model.decoder_activation", self.decoder_activation, ("relu", "elu"))
         _check_choice("model.input_norm", self.input_norm, INPUT_NORMS)
+        _check_choice("model.norm", self.norm, NORMS)
         if self.encoder == "dispnet" and self.encoder_weights:
             raise ValueError("model.encoder_weights: ImageNet weights need a ResNet model.encoder, got 'dispnet'")
         if self.encoder != "dispnet" and self.coord_channel:

@@ -23,7 +23,7 @@ def build_depth_net(cfg: Config) -> DepthNet:
     return DepthNet(max_disp=m.max_disp, init_disp=m.init_disp, base_channels=m.base_channels, n_levels=m.n_levels,
                     residual=residual, coord_channel=m.coord_channel, encoder=m.encoder,
                     imagenet_input=bool(m.encoder_weights), decoder_activation=m.decoder_activation,
-                    input_norm=m.input_norm)
+                    input_norm=m.input_norm, norm=m.norm)
 
 
 def build_models(cfg: Config) -> tuple[DepthNet, PoseMaskNet | None]:
@@ -33,5 +33,5 @@ def build_models(cfg: Config) -> tuple[DepthNet, PoseMaskNet | None]:
     pose_net = None
     if cfg.loss.use_temporal:
         pose_net = PoseMaskNet(n_frames=cfg.data.snippet_length, with_mask=m.with_mask and cfg.loss.use_mask,
-                               pose_scale=m.pose_scale, translation_scale=m.translation_scale or None)
+                               pose_scale=m.pose_scale, translation_scale=m.translation_scale or None, norm=m.norm)
     return depth_net, pose_net

@@ -33,7 +33,7 @@ import torch.nn.functional as F
 from .geometry import check_shape
 from .resnet import IMAGENET_MEAN, IMAGENET_STD, RESNET_ENCODERS, ResNetEncoder
 
-__all__ = ["DepthOutput", "PoseMaskOutput", "DepthNet", "PoseMaskNet", "disparity_to_depth_m", "standardise_images", "INPUT_NORMS"]
+__all__ = ["DepthOutput", "PoseMaskOutput", "DepthNet", "PoseMaskNet", "disparity_to_depth_m", "standardise_images", "INPUT_NORMS", "NORMS"]
 
 
 @dataclass
@@ -84,19 +84,35 @@ def standardise_images(img: torch.Tensor, min_std: float = 1e-3) -> torch.Tensor
     return (img - mean) / std
 
 
-def _conv_bn(c_in: int, c_out: int, k: int, stride: int = 1, activation: str = "relu") -> nn.Sequential:
+NORMS = ("batch", "group")  # DepthNet(norm=...), PoseMaskNet(norm=...)
+GROUPS = 8                  # norm="group": groups per layer (fewer where a layer has fewer channels)
+
+
+def _norm(c: int, norm: str) -> nn.Module:
+    """Batch norm (sec. IV-A) or group norm of ``gcd(GROUPS, c)`` groups (Wu and He 2018; not in the paper):
+    each image normalised alone, the same in training and at test time, no running statistics."""
+    return nn.BatchNorm2d(c) if norm == "batch" else nn.GroupNorm(math.gcd(GROUPS, c), c)
+
+
+def _check_norm(norm: str, net: str) -> None:
+    if norm not in NORMS:
+        raise ValueError(f"{net}: norm must be one of {list(NORMS)}, got {norm!r}")
+
+
+def _conv_bn(c_in: int, c_out: int, k: int, stride: int = 1, activation: str = "relu",
+             norm: str = "batch") -> nn.Sequential:
     return nn.Sequential(
         nn.Conv2d(c_in, c_out, k, stride=stride, padding=k // 2, bias=False),
-        nn.BatchNorm2d(c_out),
+        _norm(c_out, norm),
         ACTIVATIONS[activation](inplace=True),
     )
 
 
-def _upconv_bn(c_in: int, c_out: int, activation: str = "relu") -> nn.Sequential:
+def _upconv_bn(c_in: int, c_out: int, activation: str = "relu", norm: str = "batch") -> nn.Sequential:
     """x2 up-sampling: a 4x4 stride-2 transposed convolution (exactly doubles the size)."""
     return nn.Sequential(
         nn.ConvTranspose2d(c_in, c_out, 4, stride=2, padding=1, bias=False),
-        nn.BatchNorm2d(c_out),
+        _norm(c_out, norm),
         ACTIVATIONS[activation](inplace=True),
     )
 
@@ -150,13 +166,16 @@ class DepthNet(nn.Module):
         input_norm: ``"fixed"`` (the input minus 0.45, or ImageNet's mean and std with ``imagenet_input``) or
             ``"image"``: each image standardised to zero mean and unit standard deviation over its channels and
             pixels, so that a global exposure gain does not reach the network (not in the paper).
+        norm: ``"batch"`` (sec. IV-A) or ``"group"``: group norm instead in the DispNetS encoder and the decoder
+            (not in the paper; a ResNet encoder keeps its batch norms).
     """
 
     def __init__(self, max_disp: float = 0.3, init_disp: float = 0.01, base_channels: int = 32,
                  n_levels: int = 6, init_std: float = 0.0, residual: bool | str = False,
                  coord_channel: bool = False, encoder: str = "dispnet", imagenet_input: bool = False,
-                 decoder_activation: str = "relu", input_norm: str = "fixed"):
+                 decoder_activation: str = "relu", input_norm: str = "fixed", norm: str = "batch"):
         super().__init__()
+        _check_norm(norm, "DepthNet")
         if input_norm not in INPUT_NORMS:
             raise ValueError(f"DepthNet: input_norm must be one of {list(INPUT_NORMS)}, got {input_norm!r}")
         self.input_norm = input_norm
@@ -185,7 +204,7 @@ class DepthNet(nn.Module):
             self.enc = nn.ModuleList()
             c_prev = 4 if self.coord_channel else 3
             for c, k in zip(chans, kernels):
-                self.enc.append(nn.Sequential(_conv_bn(c_prev, c, k, stride=2), _conv_bn(c, c, k)))
+                self.enc.append(nn.Sequential(_conv_bn(c_prev, c, k, stride=2, norm=norm), _conv_bn(c, c, k, norm=norm)))
                 c_prev = c
         else:
             self.encoder = ResNetEncoder(encoder)
@@ -204,8 +223,8 @@ class DepthNet(nn.Module):
             skip = chans[n_levels - 2 - j] if j < n_levels - 1 else 0
             res_index = n_levels - 1 - j  # output resolution 1/2^res_index
             with_disp = res_index < 3  # disparities of the coarser scale feed the finer ones
-            self.up.append(_upconv_bn(c_in, c, decoder_activation))
-            self.iconv.append(_conv_bn(c + skip + (2 if with_disp else 0), c, 3, activation=decoder_activation))
+            self.up.append(_upconv_bn(c_in, c, decoder_activation, norm=norm))
+            self.iconv.append(_conv_bn(c + skip + (2 if with_disp else 0), c, 3, activation=decoder_activation, norm=norm))
             if res_index < 4:
                 self.pred.append(nn.Conv2d(c, 2, 3, padding=1))
             c_in = c
@@ -272,12 +291,14 @@ class PoseMaskNet(nn.Module):
     takes hundreds of steps to reach; rotations between frames stay small either way. Mask: 5 transposed
     convolutions on the first 5 encoder layers (with skips), 4 scales of ``2 (N-1)`` channels with a
     softmax over each pair; the second channel of each pair is the mask (eq. 9).
-    Inputs: multiples of 32 in height and width (others are padded and cropped back).
+    Inputs: multiples of 32 in height and width (others are padded and cropped back). ``norm``: ``"batch"``
+    (sec. IV-A) or ``"group"`` (group norm instead; not in the paper).
     """
 
     def __init__(self, n_frames: int = 3, with_mask: bool = True, pose_scale: float = 0.01, init_std: float = 0.0,
-                 translation_scale: float | None = None):
+                 translation_scale: float | None = None, norm: str = "batch"):
         super().__init__()
+        _check_norm(norm, "PoseMaskNet")
         if n_frames < 2:
             raise ValueError(f"PoseMaskNet: n_frames must be >= 2, got {n_frames}")
         self.n_src, self.with_mask, self.pose_scale = n_frames - 1, bool(with_mask), float(pose_scale)
@@ -287,7 +308,7 @@ class PoseMaskNet(nn.Module):
         self.enc = nn.ModuleList()
         c_prev = 3 * n_frames
         for c, k in zip(chans, kernels):
-            self.enc.append(_conv_bn(c_prev, c, k, stride=2))
+            self.enc.append(_conv_bn(c_prev, c, k, stride=2, norm=norm))
             c_prev = c
         self.pose_pred = nn.Conv2d(chans[-1], 6 * self.n_src, 1)
         if self.with_mask:
@@ -296,7 +317,8 @@ class PoseMaskNet(nn.Module):
             c_in = chans[4]
             for i, c in enumerate(up_chans):
                 skip = chans[3 - i] if i < 4 else 0
-                self.mask_up.append(nn.ModuleDict({"up": _upconv_bn(c_in, c), "fuse": _conv_bn(c + skip, c, 3)}))
+                self.mask_up.append(nn.ModuleDict({"up": _upconv_bn(c_in, c, norm=norm),
+                                                   "fuse": _conv_bn(c + skip, c, 3, norm=norm)}))
                 c_in = c
             self.mask_pred = nn.ModuleList([nn.Conv2d(c, 2 * self.n_src, 3, padding=1) for c in up_chans[1:]])
         _gaussian_init(self, init_std)
