@@ -33,7 +33,8 @@ import torch.nn.functional as F
 from .geometry import check_shape
 from .resnet import IMAGENET_MEAN, IMAGENET_STD, RESNET_ENCODERS, ResNetEncoder
 
-__all__ = ["DepthOutput", "PoseMaskOutput", "DepthNet", "PoseMaskNet", "disparity_to_depth_m", "standardise_images", "INPUT_NORMS", "NORMS"]
+__all__ = ["DepthOutput", "PoseMaskOutput", "DepthNet", "PoseMaskNet", "disparity_to_depth_m", "standardise_images",
+           "INPUT_NORMS", "NORMS"]
 
 
 @dataclass

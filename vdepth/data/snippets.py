@@ -14,7 +14,6 @@ of the snippets (the paper's "3/5 of the data" experiment). Taught in ``00_data_
 from __future__ import annotations
 
 import copy
-
 import os
 import warnings
 from pathlib import Path
