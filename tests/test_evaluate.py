@@ -3,6 +3,7 @@ symmetry identities), metric depth at the ground truth's resolution, drive evalu
 KITTI-layout world with exact depth, pose ATE and snippet trajectories, the CLI, and errors."""
 from __future__ import annotations
 
+import itertools
 import json
 import os
 from pathlib import Path
@@ -839,3 +840,43 @@ def test_a_2011_09_26_checkpoint_on_the_2011_09_30_drive_uses_that_drives_calibr
     theirs = disparity_to_gt_depth(disp, (370, 1226), 721.5377 * 1226 / 1242, 0.5327)[0, 0].numpy()
     np.testing.assert_allclose(ex["depth"], own, rtol=1e-4)
     assert np.abs(ex["depth"] / theirs - 1).min() > 0.002  # the training date's f b / W would be 0.25% off
+
+
+def test_pairs_script_scores_every_network_and_every_pair(tmp_path, capsys):
+    """docs/pairs_h9.py: two runs of two networks give 4 networks and 6 pairs, each pair's number that of
+    vdepth evaluate on the two networks as one; a folder without train/last.pt is refused, naming it."""
+    import importlib.util
+
+    from tiny_kitti import DATE, add_velodyne, make_tiny_kitti
+    from vdepth.inference import load_for_inference
+    from vdepth.train import build_models, config_from_dict
+
+    root = make_tiny_kitti(tmp_path / "kitti", n_frames=4, height=32, width=96)
+    add_velodyne(root / DATE / f"{DATE}_drive_0001_sync", range(4))
+    cfg = {"data": {"root": str(root), "height": 32, "width": 96}, "model": {"base_channels": 4, "n_levels": 5}}
+    for k, (run, member) in enumerate(itertools.product(("a", "b"), ("train", "train_member1"))):
+        torch.manual_seed(k)
+        depth_net, pose_net = build_models(config_from_dict(cfg))
+        for p in depth_net.pred:  # away from the untrained constant, so the networks differ
+            torch.nn.init.normal_(p.weight, 0.0, 0.3)
+        (tmp_path / run / member).mkdir(parents=True)
+        torch.save({"config": cfg, "depth_net": depth_net.state_dict(), "pose_net": pose_net.state_dict()},
+                   tmp_path / run / member / "last.pt")
+    spec = importlib.util.spec_from_file_location("pairs_h9", Path(__file__).resolve().parents[1] / "docs" / "pairs_h9.py")
+    script = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(script)
+    records = script.main(["--runs", str(tmp_path / "a"), str(tmp_path / "b"), "--data", str(root),
+                           "--drive", f"{DATE}_drive_0001_sync", "--frames", "1-3", "--below", "100"])
+    assert [len(r["networks"]) for r in records] == [1] * 4 + [2] * 6 and all(r["n_frames"] == 3 for r in records)
+    assert len({r["abs_rel"] for r in records}) > 1
+    pair = next(r for r in records if r["networks"] == ["a:1", "b:0"])
+    net, _, h, w = load_for_inference([tmp_path / "a" / "train_member1" / "last.pt", tmp_path / "b" / "train" / "last.pt"])
+    (tmp_path / "split.txt").write_text("".join(f"{DATE}/{DATE}_drive_0001_sync {f} l\n" for f in (1, 2, 3)))
+    direct = E.evaluate_drives(net, root, split=tmp_path / "split.txt", height=h, width=w, median_scaling=False)
+    assert pair["abs_rel"] == round(direct["mean"]["metric"]["abs_rel"], 4)
+    summary_line = capsys.readouterr().out.splitlines()[-1]
+    assert summary_line.startswith("6 pairs: mean") and summary_line.endswith("; 6 below 100")
+    (tmp_path / "c").mkdir()
+    with pytest.raises(SystemExit, match="train/last.pt"):
+        script.main(["--runs", str(tmp_path / "c"), "--data", str(root), "--drive", f"{DATE}_drive_0001_sync",
+                     "--frames", "1-3"])

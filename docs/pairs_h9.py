@@ -1,0 +1,79 @@
+"""How far apart the draws of one setting fall: metric Abs Rel against LiDAR of every network of some
+``vdepth demo`` runs, alone and two at a time, on frames of a training drive.
+
+A run of the KITTI preset trains two networks whose depths are averaged (``runtime.members``), and each
+member's training depends on its seed alone, so any two networks of several runs of one setting are a draw
+of it. For the held-out end of drive 0009 (H9 of docs/results.md):
+
+    python docs/pairs_h9.py --runs runs/demo runs/demo_s2 runs/demo_s4 --data $VDEPTH_KITTI_ROOT \\
+        --drive 2011_09_26_drive_0009_sync --frames 39-50 --below 0.1638 0.1678
+
+Prints one JSON line per network and per pair (``vdepth evaluate``'s metric Abs Rel and d<1.25, flip
+post-processing as its default), then the pairs' mean, standard deviation and range and, with ``--below``,
+how many pairs lie below each threshold. Choose the frames on a training drive; an evaluation drive chooses
+nothing.
+"""
+from __future__ import annotations
+
+import argparse
+import itertools
+import json
+import statistics
+import tempfile
+from pathlib import Path
+
+import torch
+
+from vdepth.data.kitti import find_drives, get_drive
+from vdepth.evaluate import evaluate_drives
+from vdepth.inference import load_for_inference
+from vdepth.stereo_reference import parse_frame_range
+
+
+def run_networks(run: Path) -> list[Path]:
+    """``train/last.pt`` and each ``train_member*/last.pt`` of a ``vdepth demo`` folder, in member order."""
+    found = [run / "train" / "last.pt"] + sorted(run.glob("train_member*/last.pt"),
+                                                  key=lambda p: int(p.parent.name.removeprefix("train_member")))
+    missing = [str(p) for p in found if not p.is_file()]
+    if missing:
+        raise SystemExit(f"pairs_h9: {run}: no {missing[0]} (a vdepth demo folder holds train/last.pt)")
+    return found
+
+
+def main(argv=None) -> list[dict]:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--runs", nargs="+", required=True, help="vdepth demo folders (each with train/, train_member1/, ...)")
+    ap.add_argument("--data", required=True, help="KITTI raw root")
+    ap.add_argument("--drive", required=True, help="a drive with velodyne_points, e.g. 2011_09_26_drive_0009_sync")
+    ap.add_argument("--frames", required=True, help="FIRST-LAST frame numbers (a training drive's held-out end)")
+    ap.add_argument("--below", nargs="*", type=float, default=[], metavar="T", help="count the pairs below each T")
+    ap.add_argument("--threads", type=int, default=1)
+    args = ap.parse_args(argv)
+    torch.set_num_threads(args.threads)
+    drive = get_drive(find_drives(args.data), args.drive)
+    first, last = parse_frame_range(args.frames)
+    nets = [(f"{Path(run).name}:{i}", p) for run in args.runs for i, p in enumerate(run_networks(Path(run)))]
+    records, raw = [], []
+    with tempfile.TemporaryDirectory() as tmp:
+        split = Path(tmp) / "frames.txt"
+        split.write_text("".join(f"{drive.date}/{drive.name} {f} l\n" for f in range(first, last + 1)))
+        for group in [(n,) for n in nets] + list(itertools.combinations(nets, 2)):
+            net, _, height, width = load_for_inference([p for _, p in group])
+            res = evaluate_drives(net, args.data, split=split, height=height, width=width, median_scaling=False)
+            m = res["mean"]["metric"]
+            rec = {"networks": [label for label, _ in group], "abs_rel": round(m["abs_rel"], 4),
+                   "a1": round(m["a1"], 3), "n_frames": res["settings"]["n_frames"]}
+            records.append(rec)
+            raw.append(m["abs_rel"])
+            print(json.dumps(rec), flush=True)
+    pairs = [v for r, v in zip(records, raw) if len(r["networks"]) == 2]  # unrounded
+    if len(pairs) > 1:
+        line = (f"{len(pairs)} pairs: mean {statistics.mean(pairs):.4f}, sd {statistics.stdev(pairs):.4f}, "
+                f"range {min(pairs):.4f}-{max(pairs):.4f}")
+        line += "".join(f"; {sum(p < t for p in pairs)} below {t:g}" for t in args.below)
+        print(line)
+    return records
+
+
+if __name__ == "__main__":
+    main()
