@@ -123,6 +123,19 @@ def test_overrides_parse_values_and_find_sections():
     assert cfg.optim.time_budget_s is None
 
 
+@pytest.mark.parametrize("field,good,bad", [("model.input_norm", "image", "batch"), ("model.norm", "group", "layer")])
+def test_normalisation_choices_reach_the_networks_and_others_are_refused(field, good, bad):
+    from vdepth.models import build_models
+
+    depth_net, pose_net = build_models(train.load_config(None, [f"{field}={good}", "model.base_channels=4"]))
+    if field == "model.input_norm":
+        assert depth_net.input_norm == good
+    else:
+        assert all(any(isinstance(m, torch.nn.GroupNorm) for m in n.modules()) for n in (depth_net, pose_net))
+    with pytest.raises(ValueError, match=field.replace(".", r"\.")):
+        train.load_config(None, [f"{field}={bad}"])
+
+
 def test_config_errors_name_file_field_and_type(tmp_path):
     bad = tmp_path / "bad.toml"
     bad.write_text("[optim]\nlr = 'fast'\n")
