@@ -71,23 +71,18 @@ def recompute_checkpoint(path, out_path, device: torch.device | str = "cpu") -> 
     augmented; written (atomically) to ``out_path``. The evaluated networks are the moving average of the
     weights when the run kept one (``depth_net_ema``, ``pose_net_ema``), else the trained ones. Returns the
     number of snippets seen."""
-    from ..checkpoint import atomic_save, inference_state, load_checkpoint, load_weights
-    from ..config import config_from_dict
-    from ..models import build_models
+    from ..checkpoint import atomic_save, load_checkpoint, load_depth_net, load_pose_net
     from .datasets import build_datasets, unaugmented
 
-    ckpt = load_checkpoint(path)
-    cfg = config_from_dict(ckpt["config"], source=f"{path} (config)")
-    depth_net, pose_net = build_models(cfg)
-    load_weights(depth_net, inference_state(ckpt, "depth_net"), path)
-    if pose_net is not None:
-        load_weights(pose_net, inference_state(ckpt, "pose_net"), path, "pose_net")
+    depth_net, cfg = load_depth_net(path)  # the evaluated weights, as every consumer of a checkpoint loads them
+    pose_net = load_pose_net(path)
     channels_last = cfg.runtime.channels_last
     for net in (depth_net, pose_net):
         if net is not None:
             net.to(device, memory_format=torch.channels_last if channels_last else torch.preserve_format)
     seen = recompute_bn_statistics(depth_net, pose_net, unaugmented(build_datasets(cfg)[0]),
                                    batch_size=cfg.optim.batch_size, device=device, channels_last=channels_last)
+    ckpt = load_checkpoint(path)
     for key, net in (("depth_net", depth_net), ("pose_net", pose_net)):
         if net is not None:
             state = {k: v.cpu().contiguous() for k, v in net.state_dict().items()}
