@@ -10,8 +10,10 @@ of it. For the held-out end of drive 0009 (H9 of docs/results.md):
 
 Prints one JSON line per network and per pair (``vdepth evaluate``'s metric Abs Rel and d<1.25, flip
 post-processing as its default), then the pairs' mean, standard deviation and range and, with ``--below``,
-how many pairs lie below each threshold. Choose the frames on a training drive; an evaluation drive chooses
-nothing.
+how many pairs lie below each threshold. With ``--subsets K``, also what a setting judged on K networks of
+its own can show: for every choice of K of the networks, the mean over its K (K - 1) / 2 pairs, and those
+means' mean, standard deviation, range and 5th percentile (a null setting's K-network mean falls below that
+one time in twenty). Choose the frames on a training drive; an evaluation drive chooses nothing.
 """
 from __future__ import annotations
 
@@ -47,12 +49,18 @@ def main(argv=None) -> list[dict]:
     ap.add_argument("--drive", required=True, help="a drive with velodyne_points, e.g. 2011_09_26_drive_0009_sync")
     ap.add_argument("--frames", required=True, help="FIRST-LAST frame numbers (a training drive's held-out end)")
     ap.add_argument("--below", nargs="*", type=float, default=[], metavar="T", help="count the pairs below each T")
+    ap.add_argument("--subsets", type=int, default=None, metavar="K",
+                    help="also the mean over the pairs of every K of the networks (K >= 2)")
     ap.add_argument("--threads", type=int, default=1)
     args = ap.parse_args(argv)
+    if args.subsets is not None and args.subsets < 2:
+        raise SystemExit(f"pairs_h9: --subsets: expected K >= 2 networks, got {args.subsets}")
     torch.set_num_threads(args.threads)
     drive = get_drive(find_drives(args.data), args.drive)
     first, last = parse_frame_range(args.frames)
     nets = [(f"{Path(run).name}:{i}", p) for run in args.runs for i, p in enumerate(run_networks(Path(run)))]
+    if args.subsets is not None and args.subsets > len(nets):
+        raise SystemExit(f"pairs_h9: --subsets {args.subsets}: only {len(nets)} networks in --runs")
     records, raw = [], []
     with tempfile.TemporaryDirectory() as tmp:
         split = Path(tmp) / "frames.txt"
@@ -72,7 +80,29 @@ def main(argv=None) -> list[dict]:
                 f"range {min(pairs):.4f}-{max(pairs):.4f}")
         line += "".join(f"; {sum(p < t for p in pairs)} below {t:g}" for t in args.below)
         print(line)
+    if args.subsets is not None:
+        print(subsets_line([label for label, _ in nets], records, raw, args.subsets))
     return records
+
+
+def percentile(values: list[float], q: float) -> float:
+    """The ``q``-quantile (0..1) of ``values``, linear between order statistics (numpy's default)."""
+    ordered = sorted(values)
+    pos = q * (len(ordered) - 1)
+    lo = int(pos)
+    hi = min(lo + 1, len(ordered) - 1)
+    return ordered[lo] + (pos - lo) * (ordered[hi] - ordered[lo])
+
+
+def subsets_line(labels: list[str], records: list[dict], raw: list[float], k: int) -> str:
+    """One line: over every choice of ``k`` of the networks ``labels``, the mean of its pairs' Abs Rel
+    (unrounded ``raw``, one per record), then those means' mean, sd, range and 5th percentile."""
+    pair_value = {tuple(r["networks"]): v for r, v in zip(records, raw) if len(r["networks"]) == 2}
+    means = [statistics.mean(pair_value[pair] for pair in itertools.combinations(chosen, 2))
+             for chosen in itertools.combinations(labels, k)]
+    sd = statistics.stdev(means) if len(means) > 1 else 0.0
+    return (f"{len(means)} choices of {k} networks, mean of their pairs: mean {statistics.mean(means):.4f}, "
+            f"sd {sd:.4f}, range {min(means):.4f}-{max(means):.4f}, 5th percentile {percentile(means, 0.05):.4f}")
 
 
 if __name__ == "__main__":

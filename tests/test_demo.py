@@ -171,6 +171,27 @@ def test_interrupted_training_resumes_from_last_pt_with_the_budget_left(tmp_path
     assert len(results["invocations"]) == 2 and (out / "report.md").is_file()
 
 
+def test_train_only_stops_before_any_evaluation_and_a_rerun_evaluates(tmp_path, monkeypatch, capsys):
+    """--train-only trains and evaluates nothing (no report, no evaluate stage); the same command without it
+    then evaluates the trained networks without training again, and the report is that of one full run."""
+    out = tmp_path / "out"
+    real_evaluate, real_fit = E.evaluate_drives, train.fit
+    monkeypatch.setattr(E, "evaluate_drives", lambda *a, **k: pytest.fail("--train-only evaluated"))
+    assert cli.main(["demo", "--out", str(out), "--data", "synthetic", "--train-only", "--set", *TINY]) == 0
+    printed = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert printed == {"train_only": True, "checkpoints": [str(out / "train" / "last.pt")], "steps": [2]}
+    assert torch.load(out / "train" / "last.pt", weights_only=True)["step"] == 2
+    assert not (out / "report.md").exists() and not (out / "results.json").exists()
+    assert set(json.loads((out / "state.json").read_text())["stages"]) == {"prepare"}
+
+    monkeypatch.setattr(E, "evaluate_drives", real_evaluate)
+    monkeypatch.setattr(train, "fit", lambda *a, **k: pytest.fail("the rerun trained again"))
+    results = demo.run_demo(out, data="synthetic", overrides=TINY)
+    assert results["train"]["step"] == 2 and (out / "report.md").is_file()
+    assert results["invocations"][-1]["stages_run"] == ["evaluate", "figures"]
+    assert results["evaluation"]["model"]["mean"]["metric"]["abs_rel"] > 0
+
+
 def test_stage_state_redoes_a_stage_whose_inputs_changed(tmp_path):
     state = runs.StageState(tmp_path)
     state.put("evaluate", {"step": 2}, {"abs_rel": 0.5})

@@ -6,6 +6,7 @@ from __future__ import annotations
 import itertools
 import json
 import os
+import re
 from pathlib import Path
 
 import cv2
@@ -866,7 +867,8 @@ def test_pairs_script_scores_every_network_and_every_pair(tmp_path, capsys):
     script = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(script)
     records = script.main(["--runs", str(tmp_path / "a"), str(tmp_path / "b"), "--data", str(root),
-                           "--drive", f"{DATE}_drive_0001_sync", "--frames", "1-3", "--below", "100"])
+                           "--drive", f"{DATE}_drive_0001_sync", "--frames", "1-3", "--below", "100",
+                           "--subsets", "3"])
     assert [len(r["networks"]) for r in records] == [1] * 4 + [2] * 6 and all(r["n_frames"] == 3 for r in records)
     assert len({r["abs_rel"] for r in records}) > 1
     pair = next(r for r in records if r["networks"] == ["a:1", "b:0"])
@@ -874,9 +876,23 @@ def test_pairs_script_scores_every_network_and_every_pair(tmp_path, capsys):
     (tmp_path / "split.txt").write_text("".join(f"{DATE}/{DATE}_drive_0001_sync {f} l\n" for f in (1, 2, 3)))
     direct = E.evaluate_drives(net, root, split=tmp_path / "split.txt", height=h, width=w, median_scaling=False)
     assert pair["abs_rel"] == round(direct["mean"]["metric"]["abs_rel"], 4)
-    summary_line = capsys.readouterr().out.splitlines()[-1]
+    *_, summary_line, subsets_line = capsys.readouterr().out.splitlines()
     assert summary_line.startswith("6 pairs: mean") and summary_line.endswith("; 6 below 100")
+    # four choices of three networks, each the mean of its three pairs (by hand, from the printed pairs)
+    by_pair = {tuple(r["networks"]): r["abs_rel"] for r in records if len(r["networks"]) == 2}
+    labels = ["a:0", "a:1", "b:0", "b:1"]
+    means = sorted(np.mean([by_pair[p] for p in itertools.combinations(c, 2)]) for c in itertools.combinations(labels, 3))
+    found = re.match(r"4 choices of 3 networks, mean of their pairs: mean (\S+), sd (\S+), range (\S+)-(\S+), "
+                     r"5th percentile (\S+)$", subsets_line)
+    mean, sd, lo, hi, p5 = (float(v) for v in found.groups())
+    assert mean == pytest.approx(np.mean(means), abs=2e-4) and sd == pytest.approx(np.std(means, ddof=1), abs=2e-4)
+    assert (lo, hi) == pytest.approx((means[0], means[-1]), abs=2e-4)
+    assert p5 == pytest.approx(means[0] + 0.15 * (means[1] - means[0]), abs=2e-4)  # 0.05 x 3 of the way
+    assert lo < hi  # the networks differ, so the choices do
     (tmp_path / "c").mkdir()
     with pytest.raises(SystemExit, match="train/last.pt"):
         script.main(["--runs", str(tmp_path / "c"), "--data", str(root), "--drive", f"{DATE}_drive_0001_sync",
                      "--frames", "1-3"])
+    with pytest.raises(SystemExit, match="--subsets 5: only 4 networks"):
+        script.main(["--runs", str(tmp_path / "a"), str(tmp_path / "b"), "--data", str(root),
+                     "--drive", f"{DATE}_drive_0001_sync", "--frames", "1-3", "--subsets", "5"])

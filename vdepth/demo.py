@@ -198,11 +198,14 @@ def make_figures(cfg, evaluation: dict, train_rec: dict, out: Path, n_examples: 
 def run_demo(out_dir: str | os.PathLike = "runs/demo", data: str = "auto", config: str | None = None,
              overrides: list[str] | None = None, budget_minutes: float | None = None,
              post_process: str = DEFAULT_POST_PROCESS, checkpoint: str = "last", n_examples: int = 3,
-             command: str | None = None, overwrite: bool = False) -> dict:
+             command: str | None = None, overwrite: bool = False, train_only: bool = False) -> dict:
     """Run (or finish) the demo in ``out_dir``; returns the results written to ``results.json``.
 
     A rerun resumes; ``overwrite`` deletes the previous run in ``out_dir`` first and starts afresh
     (:func:`vdepth.runs.start_run_folder`, after the arguments and the config are checked).
+    ``train_only``: prepare and train, then stop before any evaluation, so that a setting can be judged
+    on its training drives' held-out frames before a number of an evaluation drive exists; returns
+    ``{"train_only": True, "checkpoints", "steps"}`` and writes no report. A rerun without it evaluates.
 
     Raises :class:`vdepth.runs.JobError` for bad input (a clear message) and
     :class:`vdepth.runs.Interrupted` when training was stopped by a signal (rerun to resume).
@@ -261,6 +264,9 @@ def run_demo(out_dir: str | os.PathLike = "runs/demo", data: str = "auto", confi
             raise JobError(f"--checkpoint best: the run wrote no best.pt (no validation metric); use --checkpoint last")
         ckpt = ckpts[0] if len(ckpts) == 1 else ckpts
         steps = [r["step"] for r in member_recs]
+        if train_only:
+            _log("stopped after training (--train-only): nothing evaluated; run again without it to evaluate")
+            return {"train_only": True, "checkpoints": [str(c) for c in ckpts], "steps": steps}
         seconds = [r["train_seconds"] for r in member_recs]
         eval_key = {"config": config_fingerprint(cfg), "step": steps[0] if len(steps) == 1 else steps,
                     "protocol": EVALUATION_PROTOCOL, "train_seconds": seconds[0] if len(seconds) == 1 else seconds,
@@ -333,6 +339,9 @@ def add_cli_arguments(parser: argparse.ArgumentParser) -> None:
                         help="evaluate last.pt (default) or best.pt (chosen on the validation metric: on the KITTI "
                              "preset the held-out end of the training drives, never an evaluation drive)")
     parser.add_argument("--examples", type=int, default=3, help="frames shown in the depth figure (>= 1, default 3)")
+    parser.add_argument("--train-only", action="store_true",
+                        help="prepare and train, then stop before any evaluation (judge the held-out frames of the "
+                             "training drives first); the same command without it evaluates and writes the report")
 
 
 def run_cli(args: argparse.Namespace) -> int:
@@ -343,11 +352,14 @@ def run_cli(args: argparse.Namespace) -> int:
         results = run_demo(args.out, data=args.data, config=args.config, overrides=overrides,
                            budget_minutes=args.budget_minutes, post_process=args.post_process,
                            checkpoint=args.checkpoint, n_examples=args.examples, command=command_line(),
-                           overwrite=args.overwrite)
+                           overwrite=args.overwrite, train_only=args.train_only)
     except (Interrupted, KeyboardInterrupt) as e:
         print(f"vdepth demo: interrupted ({e or 'KeyboardInterrupt'}); run the same command again to resume",
               file=sys.stderr)
         return 143 if "SIGTERM" in str(e) else 130  # 128 + the signal's number
+    if results.get("train_only"):
+        print(json.dumps(results))
+        return 0
     m = results["evaluation"]["model"]["mean"]
     print(json.dumps({"report": str(Path(args.out) / "report.md"),
                       "abs_rel_metric": m["metric"]["abs_rel"], "abs_rel_median_scaled": m["median_scaled"]["abs_rel"],
