@@ -21,7 +21,6 @@ import argparse
 import itertools
 import json
 import statistics
-import tempfile
 from pathlib import Path
 
 import torch
@@ -57,23 +56,21 @@ def main(argv=None) -> list[dict]:
         raise SystemExit(f"pairs_h9: --subsets: expected K >= 2 networks, got {args.subsets}")
     torch.set_num_threads(args.threads)
     drive = get_drive(find_drives(args.data), args.drive)
-    first, last = parse_frame_range(args.frames)
+    span = parse_frame_range(args.frames)
     nets = [(f"{Path(run).name}:{i}", p) for run in args.runs for i, p in enumerate(run_networks(Path(run)))]
     if args.subsets is not None and args.subsets > len(nets):
         raise SystemExit(f"pairs_h9: --subsets {args.subsets}: only {len(nets)} networks in --runs")
     records, raw = [], []
-    with tempfile.TemporaryDirectory() as tmp:
-        split = Path(tmp) / "frames.txt"
-        split.write_text("".join(f"{drive.date}/{drive.name} {f} l\n" for f in range(first, last + 1)))
-        for group in [(n,) for n in nets] + list(itertools.combinations(nets, 2)):
-            net, _, height, width = load_for_inference([p for _, p in group])
-            res = evaluate_drives(net, args.data, split=split, height=height, width=width, median_scaling=False)
-            m = res["mean"]["metric"]
-            rec = {"networks": [label for label, _ in group], "abs_rel": round(m["abs_rel"], 4),
-                   "a1": round(m["a1"], 3), "n_frames": res["settings"]["n_frames"]}
-            records.append(rec)
-            raw.append(m["abs_rel"])
-            print(json.dumps(rec), flush=True)
+    for group in [(n,) for n in nets] + list(itertools.combinations(nets, 2)):
+        net, _, height, width = load_for_inference([p for _, p in group])
+        res = evaluate_drives(net, args.data, drives=[drive.name], frame_span=span, height=height, width=width,
+                              median_scaling=False)
+        m = res["mean"]["metric"]
+        rec = {"networks": [label for label, _ in group], "abs_rel": round(m["abs_rel"], 4),
+               "a1": round(m["a1"], 3), "n_frames": res["settings"]["n_frames"]}
+        records.append(rec)
+        raw.append(m["abs_rel"])
+        print(json.dumps(rec), flush=True)
     pairs = [v for r, v in zip(records, raw) if len(r["networks"]) == 2]  # unrounded
     if len(pairs) > 1:
         line = (f"{len(pairs)} pairs: mean {statistics.mean(pairs):.4f}, sd {statistics.stdev(pairs):.4f}, "

@@ -682,6 +682,34 @@ def _checkpoint(tmp_path, root):
     return ckpt
 
 
+def test_frame_span_keeps_the_frame_numbers_asked_for(tmp_path, capsys):
+    """frame_span / --frames: only those frame numbers of every selected drive, before --max-frames thins
+    them; a span with none is an error naming what there is; --frames with --make3d or --pose is refused."""
+    from vdepth import cli
+
+    date, _ = make_world(tmp_path / "world")
+    root = tmp_path / "world"
+    kw = dict(height=16, width=48, median_scaling=False)
+    res = E.evaluate_drives(OracleNet(), root, frame_span=(2, 4), **kw)
+    scored = sorted((f["drive"][-9:-5], int(f["frame"])) for f in res["frames"])
+    assert scored == [("0001", 2), ("0001", 3), ("0001", 4), ("0002", 2), ("0002", 4)]  # 0002 has even frames only
+    assert res["settings"]["frame_span"] == [2, 4] and res["settings"]["n_frames"] == 5
+    thinned = E.evaluate_drives(OracleNet(), root, drives=[f"{date}_drive_0001_sync"], frame_span=(1, 5), max_frames=2, **kw)
+    assert [int(f["frame"]) for f in thinned["frames"]] == [1, 5]
+    with pytest.raises(DataError, match=f"numbered 3-3; the selection has {date}_drive_0002_sync 0..4"):
+        E.evaluate_drives(OracleNet(), root, drives=[f"{date}_drive_0002_sync"], frame_span=(3, 3), **kw)
+    ckpt = _checkpoint(tmp_path, root)
+    out = tmp_path / "res.json"
+    rc = cli.main(["evaluate", "--checkpoint", str(ckpt), "--data", str(root), "--drives", f"{date}_drive_0001_sync",
+                   "--frames", "2-4", "--metric-only", "--device", "cpu", "--out", str(out)])
+    res = json.loads(out.read_text())
+    assert rc == 0 and [int(f["frame"]) for f in res["frames"]] == [2, 3, 4] and res["settings"]["frame_span"] == [2, 4]
+    capsys.readouterr()
+    for extra in (["--frames", "4-2"], ["--frames", "2-4", "--pose"], ["--frames", "2-4", "--make3d", str(tmp_path)]):
+        rc = cli.main(["evaluate", "--checkpoint", str(ckpt), "--data", str(root), *extra])
+        assert rc == 2 and "--frames" in capsys.readouterr().err
+
+
 def test_cli_writes_json(tmp_path, capsys):
     pytest.importorskip("vdepth.train")
     from vdepth import cli

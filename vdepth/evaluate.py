@@ -34,7 +34,7 @@ from .nets import disparity_to_depth_m
 from .per_drive import format_metrics_table
 from .pose_eval import (add_pose_cli_arguments, check_pose_cli_values, evaluate_pose, evaluate_pose_by_drive,
                         pose_line, pose_net_for_cli, read_poses, run_pose_cli)
-from .stereo_reference import run_against_sgbm
+from .stereo_reference import parse_frame_range, run_against_sgbm
 
 __all__ = [
     # re-exported from vdepth.metrics
@@ -79,11 +79,13 @@ def resolve_split(split) -> Path:
                             f"(as {split}, {split}.txt or {split}_test_files.txt)")
 
 
-def _evaluation_entries(root, drives, split, max_frames, split_present: bool = False, info: dict | None = None):
+def _evaluation_entries(root, drives, split, max_frames, split_present: bool = False, info: dict | None = None,
+                        frame_span: tuple[int, int] | None = None):
     """List of ``(Drive, frame_id, cam)`` (cam 2 left, 3 right) to evaluate, from a split file or from the drives with GT.
 
     A split frame that is not under ``root`` is an error, unless ``split_present``: then the frames
-    that are present are kept and ``info`` (a dict) gets ``split_total`` and ``split_missing``."""
+    that are present are kept and ``info`` (a dict) gets ``split_total`` and ``split_missing``.
+    ``frame_span`` ``(first, last)``: only frame numbers in it, inclusive (before ``max_frames`` thins them)."""
     from .data import kitti
 
     found = kitti.find_drives(root)
@@ -127,6 +129,16 @@ def _evaluation_entries(root, drives, split, max_frames, split_present: bool = F
                     raise FileNotFoundError(f"evaluate: drive {name!r} under {root} has no ground truth (no velodyne scans, no exact depth)")
                 chosen.append(d)
         entries = [(d, f, 2) for d in chosen for f in _gt_frames(d)]
+    if frame_span is not None and entries:
+        first, last = frame_span
+        kept = [e for e in entries if first <= int(e[1]) <= last]
+        if not kept:
+            numbers: dict = {}
+            for d, f, _ in entries:
+                numbers.setdefault(d.name, []).append(int(f))
+            raise DataError(f"evaluate: no frame with ground truth numbered {first}-{last}; the selection has "
+                            + ", ".join(f"{name} {min(n)}..{max(n)}" for name, n in numbers.items()))
+        entries = kept
     if not entries:
         raise DataError("evaluate: nothing to evaluate (empty selection of frames)")
     if max_frames is not None and max_frames < len(entries):
@@ -141,13 +153,14 @@ def evaluate_drives(depth_net: torch.nn.Module, root, drives: Sequence[str] | No
                     crop: str | Sequence[float] | None = "garg", min_depth: float = 1e-3, max_depth: float = 80.0,
                     batch_size: int = 4, keep_examples: int = 0, progress: bool = False,
                     split_present: bool = False, shift_rows: int = 0, image_gain: float = 1.0,
-                    depth_bands: Sequence[float] | None = None) -> dict:
+                    depth_bands: Sequence[float] | None = None, frame_span: tuple[int, int] | None = None) -> dict:
     """Evaluate a depth network on KITTI-layout drives with ground truth (sec. IV-B; ``06_evaluation``).
 
     Frames: ``split`` (a split file, ``date/drive frame side`` lines, e.g. the 697-frame Eigen test
     split) or every frame with ground truth of ``drives`` (names; None = all drives that have it:
     Velodyne scans on real KITTI, exact depth on the synthetic world), evenly thinned to
-    ``max_frames``. Each left image is resized to ``height x width`` for the network; the predicted
+    ``max_frames``; ``frame_span`` ``(first, last)`` keeps only those frame numbers, inclusive (e.g. the held-out
+    end of a training drive). Each left image is resized to ``height x width`` for the network; the predicted
     disparity is post-processed (``post_process``), resized to the ground truth's resolution and
     converted with the calibration's focal length (at that resolution) and baseline.
     ``split_present``: score the split's frames that exist under ``root`` (a subset of KITTI raw) instead
@@ -185,7 +198,7 @@ def evaluate_drives(depth_net: torch.nn.Module, root, drives: Sequence[str] | No
     image_gain = float(image_gain)
     if not (image_gain > 0 and math.isfinite(image_gain)):
         raise ValueError(f"image_gain: expected a gain > 0, got {image_gain}")
-    entries = _evaluation_entries(root, drives, split, max_frames, split_present, split_info)
+    entries = _evaluation_entries(root, drives, split, max_frames, split_present, split_info, frame_span)
     device, dtype = net_device_dtype(depth_net)
     calibs: dict = {}
     frames_out, examples, skipped = [], [], []
@@ -260,7 +273,8 @@ def evaluate_drives(depth_net: torch.nn.Module, root, drives: Sequence[str] | No
         "settings": {"root": str(root), "drives": sorted({f["drive"] for f in frames_out}),
                      "split": None if split is None else str(split), "height": int(height), "width": int(width),
                      "post_process": post_process, "crop": crop, "min_depth": min_depth, "max_depth": max_depth,
-                     "n_frames": len(frames_out), "skipped": skipped, "shift_rows": shift_rows, "image_gain": image_gain,
+                     "n_frames": len(frames_out), "frame_span": None if frame_span is None else list(frame_span),
+                     "skipped": skipped, "shift_rows": shift_rows, "image_gain": image_gain,
                      **split_info},
         "mean": mean,
         "frames": frames_out,
@@ -317,7 +331,8 @@ def add_cli_arguments(parser: argparse.ArgumentParser) -> None:
                              "stereo pair of drives with a right camera (a classical reference, not ground truth), "
                              "e.g. the held-out end of a training drive (vdepth.stereo_reference)")
     parser.add_argument("--frames", default=None, metavar="FIRST-LAST",
-                        help="with --reference sgbm: frame numbers to score, inclusive (default: all), e.g. 92-107")
+                        help="frame numbers to score, inclusive (default: all), e.g. 39-50: the held-out end of a "
+                             "training drive, against LiDAR or (--reference sgbm) SGBM")
     parser.add_argument("--shift-rows", type=int, default=0, metavar="N",
                         help="a probe of the ground-plane cue: every image and its ground truth moved N rows down (up "
                              "when negative), as a camera with its principal point N rows lower sees the scene; the "
@@ -384,9 +399,9 @@ def _check_cli_combination(args: argparse.Namespace) -> None:
                           ("--gain", args.gain != 1.0)):
         if given and (args.make3d is not None or args.reference == "sgbm"):
             raise InputError(f"{option} applies to KITTI-layout ground truth (not --make3d or --reference sgbm)")
+    if args.frames is not None and (args.make3d is not None or args.pose):
+        raise InputError("--frames selects KITTI-layout frames of the depth evaluation (not --make3d or --pose)")
     if args.make3d is None and args.reference != "sgbm":
-        if args.frames is not None:
-            raise InputError("--frames applies to --reference sgbm only")
         if args.split_present and not args.split:
             raise InputError("--split-present applies to --split")
 
@@ -416,7 +431,7 @@ def run_cli(args: argparse.Namespace) -> int:
                              max_frames=args.max_frames, crop=None if args.crop == "none" else args.crop,
                              min_depth=args.min_depth, max_depth=args.max_depth, progress=True,
                              split_present=args.split_present, shift_rows=args.shift_rows, image_gain=args.gain,
-                             depth_bands=_depth_band_edges(args.depth_bands))
+                             depth_bands=_depth_band_edges(args.depth_bands), frame_span=parse_frame_range(args.frames))
     result["settings"]["checkpoint"] = checkpoint_label(args.checkpoint)
     s = result["settings"]
     from .per_drive import format_drive_tables, tables_by_drive
