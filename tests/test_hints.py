@@ -126,6 +126,39 @@ def test_total_hint_term_is_hint_loss_on_each_scale_with_the_shared_error():
     assert on["hint"].item() > 0 and on["hint"].item() == pytest.approx(expected, rel=1e-6)
 
 
+def test_hints_test_weighs_ssim_as_asked_while_the_losses_stay_l1():
+    """loss.hint_ssim_weight: the hint term is hint_loss with that SSIM weight in its test on every scale, the
+    other terms are those of the L1 losses unchanged; None (the default) is the losses' own weight."""
+    from vdepth.geometry import scale_intrinsics
+    from vdepth.losses import _resize
+
+    H, W = 32, 64
+    g = torch.Generator().manual_seed(2)
+    hint = (0.02 + 0.1 * torch.rand(2, 1, H, W, generator=g)) * (torch.rand(2, 1, H, W, generator=g) > 0.3)
+    batch, depth, pose = _batch_and_outputs(hint)
+    depth = DepthOutput([d * (0.5 + torch.rand(d.shape, generator=g)) for d in depth.disp_left], depth.disp_right)
+    kw = dict(scale_mode="downscale", hint_weight=1.0, ssim_weight=0.0)
+    plain = total(batch, depth, pose, LossConfig(**kw))
+    same = total(batch, depth, pose, LossConfig(**kw, hint_ssim_weight=0.0))
+    mixed = total(batch, depth, pose, LossConfig(**kw, hint_ssim_weight=0.85))
+    assert same["hint"].item() == plain["hint"].item()
+    expected = {0.0: 0.0, 0.85: 0.0}
+    for dl in depth.disp_left:
+        h, w = dl.shape[-2:]
+        K_r = scale_intrinsics(batch["K"], w / W, h / H)
+        hint_r = torch.nn.functional.interpolate(hint, size=(h, w), mode="nearest")
+        for ssim in expected:
+            expected[ssim] += hint_loss(_resize(batch["tgt"], (h, w)), _resize(batch["right"], (h, w)), dl * w,
+                                        hint_r * w, K_r[:, 0, 0], batch["baseline"], ssim).item()
+    assert plain["hint"].item() == pytest.approx(expected[0.0], rel=1e-6)
+    assert mixed["hint"].item() == pytest.approx(expected[0.85], rel=1e-6)
+    assert abs(expected[0.85] - expected[0.0]) > 1e-3 * expected[0.0]  # the test chooses other pixels
+    for key in ("ap", "lr", "smooth"):
+        assert mixed[key].item() == plain[key].item()
+    with pytest.raises(ValueError, match="hint_ssim_weight"):
+        LossConfig(hint_ssim_weight=1.5)
+
+
 def test_hint_loss_uses_the_error_map_it_is_handed():
     left, right, true_px = _pair()
     f, b = torch.tensor([50.0]), torch.tensor([0.5])

@@ -281,6 +281,7 @@ class LossConfig:
     hint_weight: float = 0.0        # depth hints from SGBM on the training pair (Watson et al. 2019; not in the paper), 0: off
     hint_min_px: float = 0.0        # hints below this disparity in pixels at the training resolution are not used (SGBM's
                                     # sub-pixel fit locks onto whole pixels: the far field piles up at 1 px); exact hints always are; 0: all
+    hint_ssim_weight: float | None = None  # SSIM weight of the hints' test, e(h) < e(d) (Watson et al. use 0.85); None: ssim_weight's
     mask_reg_sources: str = "mean"  # L_reg over the S sources: "mean" (library; lambda_e = S x the paper's for the same threshold) or "sum" (eq. 9/11 as written: the paper's lambda_e as it is)
     lr_units: str = "width"         # L_lr's disparity unit: "width" (fractions of image width, monodepth's code, which lambda_c = 0.5 comes from) or "pixels"
     temporal_reduce: str = "sum"    # eq. 7/9 over the sources: "sum" (the paper) or "min": each pixel scored by its best source, x S (monodepth2; not in the paper)
@@ -301,6 +302,8 @@ class LossConfig:
             raise ValueError(f"LossConfig.hint_weight: expected a weight >= 0, got {self.hint_weight}")
         if not self.hint_min_px >= 0:
             raise ValueError(f"LossConfig.hint_min_px: expected pixels >= 0, got {self.hint_min_px}")
+        if self.hint_ssim_weight is not None and not 0.0 <= self.hint_ssim_weight <= 1.0:
+            raise ValueError(f"LossConfig.hint_ssim_weight: expected a weight in [0, 1] or None, got {self.hint_ssim_weight}")
         if not (self.use_temporal or self.use_stereo):
             raise ValueError("LossConfig: at least one of use_temporal and use_stereo must be true")
 
@@ -410,8 +413,11 @@ def total(batch: dict, depth: DepthOutput, pose: PoseMaskOutput | None, cfg: Los
                 if (h, w) != (H, W):
                     hint_r = F.interpolate(hint, size=(h, w), mode="nearest")
                     exact_r = None if exact_r is None else F.interpolate(exact_r, size=(h, w), mode="nearest")
+                # the test of eq. 2's own error map, unless the hints' test weighs SSIM otherwise
+                test_ssim = cfg.ssim_weight if cfg.hint_ssim_weight is None else cfg.hint_ssim_weight
+                err_pred = err_l.detach() if test_ssim == cfg.ssim_weight else None
                 terms["hint"] = terms["hint"] + hint_loss(img_l, img_r, dl_px, hint_r * w, K_r[:, 0, 0], baseline,
-                                                          cfg.ssim_weight, cfg.padding_mode, exact_r, err_l.detach())
+                                                          test_ssim, cfg.padding_mode, exact_r, err_pred)
         if cfg.use_temporal:
             depth_m = disparity_to_depth_m(dl, K_r[:, 0, 0], baseline)
             warped = inverse_warp_sources(image_at("srcs", (h, w)), depth_m, T_src_tgt, K_r, cfg.padding_mode)
