@@ -175,7 +175,7 @@ def test_train_only_stops_before_any_evaluation_and_a_rerun_evaluates(tmp_path, 
     """--train-only trains and evaluates nothing (no report, no evaluate stage); the same command without it
     then evaluates the trained networks without training again, and the report is that of one full run."""
     out = tmp_path / "out"
-    real_evaluate, real_fit = E.evaluate_drives, train.fit
+    real_evaluate = E.evaluate_drives
     monkeypatch.setattr(E, "evaluate_drives", lambda *a, **k: pytest.fail("--train-only evaluated"))
     assert cli.main(["demo", "--out", str(out), "--data", "synthetic", "--train-only", "--set", *TINY]) == 0
     printed = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
