@@ -132,5 +132,6 @@ def test_evaluate_cli_against_sgbm(stereo_drives, tmp_path, capsys):
         rc = cli.main(["evaluate", "--checkpoint", str(ckpt), "--data", str(root), "--reference", "sgbm",
                        "--device", "cpu", *bad])
         assert rc == 2 and message in capsys.readouterr().err, bad
+    # without --reference sgbm, --frames selects LiDAR frames, and these drives have none: a clear error
     rc = cli.main(["evaluate", "--checkpoint", str(ckpt), "--data", str(root), "--frames", "1-2", "--device", "cpu"])
-    assert rc == 2 and "--reference sgbm only" in capsys.readouterr().err
+    assert rc == 2 and "has ground truth (velodyne scans or exact depth)" in capsys.readouterr().err
