@@ -23,6 +23,7 @@ import json
 import statistics
 from pathlib import Path
 
+import numpy as np
 import torch
 
 from vdepth.data.kitti import find_drives, get_drive
@@ -82,15 +83,6 @@ def main(argv=None) -> list[dict]:
     return records
 
 
-def percentile(values: list[float], q: float) -> float:
-    """The ``q``-quantile (0..1) of ``values``, linear between order statistics (numpy's default)."""
-    ordered = sorted(values)
-    pos = q * (len(ordered) - 1)
-    lo = int(pos)
-    hi = min(lo + 1, len(ordered) - 1)
-    return ordered[lo] + (pos - lo) * (ordered[hi] - ordered[lo])
-
-
 def subsets_line(labels: list[str], records: list[dict], raw: list[float], k: int) -> str:
     """One line: over every choice of ``k`` of the networks ``labels``, the mean of its pairs' Abs Rel
     (unrounded ``raw``, one per record), then those means' mean, sd, range and 5th percentile."""
@@ -99,7 +91,7 @@ def subsets_line(labels: list[str], records: list[dict], raw: list[float], k: in
              for chosen in itertools.combinations(labels, k)]
     sd = statistics.stdev(means) if len(means) > 1 else 0.0
     return (f"{len(means)} choices of {k} networks, mean of their pairs: mean {statistics.mean(means):.4f}, "
-            f"sd {sd:.4f}, range {min(means):.4f}-{max(means):.4f}, 5th percentile {percentile(means, 0.05):.4f}")
+            f"sd {sd:.4f}, range {min(means):.4f}-{max(means):.4f}, 5th percentile {np.percentile(means, 5):.4f}")
 
 
 if __name__ == "__main__":

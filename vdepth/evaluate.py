@@ -377,6 +377,7 @@ def _check_cli_values(args: argparse.Namespace) -> None:
     check_pose_cli_values(args)
     if not check_finite("--gain", args.gain) > 0:
         raise InputError(f"--gain: expected a gain > 0, got {args.gain}")
+    parse_frame_range(args.frames)
     _depth_band_edges(args.depth_bands)
     for option, path in (("--out", args.out), ("--figure", args.figure)):  # checked before minutes of evaluation
         if path is None:
