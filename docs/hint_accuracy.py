@@ -21,7 +21,7 @@ import torch
 from vdepth.data.hints import centre_pixels, hints_at_original_resolution, stereo_hint
 from vdepth.data.kitti import camera_path, find_drives, get_drive, load_gt_depth, read_calib, read_image_uint8
 from vdepth.image import resize_image
-from vdepth.stereo_reference import parse_frame_range
+from vdepth.data.splits import parse_frame_range
 
 
 def main(argv=None) -> None:

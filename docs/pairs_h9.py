@@ -29,7 +29,7 @@ import torch
 from vdepth.data.kitti import find_drives, get_drive
 from vdepth.evaluate import evaluate_drives
 from vdepth.inference import load_for_inference
-from vdepth.stereo_reference import parse_frame_range
+from vdepth.data.splits import parse_frame_range
 
 
 def run_networks(run: Path) -> list[Path]:

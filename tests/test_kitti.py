@@ -12,9 +12,10 @@ import torch
 from tiny_kitti import DATE, R_VELO, make_drive, make_tiny_kitti, tiny_P, write_calib
 from vdepth.data.kitti import (GT_CONVENTIONS, CalibError, ImageReadError, KittiCalib, check_split, drive_camera,
                                find_drives, frame_id, get_drive, left_path, load_gt_depth, load_image, read_calib,
-                               is_date_folder, read_image_uint8, read_split, read_velodyne, right_path, velodyne_to_depth,
+                               is_date_folder, parse_frame_range, read_image_uint8, read_split, read_velodyne, right_path, velodyne_to_depth,
                                write_split)
 from vdepth.data.snippets import SnippetDataset
+from vdepth.errors import InputError
 from vdepth.geometry import scale_intrinsics
 
 KITTI_ROOT = os.environ.get("VDEPTH_KITTI_ROOT")
@@ -143,6 +144,14 @@ def test_frame_id():
     assert frame_id(473) == "0000000473" == frame_id("473") == frame_id("0000000473")
     with pytest.raises(ValueError, match="frame id"):
         frame_id("12a")
+
+
+def test_parse_frame_range():
+    assert parse_frame_range("92-107") == (92, 107) and parse_frame_range("5-5") == (5, 5)
+    assert parse_frame_range(None) is None
+    for bad in ("9-1", "3", "1-2-3", "a-4", "-4", ""):
+        with pytest.raises(InputError, match="--frames: expected FIRST-LAST"):
+            parse_frame_range(bad)
 
 
 # ------------------------------------------------------------------------------------- images

@@ -248,7 +248,7 @@ def add_cli_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run_cli(args: argparse.Namespace) -> int:
-    from .stereo_reference import parse_frame_range
+    from .data.splits import parse_frame_range
 
     if args.threads is not None:
         torch.set_num_threads(max(1, int(args.threads)))

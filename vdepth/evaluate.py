@@ -22,6 +22,7 @@ import numpy as np
 import torch
 
 from .atomic import write_json_atomic
+from .data.splits import parse_frame_range
 from .errors import CheckpointError, DataError
 from .image import resize_image, shift_down
 from .inference import (DEFAULT_POST_PROCESS, POST_PROCESS_MODES, config_input_size, disparity_to_gt_depth,
@@ -34,7 +35,7 @@ from .nets import disparity_to_depth_m
 from .per_drive import format_metrics_table
 from .pose_eval import (add_pose_cli_arguments, check_pose_cli_values, evaluate_pose, evaluate_pose_by_drive,
                         pose_line, pose_net_for_cli, read_poses, run_pose_cli)
-from .stereo_reference import parse_frame_range, run_against_sgbm
+from .stereo_reference import run_against_sgbm
 
 __all__ = [
     # re-exported from vdepth.metrics

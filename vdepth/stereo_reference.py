@@ -17,9 +17,9 @@ from .checkpoint import checkpoint_label
 from .errors import DataError, InputError
 
 from .data.sgbm import sgbm_depth, sgbm_disparity  # re-exported: the matcher lives in the data layer
+from .data.splits import parse_frame_range
 
-__all__ = ["sgbm_disparity", "sgbm_depth", "depth_against_sgbm", "drive_against_sgbm", "run_against_sgbm",
-           "parse_frame_range"]
+__all__ = ["sgbm_disparity", "sgbm_depth", "depth_against_sgbm", "drive_against_sgbm", "run_against_sgbm"]
 
 
 def depth_against_sgbm(depth_net, images_left: Sequence[np.ndarray], images_right: Sequence[np.ndarray],
@@ -71,16 +71,6 @@ def drive_against_sgbm(depth_net, drive, frames: Sequence[str], height: int, wid
     focal = float(calib.K(2)[0, 0]) * lefts[0].shape[1] / float(calib.image_size_hw[1])
     result = depth_against_sgbm(depth_net, lefts, rights, focal, float(calib.baseline_m), height, width, post_process)
     return {"frames": [frames[0], frames[-1]], **result}
-
-
-def parse_frame_range(text: str | None) -> tuple[int, int] | None:
-    """``"92-107"`` -> ``(92, 107)`` (a ``--frames`` argument, inclusive); None -> None."""
-    if text is None:
-        return None
-    parts = text.split("-")
-    if len(parts) != 2 or not all(p.strip().isdigit() for p in parts) or int(parts[0]) > int(parts[1]):
-        raise InputError(f"--frames: expected FIRST-LAST frame numbers, FIRST <= LAST (e.g. 92-107), got {text!r}")
-    return int(parts[0]), int(parts[1])
 
 
 def run_against_sgbm(args, net, height: int, width: int) -> dict:

@@ -1,5 +1,6 @@
-"""Split files (``DATE/DATE_drive_ID_sync FRAME SIDE`` per line, the monodepth2 / Eigen format) and
-KITTI's 10-digit frame ids. A leaf of the data layer: :mod:`.kitti` re-exports every name."""
+"""Split files (``DATE/DATE_drive_ID_sync FRAME SIDE`` per line, the monodepth2 / Eigen format),
+KITTI's 10-digit frame ids and spans of frame numbers (a ``--frames FIRST-LAST`` option). A leaf of the
+data layer: :mod:`.kitti` re-exports every name."""
 from __future__ import annotations
 
 import os
@@ -7,9 +8,9 @@ from pathlib import Path
 from typing import Iterable
 
 from ..atomic import atomic_write_text
-from ..errors import DataError
+from ..errors import DataError, InputError
 
-__all__ = ["IMAGE_EXTENSIONS", "SplitEntry", "frame_id", "read_split", "write_split", "check_split"]
+__all__ = ["IMAGE_EXTENSIONS", "SplitEntry", "frame_id", "parse_frame_range", "read_split", "write_split", "check_split"]
 
 IMAGE_EXTENSIONS = (".png", ".jpg", ".jpeg")
 
@@ -23,6 +24,16 @@ def frame_id(frame: str | int) -> str:
     if not s.isdigit():
         raise DataError(f"frame id: expected a non-negative integer, got {frame!r}")
     return f"{int(s):010d}"
+
+
+def parse_frame_range(text: str | None) -> tuple[int, int] | None:
+    """``"92-107"`` -> ``(92, 107)`` (a ``--frames`` argument, inclusive); None -> None."""
+    if text is None:
+        return None
+    parts = text.split("-")
+    if len(parts) != 2 or not all(p.strip().isdigit() for p in parts) or int(parts[0]) > int(parts[1]):
+        raise InputError(f"--frames: expected FIRST-LAST frame numbers, FIRST <= LAST (e.g. 92-107), got {text!r}")
+    return int(parts[0]), int(parts[1])
 
 
 def read_split(path: str | os.PathLike) -> list[SplitEntry]:
