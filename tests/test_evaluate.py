@@ -917,6 +917,22 @@ def test_pairs_script_scores_every_network_and_every_pair(tmp_path, capsys):
     assert (lo, hi) == pytest.approx((means[0], means[-1]), abs=2e-4)
     assert p5 == pytest.approx(means[0] + 0.15 * (means[1] - means[0]), abs=2e-4)  # 0.05 x 3 of the way
     assert lo < hi  # the networks differ, so the choices do
+    # --versus: each line also scored on all LiDAR frames of a drive, and the agreement of the two rankings
+    records = script.main(["--runs", str(tmp_path / "a"), str(tmp_path / "b"), "--data", str(root),
+                           "--drive", f"{DATE}_drive_0001_sync", "--frames", "1-3", "--versus", f"{DATE}_drive_0001_sync"])
+    pair = next(r for r in records if r["networks"] == ["a:1", "b:0"])
+    whole = E.evaluate_drives(net, root, drives=[f"{DATE}_drive_0001_sync"], height=h, width=w, median_scaling=False)
+    assert whole["settings"]["n_frames"] == 4
+    assert pair["versus_abs_rel"] == round(whole["mean"]["metric"]["abs_rel"], 4)
+    assert pair["versus_a1"] == round(whole["mean"]["metric"]["a1"], 3)
+    *_, on_abs_rel, on_a1 = capsys.readouterr().out.splitlines()
+    assert on_abs_rel.startswith(f"6 pairs, Abs Rel on {DATE}_drive_0001_sync 1-3 against Abs Rel on ")
+    assert "d<1.25 (higher is better)" in on_a1 and on_a1.endswith("of the 15 comparisons")
+    script.main(["--runs", str(tmp_path / "a"), str(tmp_path / "b"), "--data", str(root),  # the same frames twice
+                 "--drive", f"{DATE}_drive_0001_sync", "--frames", "0-3", "--versus", f"{DATE}_drive_0001_sync"])
+    assert capsys.readouterr().out.splitlines()[-2].endswith(
+        ": Pearson r 1.00, Spearman rho 1.00; the lower of two pairs on the first is the lower on the second in 100% "
+        "of the 15 comparisons")
     (tmp_path / "c").mkdir()
     with pytest.raises(SystemExit, match="train/last.pt"):
         script.main(["--runs", str(tmp_path / "c"), "--data", str(root), "--drive", f"{DATE}_drive_0001_sync",
@@ -924,3 +940,22 @@ def test_pairs_script_scores_every_network_and_every_pair(tmp_path, capsys):
     with pytest.raises(SystemExit, match="--subsets 5: only 4 networks"):
         script.main(["--runs", str(tmp_path / "a"), str(tmp_path / "b"), "--data", str(root),
                      "--drive", f"{DATE}_drive_0001_sync", "--frames", "1-3", "--subsets", "5"])
+
+
+def test_pairs_agreement_line():
+    """docs/pairs_h9.py's agreement of two rankings: 1 and 100% for the same order, -1 and 0% reversed; the
+    share of agreeing comparisons counted by hand on an order with one swap; a tie counts half."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("pairs_h9", Path(__file__).resolve().parents[1] / "docs" / "pairs_h9.py")
+    script = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(script)
+    x = [0.10, 0.20, 0.30, 0.40]
+    assert script.agreement_line(x, [1.0, 2.0, 3.0, 9.0]).startswith("Pearson r 0.9") and \
+        "Spearman rho 1.00;" in script.agreement_line(x, [1.0, 2.0, 3.0, 9.0])
+    assert script.agreement_line(x, [4.0, 3.0, 2.0, 1.0]).startswith("Pearson r -1.00, Spearman rho -1.00;")
+    assert script.agreement_line(x, x).endswith("in 100% of the 6 comparisons")
+    assert script.agreement_line(x, [2.0, 1.0, 3.0, 4.0]).endswith("in 83% of the 6 comparisons")  # 5 of 6 agree
+    assert script.agreement_line(x, [1.0, 1.0, 3.0, 4.0]).endswith("in 92% of the 6 comparisons")  # 5.5 of 6
+    assert "Spearman rho 0.95" in script.agreement_line(x, [1.0, 1.0, 3.0, 4.0])  # ranks 0.5, 0.5, 2, 3
+    assert script.lower_is_better({"abs_rel": 0.2, "a1": 0.7, "a2": 0.9}) == (0.2, -0.7)
