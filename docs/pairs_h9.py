@@ -19,8 +19,8 @@ With ``--versus DRIVE`` every network and pair is also scored on all frames with
 line gains ``versus_abs_rel`` and ``versus_a1``), and two more lines say how well the ranking of the pairs by
 Abs Rel on ``--drive`` predicts their ranking there, by Abs Rel and by d<1.25: Pearson's and Spearman's
 correlation over the pairs, and in what share of the comparisons of two pairs the better on ``--drive`` is
-also the better on ``DRIVE``. That measures the judge
-on a setting's own seed spread; recorded, it chooses nothing.
+also the better on ``DRIVE``. That measures the judge on a setting's own seed spread; recorded, it chooses
+nothing.
 """
 from __future__ import annotations
 

@@ -10,7 +10,8 @@ from typing import Iterable
 from ..atomic import atomic_write_text
 from ..errors import DataError, InputError
 
-__all__ = ["IMAGE_EXTENSIONS", "SplitEntry", "frame_id", "parse_frame_range", "read_split", "write_split", "check_split"]
+__all__ = ["IMAGE_EXTENSIONS", "SplitEntry", "frame_id", "parse_frame_range", "read_split", "write_split",
+           "check_split"]
 
 IMAGE_EXTENSIONS = (".png", ".jpg", ".jpeg")
 
