@@ -149,6 +149,36 @@ def test_equal_steps_scores_the_snapshot_of_the_common_step(equal_steps):
     assert "At equal steps (the paper's ablations, 2 steps):" in md
 
 
+def test_equal_steps_chosen_by_hand(tmp_path, monkeypatch):
+    """--equal-steps N scores the comparison at step N: a rerun of a finished ablation rescores without training,
+    on the step-N snapshots; a step a variant did not reach, or one no snapshot is kept at, is refused."""
+    monkeypatch.delenv("VDEPTH_KITTI_ROOT", raising=False)
+    monkeypatch.setitem(ablate.VARIANTS, "full", dataclasses.replace(ablate.VARIANTS["full"],
+                                                                     overrides=("optim.max_steps=3",)))
+    out = tmp_path / "out"
+    kw = dict(data="synthetic", overrides=TINY, budget_minutes=3.0, variants=["stereo_only", "full"],
+              snapshot_every=1, command="t")
+    results = ablate.run_ablation(out, **kw)
+    saved = json.loads((out / "ablation.json").read_text())
+    assert saved["at_equal_steps"]["the paper's ablations"]["steps"] == 2  # the largest step both reached
+    monkeypatch.setattr(ablate, "_run_variant", lambda *a, **k: pytest.fail("a rerun must not train again"))
+    ablate.run_ablation(out, **kw, equal_steps=1)
+    saved = json.loads((out / "ablation.json").read_text())
+    group = saved["at_equal_steps"]["the paper's ablations"]
+    assert group["steps"] == 1 and saved["settings"]["equal_steps"] == 1
+    net, _ = train.load_depth_net(out / "full" / "snapshots" / "step_0000001.pt")
+    ev = E.evaluate_drives(net, out / "synthetic_world", drives=results["full"]["eval_drives"], height=64, width=128)
+    assert group["results"]["full"]["abs_rel_metric"] == pytest.approx(ev["mean"]["metric"]["abs_rel"], rel=1e-9)
+    assert "## At equal steps: the paper's ablations, 1 steps each" in (out / "ablation.md").read_text()
+    with pytest.raises(runs.JobError, match=r"--equal-steps 3: stereo_only reached only 2 steps"):
+        ablate.run_ablation(out, **kw, equal_steps=3)
+    for bad in (0, -25):
+        with pytest.raises(runs.JobError, match="--equal-steps: expected a positive multiple"):
+            ablate.run_ablation(out, **kw, equal_steps=bad)
+    with pytest.raises(runs.JobError, match=r"multiple of --snapshot-every \(2\), got 3"):
+        ablate.run_ablation(tmp_path / "other", **{**kw, "snapshot_every": 2}, equal_steps=3)
+
+
 def test_snapshot_every_is_validated(tmp_path):
     with pytest.raises(runs.JobError, match="--snapshot-every"):
         ablate.run_ablation(tmp_path, data="synthetic", overrides=TINY, snapshot_every=-1)

@@ -21,7 +21,8 @@ oracle), pooled only as an extra line.
 with no step cap (a preset's ``optim.max_steps`` is lifted unless ``--set`` names one), so cheaper
 variants take more steps; each keeps a weights-only snapshot every ``--snapshot-every``
 steps (``runtime.snapshot_every``). Each comparison (the paper's four; DispNetS against the ResNets) is
-then scored again at the largest snapshot step every one of its variants reached: equal steps.
+then scored again at the largest snapshot step every one of its variants reached, or at the step
+``--equal-steps N`` names (the same count across seeds or machines): equal steps.
 
 Each variant trains in ``<out>/<variant>/`` and, once evaluated, records ``ablation_result.json`` there:
 a rerun skips finished variants and resumes an interrupted one from its ``last.pt``
@@ -246,10 +247,12 @@ def write_ablation(out: Path, results: dict, settings: dict, at_steps: dict | No
     return text
 
 
-def _at_equal_steps(out: Path, configs: dict, results: dict, post_process: str) -> dict:
+def _at_equal_steps(out: Path, configs: dict, results: dict, post_process: str,
+                    equal_steps: int | None = None) -> dict:
     """``{comparison: {"steps", "results": {variant: scores}}}``: each comparison of :data:`COMPARISONS`
     with two or more finished variants, scored on the snapshots of the largest step all of them reached
-    (a multiple of ``runtime.snapshot_every``; none when it is 0). Cached in ``<variant>/at_step_N.json``."""
+    (a multiple of ``runtime.snapshot_every``; none when it is 0), or of step ``equal_steps`` when given
+    (every variant must have reached it). Cached in ``<variant>/at_step_N.json``."""
     from .checkpoint import load_checkpoint, snapshot_path
 
     found = {}
@@ -259,6 +262,13 @@ def _at_equal_steps(out: Path, configs: dict, results: dict, post_process: str) 
         if len(ran) < 2 or not every:
             continue
         steps = min(int(results[n]["steps"]) for n in ran) // every * every
+        if equal_steps is not None:
+            short = {n: int(results[n]["steps"]) for n in ran if int(results[n]["steps"]) < equal_steps}
+            if short:
+                raise JobError(f"--equal-steps {equal_steps}: " + ", ".join(f"{n} reached only {k} steps"
+                                                                           for n, k in short.items())
+                               + f" (at most {steps} for {label})")
+            steps = equal_steps
         if steps == 0:
             continue
         group = {}
@@ -285,9 +295,10 @@ def run_ablation(out_dir: str | None = None, data: str = "auto", config: str | N
                  overrides: list[str] | None = None, budget_minutes: float | None = None,
                  variants: list[str] | None = None, post_process: str = DEFAULT_POST_PROCESS,
                  command: str | None = None, snapshot_every: int = DEFAULT_SNAPSHOT_EVERY,
-                 overwrite: bool = False) -> dict:
+                 overwrite: bool = False, equal_steps: int | None = None) -> dict:
     """Train and evaluate ``variants`` (default :data:`DEFAULT_VARIANTS`) in ``out_dir`` (default
-    ``runs/ablate_<kind>``), then score each comparison at equal steps (``snapshot_every`` > 0); returns
+    ``runs/ablate_<kind>``), then score each comparison at equal steps (``snapshot_every`` > 0: the largest
+    snapshot step all its variants reached, or ``equal_steps``, a multiple of ``snapshot_every``); returns
     ``{variant: result}`` and writes ``ablation.md``/``.png``/``.json`` after every variant.
     A rerun resumes; ``overwrite`` deletes the previous run first (:func:`vdepth.runs.start_run_folder`)."""
     variants = list(variants or DEFAULT_VARIANTS)
@@ -298,6 +309,10 @@ def run_ablation(out_dir: str | None = None, data: str = "auto", config: str | N
         raise JobError(f"--post-process: expected one of {POST_PROCESS_MODES}, got {post_process!r}")
     if not isinstance(snapshot_every, int) or snapshot_every < 0:
         raise JobError(f"--snapshot-every: expected a step count >= 0 (0 = no equal-step comparison), got {snapshot_every!r}")
+    if equal_steps is not None and (not isinstance(equal_steps, int) or equal_steps < 1 or not snapshot_every
+                                    or equal_steps % snapshot_every):
+        raise JobError(f"--equal-steps: expected a positive multiple of --snapshot-every ({snapshot_every}), "
+                       f"got {equal_steps!r}")
     overrides = list(overrides or [])
     kind, config_path = choose_data(data, config)
     out = Path(out_dir or f"runs/ablate_{kind}")
@@ -311,7 +326,7 @@ def run_ablation(out_dir: str | None = None, data: str = "auto", config: str | N
     settings = {
         "command": command or "vdepth ablate", "kind": kind, "config_path": str(config_path), "overrides": overrides,
         "variants": variants, "post_process": post_process, "seed": first.runtime.seed, "budget_s": budget,
-        "snapshot_every": snapshot_every,
+        "snapshot_every": snapshot_every, "equal_steps": equal_steps,
         "budget_label": "no time limit" if budget is None else f"{budget / 60:.1f} min of training",
         "data_label": "the synthetic world" if kind == "synthetic" else "the real KITTI subset",
         "eval_label": f"{', '.join(eval_names)} ({'exact depth' if kind == 'synthetic' else 'Velodyne ground truth'})",
@@ -337,7 +352,7 @@ def run_ablation(out_dir: str | None = None, data: str = "auto", config: str | N
              f"{results[n]['abs_rel_median_scaled']:.3f} after {results[n]['steps']} steps")
         write_ablation(out, {k: results[k] for k in variants if k in results}, settings)
     done = {k: results[k] for k in variants if k in results}
-    write_ablation(out, done, settings, _at_equal_steps(out, configs, done, post_process))
+    write_ablation(out, done, settings, _at_equal_steps(out, configs, done, post_process, equal_steps))
     _log(f"wrote {out / 'ablation.md'}, {out / 'ablation.png'} and {out / 'ablation.json'}")
     return results
 
@@ -368,6 +383,9 @@ def add_cli_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--snapshot-every", type=int, default=DEFAULT_SNAPSHOT_EVERY,
                         help=f"steps between the weights-only snapshots the equal-step comparison uses (default "
                              f"{DEFAULT_SNAPSHOT_EVERY}; 0: compare at equal wall clock only)")
+    parser.add_argument("--equal-steps", type=int, default=None, metavar="N",
+                        help="score the equal-step comparison at step N (a multiple of --snapshot-every that every "
+                             "variant reached; default: the largest such step); a rerun rescores without training")
     parser.add_argument("--set", dest="overrides", action="append", nargs="+", default=[], metavar="KEY=VALUE",
                         help="override a config field of every variant, e.g. optim.lr=2e-4")
     parser.add_argument("--post-process", choices=POST_PROCESS_MODES, default=DEFAULT_POST_PROCESS,
@@ -382,7 +400,8 @@ def run_cli(args: argparse.Namespace) -> int:
         results = run_ablation(args.out, data=args.data, config=args.config, overrides=overrides,
                                budget_minutes=args.budget_minutes, variants=args.variants,
                                post_process=args.post_process, command=command_line(),
-                               snapshot_every=args.snapshot_every, overwrite=args.overwrite)
+                               snapshot_every=args.snapshot_every, overwrite=args.overwrite,
+                               equal_steps=args.equal_steps)
     except (Interrupted, KeyboardInterrupt) as e:
         print(f"vdepth ablate: interrupted ({e or 'KeyboardInterrupt'}); run the same command again to resume",
               file=sys.stderr)
