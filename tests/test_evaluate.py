@@ -17,7 +17,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 from vdepth import evaluate as E
-from vdepth.errors import DataError
+from vdepth.errors import DataError, InputError
 from vdepth.geometry import invert_pose, mat2pose_vec, pose_vec2mat
 from vdepth.nets import DepthNet, DepthOutput, PoseMaskOutput
 
@@ -696,7 +696,8 @@ def test_frame_span_keeps_the_frame_numbers_asked_for(tmp_path, capsys):
     assert res["settings"]["frame_span"] == [2, 4] and res["settings"]["n_frames"] == 5
     thinned = E.evaluate_drives(OracleNet(), root, drives=[f"{date}_drive_0001_sync"], frame_span=(1, 5), max_frames=2, **kw)
     assert [int(f["frame"]) for f in thinned["frames"]] == [1, 5]
-    with pytest.raises(DataError, match=f"numbered 3-3; the selection has {date}_drive_0002_sync 0..4"):
+    with pytest.raises(InputError, match=f"--frames 3-3: no frame with ground truth numbered 3-3; the selection has "
+                                         f"{date}_drive_0002_sync 0..4"):
         E.evaluate_drives(OracleNet(), root, drives=[f"{date}_drive_0002_sync"], frame_span=(3, 3), **kw)
     ckpt = _checkpoint(tmp_path, root)
     out = tmp_path / "res.json"

@@ -11,9 +11,9 @@ import torch
 
 from tiny_kitti import DATE, R_VELO, make_drive, make_tiny_kitti, tiny_P, write_calib
 from vdepth.data.kitti import (GT_CONVENTIONS, CalibError, ImageReadError, KittiCalib, check_split, drive_camera,
-                               find_drives, frame_id, get_drive, left_path, load_gt_depth, load_image, read_calib,
-                               is_date_folder, parse_frame_range, read_image_uint8, read_split, read_velodyne, right_path, velodyne_to_depth,
-                               write_split)
+                               find_drives, frame_id, frame_span_error, get_drive, is_date_folder, left_path,
+                               load_gt_depth, load_image, parse_frame_range, read_calib, read_image_uint8, read_split,
+                               read_velodyne, right_path, velodyne_to_depth, write_split)
 from vdepth.data.snippets import SnippetDataset
 from vdepth.errors import InputError
 from vdepth.geometry import scale_intrinsics
@@ -152,6 +152,14 @@ def test_parse_frame_range():
     for bad in ("9-1", "3", "1-2-3", "a-4", "-4", ""):
         with pytest.raises(InputError, match="--frames: expected FIRST-LAST"):
             parse_frame_range(bad)
+
+
+def test_frame_span_error_names_the_span_and_each_drives_numbers():
+    err = frame_span_error((200, 210), {"a_sync": ["0000000000", "0000000107", "0000000005"], "b_sync": [3, 50],
+                                        "c_sync": []}, "frame with ground truth")
+    assert isinstance(err, InputError)
+    assert str(err) == ("--frames 200-210: no frame with ground truth numbered 200-210; the selection has "
+                        "a_sync 0..107, b_sync 3..50, c_sync (none)")
 
 
 # ------------------------------------------------------------------------------------- images

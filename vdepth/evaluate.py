@@ -22,7 +22,7 @@ import numpy as np
 import torch
 
 from .atomic import write_json_atomic
-from .data.splits import parse_frame_range
+from .data.splits import frame_span_error, parse_frame_range
 from .errors import CheckpointError, DataError
 from .image import resize_image, shift_down
 from .inference import (DEFAULT_POST_PROCESS, POST_PROCESS_MODES, config_input_size, disparity_to_gt_depth,
@@ -137,8 +137,7 @@ def _evaluation_entries(root, drives, split, max_frames, split_present: bool = F
             numbers: dict = {}
             for d, f, _ in entries:
                 numbers.setdefault(d.name, []).append(int(f))
-            raise DataError(f"evaluate: no frame with ground truth numbered {first}-{last}; the selection has "
-                            + ", ".join(f"{name} {min(n)}..{max(n)}" for name, n in numbers.items()))
+            raise frame_span_error(frame_span, numbers, "frame with ground truth")
         entries = kept
     if not entries:
         raise DataError("evaluate: nothing to evaluate (empty selection of frames)")

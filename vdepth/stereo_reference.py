@@ -17,7 +17,7 @@ from .checkpoint import checkpoint_label
 from .errors import DataError, InputError
 
 from .data.sgbm import sgbm_depth, sgbm_disparity  # re-exported: the matcher lives in the data layer
-from .data.splits import parse_frame_range
+from .data.splits import frame_span_error, parse_frame_range
 
 __all__ = ["sgbm_disparity", "sgbm_depth", "depth_against_sgbm", "drive_against_sgbm", "run_against_sgbm"]
 
@@ -97,7 +97,7 @@ def run_against_sgbm(args, net, height: int, width: int) -> dict:
         drive = by_name[name]
         frames = [f for f in drive.frames if span is None or span[0] <= int(f) <= span[1]]
         if not frames:
-            raise InputError(f"{drive.path}: no frame in --frames {args.frames} ({drive.frames[0]}..{drive.frames[-1]})")
+            raise frame_span_error(span, {drive.name: drive.frames}, "stereo frame")
         if args.max_frames and len(frames) > args.max_frames:
             frames = [frames[i] for i in np.linspace(0, len(frames) - 1, args.max_frames).round().astype(int)]
         res = drive_against_sgbm(net, drive, frames, height, width, args.post_process)

@@ -36,14 +36,15 @@ from ..atomic import atomic_write_bytes, atomic_write_text  # noqa: F401  (re-ex
 from ..errors import DataError
 from ..geometry import scale_intrinsics, stereo_baseline
 from ..image import truncation_problem
-from .splits import (IMAGE_EXTENSIONS, SplitEntry, check_split, frame_id, parse_frame_range,  # noqa: F401
-                     read_split, write_split)
+from .splits import (IMAGE_EXTENSIONS, SplitEntry, check_split, frame_id, frame_span_error,  # noqa: F401
+                     parse_frame_range, read_split, write_split)
 
 __all__ = [
     "CalibError", "KittiCalib", "read_calib", "parse_calib_file", "Drive", "DriveCamera", "drive_camera",
     "find_drives", "get_drive", "frame_id", "left_path", "right_path", "camera_path", "load_image", "ImageReadError",
     "read_velodyne", "velodyne_to_depth", "load_gt_depth", "GT_CONVENTIONS", "DEFAULT_GT_CONVENTION", "SplitEntry",
-    "parse_frame_range", "read_split", "write_split", "check_split", "atomic_write_bytes", "atomic_write_text",
+    "parse_frame_range", "frame_span_error", "read_split", "write_split", "check_split", "atomic_write_bytes",
+    "atomic_write_text",
     "IMAGE_EXTENSIONS", "is_date_folder",
 ]
 

@@ -5,13 +5,13 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
-from typing import Iterable
+from typing import Iterable, Mapping, Sequence
 
 from ..atomic import atomic_write_text
 from ..errors import DataError, InputError
 
-__all__ = ["IMAGE_EXTENSIONS", "SplitEntry", "frame_id", "parse_frame_range", "read_split", "write_split",
-           "check_split"]
+__all__ = ["IMAGE_EXTENSIONS", "SplitEntry", "frame_id", "parse_frame_range", "frame_span_error", "read_split",
+           "write_split", "check_split"]
 
 IMAGE_EXTENSIONS = (".png", ".jpg", ".jpeg")
 
@@ -35,6 +35,16 @@ def parse_frame_range(text: str | None) -> tuple[int, int] | None:
     if len(parts) != 2 or not all(p.strip().isdigit() for p in parts) or int(parts[0]) > int(parts[1]):
         raise InputError(f"--frames: expected FIRST-LAST frame numbers, FIRST <= LAST (e.g. 92-107), got {text!r}")
     return int(parts[0]), int(parts[1])
+
+
+def frame_span_error(span: tuple[int, int], frames_by_drive: Mapping[str, Sequence[str | int]],
+                     what: str = "frame") -> InputError:
+    """The error for a ``--frames FIRST-LAST`` span that selects nothing: it names the span, what was looked
+    for and, per drive, the frame numbers there are (``'2011_09_26_drive_0001_sync 0..107'``)."""
+    first, last = span
+    have = ", ".join(f"{name} {min(map(int, ids))}..{max(map(int, ids))}" if ids else f"{name} (none)"
+                     for name, ids in frames_by_drive.items())
+    return InputError(f"--frames {first}-{last}: no {what} numbered {first}-{last}; the selection has {have}")
 
 
 def read_split(path: str | os.PathLike) -> list[SplitEntry]:
