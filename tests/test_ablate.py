@@ -169,7 +169,7 @@ def test_equal_steps_chosen_by_hand(tmp_path, monkeypatch):
     net, _ = train.load_depth_net(out / "full" / "snapshots" / "step_0000001.pt")
     ev = E.evaluate_drives(net, out / "synthetic_world", drives=results["full"]["eval_drives"], height=64, width=128)
     assert group["results"]["full"]["abs_rel_metric"] == pytest.approx(ev["mean"]["metric"]["abs_rel"], rel=1e-9)
-    assert "## At equal steps: the paper's ablations, 1 steps each" in (out / "ablation.md").read_text()
+    assert "## At equal steps: the paper's ablations, 1 step each" in (out / "ablation.md").read_text()
     with pytest.raises(runs.JobError, match=r"--equal-steps 3: stereo_only reached only 2 steps"):
         ablate.run_ablation(out, **kw, equal_steps=3)
     for bad in (0, -25):

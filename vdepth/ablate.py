@@ -205,7 +205,8 @@ def write_ablation(out: Path, results: dict, settings: dict, at_steps: dict | No
             L += [f"### {d} ({view[names[0]]['n_eval_frames']} frames)", "", *_table(view, names, has_pose), ""]
     for label, group in at_steps.items():
         members = [n for n in VARIANTS if n in group["results"]]
-        L += [f"## At equal steps: {label}, {group['steps']} steps each", "",
+        steps = f"{group['steps']} step{'' if group['steps'] == 1 else 's'}"
+        L += [f"## At equal steps: {label}, {steps} each", "",
               "The snapshot of that step of every variant (wall time: the training seconds it took to get there).", ""]
         for d, view in _by_drive(group["results"], members).items():
             L += [f"### {d}", "", *_table(view, members, False), ""]
