@@ -711,6 +711,30 @@ def test_frame_span_keeps_the_frame_numbers_asked_for(tmp_path, capsys):
         assert rc == 2 and "--frames" in capsys.readouterr().err
 
 
+def test_cli_zoomed_views_change_the_depth_and_are_recorded(tmp_path, capsys):
+    """--zoomed-views ZOOM wraps the network (vdepth.zoomed_views): other depths, the factor in the settings
+    and a line saying so; a factor of 1 or less is refused before the checkpoint is read."""
+    from vdepth import cli
+
+    date, _ = make_world(tmp_path / "world")
+    root = tmp_path / "world"
+    ckpt = _checkpoint(tmp_path, root)
+    results = {}
+    for extra in ([], ["--zoomed-views", "1.25"]):
+        out = tmp_path / f"res{len(extra)}.json"
+        rc = cli.main(["evaluate", "--checkpoint", str(ckpt), "--data", str(root), "--max-frames", "3", "--metric-only",
+                       "--device", "cpu", "--out", str(out), *extra])
+        assert rc == 0
+        results[len(extra)] = json.loads(out.read_text())
+    assert results[0]["settings"]["zoomed_views"] is None and results[2]["settings"]["zoomed_views"] == 1.25
+    assert results[0]["mean"]["metric"]["abs_rel"] != results[2]["mean"]["metric"]["abs_rel"]
+    assert "four corner zoom-ins by 1.25 (--zoomed-views)" in capsys.readouterr().out
+    for bad in ("1", "0.5", "nan"):
+        rc = cli.main(["evaluate", "--checkpoint", str(tmp_path / "missing.pt"), "--data", str(root),
+                       "--zoomed-views", bad])
+        assert rc == 2 and "--zoomed-views" in capsys.readouterr().err
+
+
 def test_cli_writes_json(tmp_path, capsys):
     pytest.importorskip("vdepth.train")
     from vdepth import cli

@@ -345,6 +345,9 @@ def add_cli_arguments(parser: argparse.ArgumentParser) -> None:
                              "over all scored pixels, per band of LiDAR depth between these comma-separated metres, "
                              "e.g. 0,8,15,25,40,80 (vdepth.metrics.ratio_by_depth_band); and the largest predicted "
                              "depth with the share of all pixels at it, where a ceiling shows (vdepth.metrics.depth_ceiling)")
+    parser.add_argument("--zoomed-views", type=float, default=None, metavar="ZOOM",
+                        help="beyond the paper: fuse each image's depth with the network's depths of its four corner "
+                             "zoom-ins by ZOOM (e.g. 1.25), the zoom-ins training showed it (vdepth.zoomed_views)")
     parser.add_argument("--device", default=None, help="torch device (default: cuda if available, else cpu)")
     parser.add_argument("--out", default=None, help="write the results as JSON here")
 
@@ -379,6 +382,8 @@ def _check_cli_values(args: argparse.Namespace) -> None:
         raise InputError(f"--gain: expected a gain > 0, got {args.gain}")
     parse_frame_range(args.frames)
     _depth_band_edges(args.depth_bands)
+    if args.zoomed_views is not None and not check_finite("--zoomed-views", args.zoomed_views) > 1.0:
+        raise InputError(f"--zoomed-views: expected a zoom factor > 1, got {args.zoomed_views}")
     for option, path in (("--out", args.out), ("--figure", args.figure)):  # checked before minutes of evaluation
         if path is None:
             continue
@@ -415,6 +420,11 @@ def run_cli(args: argparse.Namespace) -> int:
     _check_cli_combination(args)
     _check_cli_values(args)  # before the checkpoint is loaded
     net, config, height, width = load_for_inference(args.checkpoint, args.device, args.height, args.width)
+    if args.zoomed_views is not None:
+        from .zoomed_views import ZoomedViews
+
+        net = ZoomedViews(net, args.zoomed_views)
+        print(f"each image's depth fused with its four corner zoom-ins by {args.zoomed_views:g} (--zoomed-views)")
     if args.make3d is not None:
         from .make3d_eval import run_make3d_cli
 
@@ -434,6 +444,7 @@ def run_cli(args: argparse.Namespace) -> int:
                              split_present=args.split_present, shift_rows=args.shift_rows, image_gain=args.gain,
                              depth_bands=_depth_band_edges(args.depth_bands), frame_span=parse_frame_range(args.frames))
     result["settings"]["checkpoint"] = checkpoint_label(args.checkpoint)
+    result["settings"]["zoomed_views"] = args.zoomed_views
     s = result["settings"]
     from .per_drive import format_drive_tables, tables_by_drive
 

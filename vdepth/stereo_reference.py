@@ -92,7 +92,8 @@ def run_against_sgbm(args, net, height: int, width: int) -> dict:
                          f"found {sorted(by_name)}")
     out = {"reference": "sgbm", "drives": {},
            "settings": {"checkpoint": checkpoint_label(args.checkpoint), "height": height, "width": width,
-                        "post_process": args.post_process, "crop": "garg", "frames": args.frames}}
+                        "post_process": args.post_process, "crop": "garg", "frames": args.frames,
+                        "zoomed_views": getattr(args, "zoomed_views", None)}}
     for name in names:
         drive = by_name[name]
         frames = [f for f in drive.frames if span is None or span[0] <= int(f) <= span[1]]
