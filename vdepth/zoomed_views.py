@@ -22,7 +22,7 @@ import torch.nn.functional as F
 from .geometry import check_shape
 from .nets import DepthOutput
 
-__all__ = ["ZoomedViews", "corner_windows"]
+__all__ = ["ZoomedViews", "corner_windows", "window_scales"]
 
 
 def corner_windows(height: int, width: int, zoom: float) -> list[tuple[int, int, int, int]]:
@@ -33,6 +33,25 @@ def corner_windows(height: int, width: int, zoom: float) -> list[tuple[int, int,
     h = max(1, min(height, int(round(height / zoom))))
     w = max(1, min(width, int(round(width / zoom))))
     return [(y0, x0, h, w) for y0 in (0, height - h) for x0 in (0, width - w)]
+
+
+@torch.no_grad()
+def window_scales(net: nn.Module, images: torch.Tensor, zoom: float = 1.25) -> torch.Tensor:
+    """How far ``net`` sees each zoom: per image and corner window (:func:`corner_windows` order), the median
+    over the window of its rescaled zoomed disparity over the image's own, ``B x 4``. 1 for a network that
+    gives every view the same depth; ``w / W`` (``1 / zoom``) for one blind to the zoom; top windows above 1
+    and bottom ones below (nearer from the top windows, farther from the bottom ones) for one that reads
+    depth from the image row, since a window moves the scene's rows. ``net`` is run as it is (set its mode)."""
+    check_shape("images", images, ("B", 3, "H", "W"))
+    H, W = images.shape[-2:]
+    own = net(images).disp_left[0]
+    out = []
+    for y0, x0, h, w in corner_windows(H, W, zoom):
+        crop = F.interpolate(images[..., y0:y0 + h, x0:x0 + w], size=(H, W), mode="bilinear", align_corners=False)
+        back = F.interpolate(net(crop).disp_left[0], size=(h, w), mode="bilinear", align_corners=False) * (w / W)
+        ratio = back / own[..., y0:y0 + h, x0:x0 + w].clamp_min(1e-12)
+        out.append(ratio.flatten(1).median(dim=1).values)
+    return torch.stack(out, dim=1)
 
 
 class ZoomedViews(nn.Module):
