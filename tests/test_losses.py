@@ -822,3 +822,26 @@ def test_total_equals_the_term_by_term_composition(overrides):
                 assert g_fast is None or not g_fast.any()
                 continue
             assert torch.allclose(g_fast, g_ref, rtol=0, atol=tol * max(1.0, g_ref.abs().max().item())), dtype
+
+
+def test_zoom_consistency_is_zero_for_views_that_agree_and_teaches_the_zoomed_view_only():
+    """vdepth.losses.zoom_consistency: a zoomed disparity rescaled by W / w agrees (0); one blind to the zoom
+    is off by log(W / w) everywhere; the gradient reaches the zoomed view, not the whole image's (detached)."""
+    from vdepth.losses import zoom_consistency
+
+    H, W, (y0, x0, h, w) = 16, 40, (2, 5, 13, 32)
+    yy, xx = torch.meshgrid(torch.arange(H, dtype=torch.float32), torch.arange(W, dtype=torch.float32), indexing="ij")
+    full = (0.03 + 0.01 * torch.sin(xx / 6) * torch.cos(yy / 5)).expand(2, 1, H, W).clone().requires_grad_()
+    window = full.detach()[..., y0:y0 + h, x0:x0 + w]
+    agreeing = torch.nn.functional.interpolate(window, size=(H, W), mode="bilinear", align_corners=False) * (W / w)
+    inner = zoom_consistency(full, agreeing, (y0, x0, h, w))
+    assert float(inner) < 0.01  # resizing up and back down blurs a smooth field a little
+    flat = torch.full((2, 1, H, W), 0.03, requires_grad=True)
+    assert float(zoom_consistency(flat, flat.detach() * W / w, (y0, x0, h, w))) == pytest.approx(0.0, abs=1e-6)
+    blind = flat.detach().clone().requires_grad_()
+    loss = zoom_consistency(flat, blind, (y0, x0, h, w))
+    assert loss.item() == pytest.approx(abs(math.log(w / W)), rel=1e-5)
+    loss.backward()
+    assert flat.grad is None and blind.grad is not None and blind.grad.abs().sum() > 0
+    with pytest.raises(ValueError, match="disp_zoomed"):
+        zoom_consistency(flat, flat[..., :8], (y0, x0, h, w))

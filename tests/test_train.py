@@ -8,6 +8,7 @@ from __future__ import annotations
 import dataclasses
 import io
 import json
+import math
 import os
 import signal
 from pathlib import Path
@@ -490,6 +491,23 @@ def test_channels_last_trains_like_contiguous(tmp_path):
     la, lb = (next(r for r in read_log(x["log_path"]) if r["kind"] == "train") for x in (a, b))
     for term in ("vs", "ap", "lr", "smooth", "reg", "total"):
         assert lb[term] == pytest.approx(la[term], rel=1e-4, abs=1e-6), term
+
+
+def test_zoom_consistency_adds_its_weighted_term_to_the_first_steps_loss(tmp_path):
+    """loss.zoom_consistency_weight: the same first batch and weights give the same terms of eq. 11, and the
+    total gains the weight times the logged zoom term; 0 (the default) logs no such term."""
+    runs = {}
+    for weight in (0.0, 2.0):
+        cfg = tiny_config(tmp_path / str(weight), **{"optim.max_steps": 1, "loss.zoom_consistency_weight": weight})
+        result = train.fit(cfg, train_dataset=FakeSnippets(4))
+        runs[weight] = next(r for r in read_log(result["log_path"]) if r["kind"] == "train")
+    off, on = runs[0.0], runs[2.0]
+    assert "zoom" not in off and math.isfinite(on["zoom"]) and on["zoom"] > 0
+    for term in ("vs", "ap", "lr", "smooth", "reg"):
+        assert on[term] == pytest.approx(off[term], rel=1e-6, abs=1e-9), term
+    assert on["total"] == pytest.approx(off["total"] + 2.0 * on["zoom"], rel=1e-5)
+    with pytest.raises(train.ConfigError, match="zoom_consistency_weight"):
+        tiny_config(tmp_path, **{"loss.zoom_consistency_weight": -1})
 
 
 def test_dataset_smaller_than_batch_is_a_clear_error(tmp_path):

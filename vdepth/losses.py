@@ -37,7 +37,7 @@ from .warp import inverse_warp, inverse_warp_sources, sample_grid, shift_horizon
 
 __all__ = [
     "photometric_error", "ssim", "stereo_errors", "stereo_appearance", "lr_consistency", "temporal_photometric",
-    "temporal_min_photometric", "mask_regularization", "smoothness", "synthesis", "hint_loss", "LossConfig", "total",
+    "temporal_min_photometric", "mask_regularization", "smoothness", "synthesis", "hint_loss", "zoom_consistency", "LossConfig", "total",
 ]
 
 
@@ -286,6 +286,8 @@ class LossConfig:
     lr_units: str = "width"         # L_lr's disparity unit: "width" (fractions of image width, monodepth's code, which lambda_c = 0.5 comes from) or "pixels"
     temporal_reduce: str = "sum"    # eq. 7/9 over the sources: "sum" (the paper) or "min": each pixel scored by its best source, x S (monodepth2; not in the paper)
     automask: bool = False          # leave out pixels an unwarped source explains better than every warped one (monodepth2's auto-mask; not in the paper)
+    zoom_consistency_weight: float = 0.0  # beyond the paper: a zoom-in of each batch's target images must give the depth the whole
+                                    # image gives (zoom_consistency; vdepth.training.step draws the window), 0: off
 
     def __post_init__(self):
         if self.smooth_scale_rule not in ("constant", "inverse"):
@@ -304,8 +306,28 @@ class LossConfig:
             raise ValueError(f"LossConfig.hint_min_px: expected pixels >= 0, got {self.hint_min_px}")
         if self.hint_ssim_weight is not None and not 0.0 <= self.hint_ssim_weight <= 1.0:
             raise ValueError(f"LossConfig.hint_ssim_weight: expected a weight in [0, 1] or None, got {self.hint_ssim_weight}")
+        if not self.zoom_consistency_weight >= 0:
+            raise ValueError(f"LossConfig.zoom_consistency_weight: expected a weight >= 0, got {self.zoom_consistency_weight}")
         if not (self.use_temporal or self.use_stereo):
             raise ValueError("LossConfig: at least one of use_temporal and use_stereo must be true")
+
+
+def zoom_consistency(disp_full: torch.Tensor, disp_zoomed: torch.Tensor, window: tuple[int, int, int, int]) -> torch.Tensor:
+    """Beyond the paper: ``mean |log d_zoom - log d_full|`` over a window ``(y0, x0, h, w)`` of the images.
+
+    ``disp_zoomed`` (``B x 1 x H x W``, a fraction of the zoomed width) is the network's disparity of the window
+    resized to the full ``H x W``, a view with the focal length ``W / w`` times longer; resized back to the window
+    and times ``w / W`` it is the whole image's disparity there (eq. 1, as ``vdepth.zoomed_views`` fuses views).
+    ``disp_full`` (``B x 1 x H x W``) is detached: the whole image's depth, which the stereo term pins in metres,
+    teaches the zoomed view, so a network that reads depth from the image row (a window moves the rows) pays.
+    """
+    y0, x0, h, w = window
+    check_shape("disp_full", disp_full, ("B", 1, "H", "W"))
+    check_shape("disp_zoomed", disp_zoomed, tuple(disp_full.shape))
+    W = disp_full.shape[-1]
+    back = F.interpolate(disp_zoomed, size=(h, w), mode="bilinear", align_corners=False) * (w / W)
+    ref = disp_full[..., y0:y0 + h, x0:x0 + w].detach()
+    return (back.clamp_min(1e-8).log() - ref.clamp_min(1e-8).log()).abs().mean()
 
 
 def _resize(x: torch.Tensor, hw: tuple[int, int]) -> torch.Tensor:

@@ -15,8 +15,9 @@ from dataclasses import dataclass
 import torch
 import torch.distributed as dist
 import torch.nn as nn
+import torch.nn.functional as F
 
-from ..losses import LossConfig, total
+from ..losses import LossConfig, total, zoom_consistency
 from ..nets import DepthNet, DepthOutput, PoseMaskNet, PoseMaskOutput
 from .distributed import world_size
 
@@ -34,7 +35,27 @@ class TrainModule(nn.Module):
 
     def forward(self, batch: dict) -> dict[str, torch.Tensor]:
         depth, pose = forward_nets(self.depth_net, self.pose_net, batch, self.bf16, self.channels_last)
-        return total(batch, depth, pose, self.loss_cfg)
+        terms = total(batch, depth, pose, self.loss_cfg)
+        if self.loss_cfg.zoom_consistency_weight > 0:
+            terms["zoom"] = self.zoom_term(batch["tgt"], depth)
+            terms["total"] = terms["total"] + self.loss_cfg.zoom_consistency_weight * terms["zoom"]
+        return terms
+
+    def zoom_term(self, tgt: torch.Tensor, depth: DepthOutput) -> torch.Tensor:
+        """:func:`vdepth.losses.zoom_consistency` on one window of the batch's target images: a zoom
+        ``U[1.1, 1.3]`` at a uniform place (three draws of the global generator, which ``runtime.seed`` seeds),
+        resized back to ``H x W`` as the training's zoom-ins are and run through the depth network."""
+        H, W = tgt.shape[-2:]
+        u = torch.rand(3).tolist()
+        zoom = 1.1 + 0.2 * u[0]
+        h, w = max(1, round(H / zoom)), max(1, round(W / zoom))
+        y0, x0 = round(u[1] * (H - h)), round(u[2] * (W - w))
+        crop = F.interpolate(tgt[..., y0:y0 + h, x0:x0 + w], size=(H, W), mode="bilinear", align_corners=False)
+        if self.channels_last:
+            crop = crop.contiguous(memory_format=torch.channels_last)
+        with torch.autocast(device_type=tgt.device.type, dtype=torch.bfloat16, enabled=self.bf16):
+            zoomed = self.depth_net(crop).disp_left[0]
+        return zoom_consistency(depth.disp_left[0], zoomed.float(), (y0, x0, h, w))
 
 
 def forward_nets(depth_net, pose_net, batch, bf16=False, channels_last=False):
