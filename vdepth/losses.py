@@ -34,6 +34,7 @@ import torch.nn.functional as F
 from .geometry import check_shape, pose_vec2mat, scale_intrinsics
 from .nets import DepthOutput, PoseMaskOutput, disparity_to_depth_m
 from .warp import inverse_warp, inverse_warp_sources, sample_grid, shift_horizontal, shift_horizontal_grid
+from .zoomed_views import zoomed_to_window
 
 __all__ = [
     "photometric_error", "ssim", "stereo_errors", "stereo_appearance", "lr_consistency", "temporal_photometric",
@@ -324,8 +325,7 @@ def zoom_consistency(disp_full: torch.Tensor, disp_zoomed: torch.Tensor, window:
     y0, x0, h, w = window
     check_shape("disp_full", disp_full, ("B", 1, "H", "W"))
     check_shape("disp_zoomed", disp_zoomed, tuple(disp_full.shape))
-    W = disp_full.shape[-1]
-    back = F.interpolate(disp_zoomed, size=(h, w), mode="bilinear", align_corners=False) * (w / W)
+    back = zoomed_to_window(disp_zoomed, window)
     ref = disp_full[..., y0:y0 + h, x0:x0 + w].detach()
     return (back.clamp_min(1e-8).log() - ref.clamp_min(1e-8).log()).abs().mean()
 

@@ -22,7 +22,7 @@ import torch.nn.functional as F
 from .geometry import check_shape
 from .nets import DepthOutput
 
-__all__ = ["ZoomedViews", "corner_windows", "window_scales"]
+__all__ = ["ZoomedViews", "corner_windows", "zoom_in", "zoomed_to_window", "window_scales"]
 
 
 def corner_windows(height: int, width: int, zoom: float) -> list[tuple[int, int, int, int]]:
@@ -33,6 +33,22 @@ def corner_windows(height: int, width: int, zoom: float) -> list[tuple[int, int,
     h = max(1, min(height, int(round(height / zoom))))
     w = max(1, min(width, int(round(width / zoom))))
     return [(y0, x0, h, w) for y0 in (0, height - h) for x0 in (0, width - w)]
+
+
+def zoom_in(images: torch.Tensor, window: tuple[int, int, int, int]) -> torch.Tensor:
+    """The window ``(y0, x0, h, w)`` of ``B x C x H x W`` images resized back to ``H x W`` (bilinear, as the
+    training's zoom-ins, ``vdepth.data.augment``): the view of a focal length ``W / w`` times longer."""
+    y0, x0, h, w = window
+    return F.interpolate(images[..., y0:y0 + h, x0:x0 + w], size=tuple(images.shape[-2:]), mode="bilinear",
+                         align_corners=False)
+
+
+def zoomed_to_window(disp_zoomed: torch.Tensor, window: tuple[int, int, int, int]) -> torch.Tensor:
+    """A disparity of :func:`zoom_in`'s view (a fraction of the zoomed width) as the whole image's disparity
+    on the window: resized to ``h x w`` and times ``w / W`` (eq. 1 with the focal length ``W / w`` times longer)."""
+    _, _, h, w = window
+    W = disp_zoomed.shape[-1]
+    return F.interpolate(disp_zoomed, size=(h, w), mode="bilinear", align_corners=False) * (w / W)
 
 
 @torch.no_grad()
@@ -46,9 +62,9 @@ def window_scales(net: nn.Module, images: torch.Tensor, zoom: float = 1.25) -> t
     H, W = images.shape[-2:]
     own = net(images).disp_left[0]
     out = []
-    for y0, x0, h, w in corner_windows(H, W, zoom):
-        crop = F.interpolate(images[..., y0:y0 + h, x0:x0 + w], size=(H, W), mode="bilinear", align_corners=False)
-        back = F.interpolate(net(crop).disp_left[0], size=(h, w), mode="bilinear", align_corners=False) * (w / W)
+    for window in corner_windows(H, W, zoom):
+        y0, x0, h, w = window
+        back = zoomed_to_window(net(zoom_in(images, window)).disp_left[0], window)
         ratio = back / own[..., y0:y0 + h, x0:x0 + w].clamp_min(1e-12)
         out.append(ratio.flatten(1).median(dim=1).values)
     return torch.stack(out, dim=1)
@@ -67,20 +83,17 @@ class ZoomedViews(nn.Module):
 
     def forward(self, img: torch.Tensor) -> DepthOutput:
         check_shape("img", img, ("B", 3, "H", "W"))
-        H, W = img.shape[-2:]
         own = self.net(img)
         left, right = own.disp_left[0], own.disp_right[0]
         inv_left, inv_right = 1.0 / left.clamp_min(1e-12), 1.0 / right.clamp_min(1e-12)
         count = torch.ones_like(left)
-        windows = corner_windows(H, W, self.zoom)
-        crops = [F.interpolate(img[..., y0:y0 + h, x0:x0 + w], size=(H, W), mode="bilinear", align_corners=False)
-                 for y0, x0, h, w in windows]
-        zoomed = self.net(torch.cat(crops, dim=0))  # one batch: every window of every image
+        windows = corner_windows(*img.shape[-2:], self.zoom)
+        zoomed = self.net(torch.cat([zoom_in(img, window) for window in windows]))  # every window of every image
         B = img.shape[0]
-        for k, (y0, x0, h, w) in enumerate(windows):
+        for k, window in enumerate(windows):
+            y0, x0, h, w = window
             for inv, disp in ((inv_left, zoomed.disp_left[0]), (inv_right, zoomed.disp_right[0])):
-                back = F.interpolate(disp[k * B:(k + 1) * B], size=(h, w), mode="bilinear", align_corners=False)
-                inv[..., y0:y0 + h, x0:x0 + w] += 1.0 / (back * (w / W)).clamp_min(1e-12)
+                inv[..., y0:y0 + h, x0:x0 + w] += 1.0 / zoomed_to_window(disp[k * B:(k + 1) * B], window).clamp_min(1e-12)
             count[..., y0:y0 + h, x0:x0 + w] += 1.0
         return DepthOutput([count / inv_left], [count / inv_right])
 

@@ -15,10 +15,10 @@ from dataclasses import dataclass
 import torch
 import torch.distributed as dist
 import torch.nn as nn
-import torch.nn.functional as F
 
 from ..losses import LossConfig, total, zoom_consistency
 from ..nets import DepthNet, DepthOutput, PoseMaskNet, PoseMaskOutput
+from ..zoomed_views import zoom_in
 from .distributed import world_size
 
 __all__ = ["TrainModule", "forward_nets", "to_device", "chunk", "StepOutcome", "train_step"]
@@ -50,7 +50,7 @@ class TrainModule(nn.Module):
         zoom = 1.1 + 0.2 * u[0]
         h, w = max(1, round(H / zoom)), max(1, round(W / zoom))
         y0, x0 = round(u[1] * (H - h)), round(u[2] * (W - w))
-        crop = F.interpolate(tgt[..., y0:y0 + h, x0:x0 + w], size=(H, W), mode="bilinear", align_corners=False)
+        crop = zoom_in(tgt, (y0, x0, h, w))
         if self.channels_last:
             crop = crop.contiguous(memory_format=torch.channels_last)
         with torch.autocast(device_type=tgt.device.type, dtype=torch.bfloat16, enabled=self.bf16):
