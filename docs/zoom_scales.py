@@ -35,6 +35,8 @@ def main(argv=None) -> list[dict]:
     ap.add_argument("--zoom", type=float, default=1.25, help="the zoom factor of the windows (> 1)")
     ap.add_argument("--threads", type=int, default=1)
     args = ap.parse_args(argv)
+    if not args.zoom > 1.0:
+        raise SystemExit(f"zoom_scales: --zoom: expected a zoom factor > 1, got {args.zoom}")
     torch.set_num_threads(args.threads)
     drive = get_drive(find_drives(args.data), args.drive)
     span = parse_frame_range(args.frames)

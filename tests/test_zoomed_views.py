@@ -153,5 +153,7 @@ def test_zoom_scales_script_is_window_scales_over_the_drive(tmp_path, capsys):
     for k, rec in enumerate(records):
         assert rec["median_scale"] == round(float(np.median(direct[:, k])), 4)
         assert (rec["y0"], rec["x0"], rec["h"], rec["w"]) == corner_windows(h, w, 1.2)[k]
+    with pytest.raises(SystemExit, match="--zoom: expected a zoom factor > 1, got 1.0"):
+        script.main(["--checkpoint", str(tmp_path / "n.pt"), "--data", str(root), "--drive", drive_name, "--zoom", "1"])
     printed = capsys.readouterr().out.splitlines()
     assert json.loads(printed[0]) == records[0] and printed[-1].startswith(f"{drive_name}, 2 frames, zoom 1.2:")
