@@ -845,3 +845,13 @@ def test_zoom_consistency_is_zero_for_views_that_agree_and_teaches_the_zoomed_vi
     assert flat.grad is None and blind.grad is not None and blind.grad.abs().sum() > 0
     with pytest.raises(ValueError, match="disp_zoomed"):
         zoom_consistency(flat, flat[..., :8], (y0, x0, h, w))
+    # "mutual": the same value, and the gradient reaches both views, in opposite directions
+    a, b = flat.detach().clone().requires_grad_(), flat.detach().clone().requires_grad_()
+    mutual = zoom_consistency(a, b, (y0, x0, h, w), mode="mutual")
+    assert mutual.item() == pytest.approx(loss.item(), rel=1e-6)
+    mutual.backward()
+    assert a.grad.abs().sum() > 0 and b.grad.abs().sum() > 0
+    assert (a.grad.sum() > 0) != (b.grad.sum() > 0)  # the whole image's disparity down, the zoom-in's up
+    assert float(a.grad[..., :y0, :].abs().sum()) == 0.0  # outside the window nothing moves
+    with pytest.raises(ValueError, match="mode expected one of"):
+        zoom_consistency(a, b, (y0, x0, h, w), mode="both")

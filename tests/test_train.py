@@ -508,6 +508,8 @@ def test_zoom_consistency_adds_its_weighted_term_to_the_first_steps_loss(tmp_pat
     assert on["total"] == pytest.approx(off["total"] + 2.0 * on["zoom"], rel=1e-5)
     with pytest.raises(train.ConfigError, match="zoom_consistency_weight"):
         tiny_config(tmp_path, **{"loss.zoom_consistency_weight": -1})
+    with pytest.raises(train.ConfigError, match="zoom_consistency_mode"):
+        tiny_config(tmp_path, **{"loss.zoom_consistency_mode": "both"})
 
 
 def test_dataset_smaller_than_batch_is_a_clear_error(tmp_path):

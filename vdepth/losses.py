@@ -42,6 +42,9 @@ __all__ = [
 ]
 
 
+ZOOM_CONSISTENCY_MODES = ("teacher", "mutual")
+
+
 def _box3(padded: torch.Tensor) -> torch.Tensor:
     """The 3x3 mean of a ``B x C x (H+2) x (W+2)`` tensor, ``B x C x H x W``: three shifted slices
     summed along each axis in turn (separable). ``avg_pool2d(x, 3, 1)`` up to float32 rounding, and
@@ -289,6 +292,8 @@ class LossConfig:
     automask: bool = False          # leave out pixels an unwarped source explains better than every warped one (monodepth2's auto-mask; not in the paper)
     zoom_consistency_weight: float = 0.0  # beyond the paper: a zoom-in of each batch's target images must give the depth the whole
                                     # image gives (zoom_consistency; vdepth.training.step draws the window), 0: off
+    zoom_consistency_mode: str = "teacher"  # "teacher": the whole image's depth, detached, teaches the zoom-in (it runs away:
+                                    # docs/results.md); "mutual": neither detached, the two views pulled together
 
     def __post_init__(self):
         if self.smooth_scale_rule not in ("constant", "inverse"):
@@ -307,26 +312,37 @@ class LossConfig:
             raise ValueError(f"LossConfig.hint_min_px: expected pixels >= 0, got {self.hint_min_px}")
         if self.hint_ssim_weight is not None and not 0.0 <= self.hint_ssim_weight <= 1.0:
             raise ValueError(f"LossConfig.hint_ssim_weight: expected a weight in [0, 1] or None, got {self.hint_ssim_weight}")
+        if self.zoom_consistency_mode not in ZOOM_CONSISTENCY_MODES:
+            raise ValueError(f"LossConfig.zoom_consistency_mode: expected one of {ZOOM_CONSISTENCY_MODES}, got "
+                             f"{self.zoom_consistency_mode!r}")
         if not self.zoom_consistency_weight >= 0:
             raise ValueError(f"LossConfig.zoom_consistency_weight: expected a weight >= 0, got {self.zoom_consistency_weight}")
         if not (self.use_temporal or self.use_stereo):
             raise ValueError("LossConfig: at least one of use_temporal and use_stereo must be true")
 
 
-def zoom_consistency(disp_full: torch.Tensor, disp_zoomed: torch.Tensor, window: tuple[int, int, int, int]) -> torch.Tensor:
+def zoom_consistency(disp_full: torch.Tensor, disp_zoomed: torch.Tensor, window: tuple[int, int, int, int],
+                     mode: str = "teacher") -> torch.Tensor:
     """Beyond the paper: ``mean |log d_zoom - log d_full|`` over a window ``(y0, x0, h, w)`` of the images.
 
     ``disp_zoomed`` (``B x 1 x H x W``, a fraction of the zoomed width) is the network's disparity of the window
     resized to the full ``H x W``, a view with the focal length ``W / w`` times longer; resized back to the window
     and times ``w / W`` it is the whole image's disparity there (eq. 1, as ``vdepth.zoomed_views`` fuses views).
-    ``disp_full`` (``B x 1 x H x W``) is detached: the whole image's depth, which the stereo term pins in metres,
-    teaches the zoomed view, so a network that reads depth from the image row (a window moves the rows) pays.
+    With ``mode="teacher"`` ``disp_full`` (``B x 1 x H x W``) is detached: the whole image's depth teaches the
+    zoomed view, so a network that reads depth from the image row (a window moves the rows) pays; but a network
+    partly blind to the zoom, pushed to give the zoom-in ``W / w`` times the disparity, gives the whole image more
+    too, which raises the next target: measured, the full-resolution disparity ran away to its cap.
+    ``mode="mutual"`` detaches neither, so the two views are pulled towards each other.
     """
+    if mode not in ZOOM_CONSISTENCY_MODES:
+        raise ValueError(f"zoom_consistency: mode expected one of {ZOOM_CONSISTENCY_MODES}, got {mode!r}")
     y0, x0, h, w = window
     check_shape("disp_full", disp_full, ("B", 1, "H", "W"))
     check_shape("disp_zoomed", disp_zoomed, tuple(disp_full.shape))
     back = zoomed_to_window(disp_zoomed, window)
-    ref = disp_full[..., y0:y0 + h, x0:x0 + w].detach()
+    ref = disp_full[..., y0:y0 + h, x0:x0 + w]
+    if mode == "teacher":
+        ref = ref.detach()
     return (back.clamp_min(1e-8).log() - ref.clamp_min(1e-8).log()).abs().mean()
 
 

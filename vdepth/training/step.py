@@ -55,7 +55,7 @@ class TrainModule(nn.Module):
             crop = crop.contiguous(memory_format=torch.channels_last)
         with torch.autocast(device_type=tgt.device.type, dtype=torch.bfloat16, enabled=self.bf16):
             zoomed = self.depth_net(crop).disp_left[0]
-        return zoom_consistency(depth.disp_left[0], zoomed.float(), (y0, x0, h, w))
+        return zoom_consistency(depth.disp_left[0], zoomed.float(), (y0, x0, h, w), self.loss_cfg.zoom_consistency_mode)
 
 
 def forward_nets(depth_net, pose_net, batch, bf16=False, channels_last=False):
