@@ -349,6 +349,12 @@ def test_cli_make3d_writes_table_json_and_figure(tmp_path, capsys):
     result = json.loads(out.read_text())
     assert set(result["mean"]) == {"median_scaled", "constant_gt_median"}
     assert result["settings"]["checkpoint"] == str(ckpt) and result["settings"]["width"] == 128
+    assert result["settings"]["zoomed_views"] is None
+    rc = cli.main(["evaluate", "--make3d", str(root), "--checkpoint", str(ckpt), "--out", str(out), "--device", "cpu",
+                   "--zoomed-views", "1.25"])
+    zoomed = json.loads(out.read_text())
+    assert rc == 0 and zoomed["settings"]["zoomed_views"] == 1.25
+    assert zoomed["mean"]["median_scaled"]["abs_rel"] != result["mean"]["median_scaled"]["abs_rel"]
 
 
 def test_cli_make3d_rejects_kitti_flags_and_needs_data_or_make3d(tmp_path, capsys):

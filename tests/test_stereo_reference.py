@@ -126,6 +126,7 @@ def test_evaluate_cli_against_sgbm(stereo_drives, tmp_path, capsys):
     res = json.loads(out.read_text())
     assert list(res["drives"]) == ["2011_09_26_drive_0001_sync"]  # the left-only drive is not a candidate
     assert res["drives"]["2011_09_26_drive_0001_sync"]["n_frames"] == 2
+    assert res["settings"]["zoomed_views"] is None
     for bad, message in ((["--frames", "5-1"], "FIRST <= LAST"), (["--frames", "7-9"], "--frames 7-9: no stereo frame numbered 7-9; the selection has 2011_09_26_drive_0001_sync 0.."),
                          (["--drives", "2011_09_26_drive_0002_sync"], "no right camera"),
                          (["--pose"], "do not apply")):

@@ -38,7 +38,8 @@ from .zoomed_views import zoomed_to_window
 
 __all__ = [
     "photometric_error", "ssim", "stereo_errors", "stereo_appearance", "lr_consistency", "temporal_photometric",
-    "temporal_min_photometric", "mask_regularization", "smoothness", "synthesis", "hint_loss", "zoom_consistency", "LossConfig", "total",
+    "temporal_min_photometric", "mask_regularization", "smoothness", "synthesis", "hint_loss", "zoom_consistency",
+    "LossConfig", "total",
 ]
 
 

@@ -169,6 +169,7 @@ def run_make3d_cli(args: argparse.Namespace, depth_net: torch.nn.Module, height:
     result = evaluate_make3d(depth_net, args.make3d, height, width, post_process=args.post_process, progress=True)
     examples = result.pop("examples")
     result["settings"]["checkpoint"] = checkpoint_label(args.checkpoint)
+    result["settings"]["zoomed_views"] = getattr(args, "zoomed_views", None)
     s = result["settings"]
     print(f"{s['n_images']} Make3D images of {s['root']}; central {s['band_aspect']:g}:1 band (laser rows "
           f"{s['grid_rows'][0]}..{s['grid_rows'][1]}, image rows {s['image_rows'][0]}..{s['image_rows'][1]}); input "
