@@ -77,7 +77,8 @@ def test_fold_batch_norm_equals_the_eval_network_and_leaves_it_alone():
         assert torch.allclose(fold_batch_norm(n64)(x.double()).disp_left[0], n64(x.double()).disp_left[0], rtol=0, atol=1e-13)
 
 
-@pytest.mark.parametrize("kw", [{}, {"residual": True, "coord_channel": True}, {"decoder_activation": "elu"}])
+@pytest.mark.parametrize("kw", [{}, {"residual": True, "coord_channel": True}, {"decoder_activation": "elu"},
+                                {"padding": "reflect"}])
 def test_inference_copy_equals_depthnet(kw):
     net = _net(**kw).double()
     x = torch.rand(3, 3, 40, 70, dtype=torch.float64)  # not multiples of 16: the network pads and crops
@@ -159,22 +160,28 @@ def test_export_cli_graph_and_outputs(tmp_path, checkpoint, onnx_libs, capsys):
 
 
 
-def test_export_of_an_elu_decoder_equals_torch(tmp_path, onnx_libs):
-    """A checkpoint with ``model.decoder_activation = "elu"`` loads as an ELU decoder (the field is part of
-    the architecture it records) and exports to the same function."""
+@pytest.mark.parametrize("field,value", [("decoder_activation", "elu"), ("padding", "reflect")])
+def test_export_of_a_recorded_architecture_equals_torch(tmp_path, onnx_libs, field, value):
+    """A checkpoint with ``model.decoder_activation = "elu"`` (or ``model.padding = "reflect"``) loads as that
+    network (the field is part of the architecture it records) and exports to the same function."""
     from vdepth.export import export_onnx
     from vdepth.onnx_backend import OnnxDepthNet
     from vdepth.train import load_depth_net
 
     torch.manual_seed(0)
-    net = _randomise(DepthNet(base_channels=8, n_levels=4, decoder_activation="elu"))
-    path = tmp_path / "elu.pt"
+    net = _randomise(DepthNet(base_channels=8, n_levels=4, **{field: value}))
+    path = tmp_path / "net.pt"
     torch.save({"config": {"data": {"root": str(tmp_path), "height": 32, "width": 96},
-                           "model": {"base_channels": 8, "n_levels": 4, "decoder_activation": "elu"}},
+                           "model": {"base_channels": 8, "n_levels": 4, field: value}},
                 "depth_net": net.state_dict(), "pose_net": None}, path)
     loaded, cfg = load_depth_net(path)
-    assert cfg.model.decoder_activation == "elu" and any(isinstance(m, nn.ELU) for m in loaded.modules())
-    out = tmp_path / "elu.onnx"
+    assert getattr(cfg.model, field) == value
+    if field == "decoder_activation":
+        assert any(isinstance(m, nn.ELU) for m in loaded.modules())
+    else:
+        assert loaded.padding == "reflect" and all(m.padding_mode == "reflect" for m in loaded.modules()
+                                                   if isinstance(m, nn.Conv2d) and any(m.padding))
+    out = tmp_path / "net.onnx"
     export_onnx(loaded, out, 32, 96)
     x = torch.rand(2, 3, 32, 96, generator=torch.Generator().manual_seed(3))
     with torch.no_grad():

@@ -14,7 +14,8 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from vdepth.nets import DepthNet, DepthOutput, PoseMaskNet, PoseMaskOutput, disparity_to_depth_m, standardise_images
+from vdepth.nets import (BorderPaddedConvTranspose2d, DepthNet, DepthOutput, PoseMaskNet, PoseMaskOutput,
+                         disparity_to_depth_m, standardise_images)
 
 BASE = 4  # DepthNet base_channels: small and fast
 SIZES_64 = [(64, 64), (64, 128)]  # multiples of 64
@@ -316,6 +317,55 @@ def test_decoder_floor_where_the_last_layer_is_off(activation):
         assert last_bn.weight.grad.abs().max() > 1e-3 and x.grad.abs().max() > 0
 
 
+def _encoder_feature_ranges(net: DepthNet, img: torch.Tensor) -> list[float]:
+    """Per encoder map, the largest (max - min over the pixels) of any channel."""
+    with torch.no_grad():
+        if net.encoder_name == "dispnet":
+            x, feats = img - 0.45, []
+            for stage in net.enc:
+                x = stage(x)
+                feats.append(x)
+        else:
+            feats = net.encoder((img - net.input_mean) / net.input_std)
+    return [float((f.amax(dim=(-2, -1)) - f.amin(dim=(-2, -1))).max()) for f in feats]
+
+
+@pytest.mark.parametrize("encoder", ["dispnet", "resnet18"])
+def test_reflect_padding_hides_the_border_from_the_encoder(encoder):
+    """On an image of one colour, every feature map of a zero-padded encoder varies from the border inwards
+    (each feature can tell where it is); with reflection padding every map is as flat as its input."""
+    flat = torch.full((1, 3, 64, 192), 0.6)
+    zeros = DepthNet(base_channels=BASE, n_levels=5, encoder=encoder).eval()
+    reflect = DepthNet(base_channels=BASE, n_levels=5, encoder=encoder, padding="reflect").eval()
+    reflect.load_state_dict(zeros.state_dict())  # the same weights: only the border differs
+    assert min(_encoder_feature_ranges(zeros, flat)) > 1e-3
+    assert max(_encoder_feature_ranges(reflect, flat)) < 1e-5
+    assert zeros.state_dict().keys() == reflect.state_dict().keys()
+
+
+def test_border_padded_upconv_has_no_border_and_the_plain_interior():
+    torch.manual_seed(0)
+    padded = BorderPaddedConvTranspose2d(4, 3)
+    plain = nn.ConvTranspose2d(4, 3, 4, stride=2, padding=1, bias=False)
+    plain.weight.data.copy_(padded.weight.data)
+    x = torch.randn(2, 4, 6, 8)
+    assert padded(x).shape == plain(x).shape == (2, 3, 12, 16)
+    assert torch.allclose(padded(x)[..., 2:-2, 2:-2], plain(x)[..., 2:-2, 2:-2], rtol=0, atol=1e-6)
+    assert not torch.allclose(padded(x), plain(x), atol=1e-3)  # the borders do differ
+    flat = torch.ones(1, 4, 6, 8)  # a x2 up-convolution of a flat map repeats with period 2: at the border too
+    for up, border in ((padded, False), (plain, True)):
+        y = up(flat)
+        periodic = torch.allclose(y[..., :-2, :], y[..., 2:, :], atol=1e-6) and torch.allclose(y[..., :-2], y[..., 2:], atol=1e-6)
+        assert periodic != border
+
+
+def test_reflect_padding_needs_a_deepest_map_of_two_pixels():
+    net = DepthNet(base_channels=BASE, n_levels=5, padding="reflect")
+    assert net(rand_images(1, 64, 64)).disp_left[0].shape == (1, 1, 64, 64)
+    with pytest.raises(ValueError, match=r"padding='reflect' with n_levels=5 needs inputs of at least 64 pixels.*32x64"):
+        net(rand_images(1, 32, 64))
+
+
 def test_standardise_images_per_image_over_channels_and_pixels():
     g = torch.Generator().manual_seed(0)
     img = torch.rand(3, 3, 8, 10, generator=g) * torch.tensor([0.2, 1.0, 3.0]).view(3, 1, 1, 1)
@@ -382,6 +432,7 @@ def test_group_norm_replaces_every_batch_norm_and_each_image_stands_alone():
     ({"decoder_activation": "tanh"}, "decoder_activation"),
     ({"input_norm": "batch"}, "input_norm"),
     ({"norm": "instance"}, "norm"),
+    ({"padding": "replicate"}, "padding"),
 ])
 def test_depthnet_rejects_bad_arguments(kwargs, field):
     with pytest.raises(ValueError, match=field):

@@ -314,6 +314,16 @@ def test_config_decoder_activation_builds_it_under_every_encoder(tmp_path):
         _config(tmp_path, "model.decoder_activation=gelu")
 
 
+def test_config_padding_builds_it_under_every_encoder(tmp_path):
+    for encoder in ("dispnet", "resnet18"):
+        depth_net, _ = train.build_models(_config(tmp_path, f"model.encoder={encoder}", "model.padding=reflect"))
+        padded = [m for m in depth_net.modules() if isinstance(m, nn.Conv2d) and any(m.padding)]
+        assert padded and all(m.padding_mode == "reflect" for m in padded)
+        assert all(type(seq[0]).__name__ == "BorderPaddedConvTranspose2d" for seq in depth_net.up)
+    with pytest.raises(train.ConfigError, match=r"model\.padding.*'zeros', 'reflect'.*'circular'"):
+        _config(tmp_path, "model.padding=circular")
+
+
 def test_fit_trains_a_resnet18_from_imagenet_format_weights(tmp_path):
     """A few steps of fit on the synthetic world: the encoder starts from the file, then moves."""
     from vdepth.synthetic import make_world

@@ -327,6 +327,8 @@ def test_init_checkpoint_starts_from_the_pretrained_average(tmp_path, tiny_world
         train.fit(world_config(tmp_path / "disp", tiny_world, **{"model.init_checkpoint": path, "model.max_disp": 0.2}))
     with pytest.raises(ValueError, match=r"model\.decoder_activation: 'relu' there, 'elu' here"):  # same shapes, another function
         train.fit(world_config(tmp_path / "elu", tiny_world, **{"model.init_checkpoint": path, "model.decoder_activation": "elu"}))
+    with pytest.raises(ValueError, match=r"model\.padding: 'zeros' there, 'reflect' here"):  # same shapes, another border
+        train.fit(world_config(tmp_path / "refl", tiny_world, **{"model.init_checkpoint": path, "model.padding": "reflect"}))
     with pytest.raises(FileNotFoundError, match="nothing.pt"):
         train.fit(world_config(tmp_path / "none", tiny_world, **{"model.init_checkpoint": str(tmp_path / "nothing.pt")}))
 

@@ -23,7 +23,7 @@ from typing import Any
 
 from .data.hints import HINT_RESOLUTIONS
 from .errors import ConfigError
-from .nets import INPUT_NORMS, NORMS
+from .nets import INPUT_NORMS, NORMS, PADDINGS
 from .losses import LossConfig
 
 __all__ = [
@@ -148,6 +148,8 @@ class ModelConfig:
                                      # standardised over its channels and pixels: no global exposure gain reaches it; not in the paper)
     norm: str = "batch"              # both networks' normalisation: "batch" (sec. IV-A) or "group" (group norm, the same in training and
                                      # at test time, no running statistics; not in the paper; a ResNet encoder keeps its batch norms)
+    padding: str = "zeros"           # DepthNet's convolutions pad with "zeros" (DispNetS's) or "reflect" (monodepth2's: the border does not
+                                     # tell each feature its row; not in the paper; see nets.DepthNet)
     encoder_weights: str = ""        # ResNet only: a torchvision ImageNet state dict (.pth) loaded into the encoder at the start of a run, input ImageNet-normalised; "" = from scratch
 
     def __post_init__(self):
@@ -156,6 +158,7 @@ class ModelConfig:
         _check_choice("model.decoder_activation", self.decoder_activation, ("relu", "elu"))
         _check_choice("model.input_norm", self.input_norm, INPUT_NORMS)
         _check_choice("model.norm", self.norm, NORMS)
+        _check_choice("model.padding", self.padding, PADDINGS)
         if self.encoder == "dispnet" and self.encoder_weights:
             raise ValueError("model.encoder_weights: ImageNet weights need a ResNet model.encoder, got 'dispnet'")
         if self.encoder != "dispnet" and self.coord_channel:

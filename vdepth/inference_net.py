@@ -138,6 +138,18 @@ class ChannelSplitConv2d(nn.Module):
         return self.main(x[:, : self.k]) + self.rest(x[:, self.k:])
 
 
+class _BorderPadded(nn.Module):
+    """``up`` (a x2 up-convolution) of the input padded by one pixel per side with ``mode``, two output pixels
+    per side cropped away: :class:`vdepth.nets.BorderPaddedConvTranspose2d` around a rewritten convolution."""
+
+    def __init__(self, up: nn.Module, mode: str):
+        super().__init__()
+        self.up, self.mode = up, mode
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.up(F.pad(x, (1, 1, 1, 1), mode=self.mode))[..., 2:-2, 2:-2]
+
+
 def inference_copy(net: nn.Module, channel_multiple: int = 16) -> nn.Module:
     """An eval-mode, gradient-free copy of ``net`` with all three rewrites of the module docstring."""
     out = fold_batch_norm(net)
@@ -145,7 +157,9 @@ def inference_copy(net: nn.Module, channel_multiple: int = 16) -> nn.Module:
         for name, m in list(seq._modules.items()):
             if isinstance(m, nn.ConvTranspose2d) and m.kernel_size == (4, 4) and m.stride == (2, 2) \
                     and m.padding == (1, 1) and m.output_padding == (0, 0) and m.groups == 1:
-                seq._modules[name] = SubpixelConvTranspose2d(m)
+                border_mode = getattr(m, "border_mode", "zeros")  # nets.BorderPaddedConvTranspose2d: pad, up, crop
+                seq._modules[name] = SubpixelConvTranspose2d(m) if border_mode == "zeros" \
+                    else _BorderPadded(SubpixelConvTranspose2d(m), border_mode)
             elif isinstance(m, nn.Conv2d) and m.groups == 1 and m.in_channels > channel_multiple \
                     and m.in_channels % channel_multiple:
                 seq._modules[name] = ChannelSplitConv2d(m, channel_multiple)

@@ -8,10 +8,10 @@ from .nets import DepthNet, PoseMaskNet
 
 __all__ = ["ARCHITECTURE_FIELDS", "build_depth_net", "build_models"]
 
-# what the weights mean: the layers (base_channels, n_levels, residual, coord_channel, encoder, decoder_activation)
-# and the output's scale (max_disp)
+# what the weights mean: the layers (base_channels, n_levels, residual, coord_channel, encoder, decoder_activation,
+# padding) and the output's scale (max_disp)
 ARCHITECTURE_FIELDS = ("base_channels", "n_levels", "residual", "coord_channel", "max_disp", "encoder",
-                       "decoder_activation")
+                       "decoder_activation", "padding")
 
 
 def build_depth_net(cfg: Config) -> DepthNet:
@@ -23,7 +23,7 @@ def build_depth_net(cfg: Config) -> DepthNet:
     return DepthNet(max_disp=m.max_disp, init_disp=m.init_disp, base_channels=m.base_channels, n_levels=m.n_levels,
                     residual=residual, coord_channel=m.coord_channel, encoder=m.encoder,
                     imagenet_input=bool(m.encoder_weights), decoder_activation=m.decoder_activation,
-                    input_norm=m.input_norm, norm=m.norm)
+                    input_norm=m.input_norm, norm=m.norm, padding=m.padding)
 
 
 def build_models(cfg: Config) -> tuple[DepthNet, PoseMaskNet | None]:

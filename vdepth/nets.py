@@ -34,7 +34,7 @@ from .geometry import check_shape
 from .resnet import IMAGENET_MEAN, IMAGENET_STD, RESNET_ENCODERS, ResNetEncoder
 
 __all__ = ["DepthOutput", "PoseMaskOutput", "DepthNet", "PoseMaskNet", "disparity_to_depth_m", "standardise_images",
-           "INPUT_NORMS", "NORMS"]
+           "INPUT_NORMS", "NORMS", "PADDINGS", "BorderPaddedConvTranspose2d"]
 
 
 @dataclass
@@ -100,19 +100,41 @@ def _check_norm(norm: str, net: str) -> None:
         raise ValueError(f"{net}: norm must be one of {list(NORMS)}, got {norm!r}")
 
 
+PADDINGS = ("zeros", "reflect")  # DepthNet(padding=...)
+
+
+class BorderPaddedConvTranspose2d(nn.ConvTranspose2d):
+    """The decoder's 4x4, stride-2, padding-1 up-convolution with its border filled by ``border_mode``
+    (``F.pad``'s ``"reflect"``) instead of zeros: the input padded by one pixel per side, the same
+    transposed convolution, and the two extra output pixels per side cropped away. A plain transposed
+    convolution gives its first and last output rows fewer input taps than the others, a mark of the border;
+    here every output pixel gets the same count. The weights are a plain ``ConvTranspose2d``'s."""
+
+    def __init__(self, c_in: int, c_out: int, border_mode: str = "reflect"):
+        super().__init__(c_in, c_out, 4, stride=2, padding=1, bias=False)
+        self.border_mode = border_mode
+
+    def forward(self, x: torch.Tensor, output_size=None) -> torch.Tensor:
+        y = super().forward(F.pad(x, (1, 1, 1, 1), mode=self.border_mode))
+        return y[..., 2:-2, 2:-2]
+
+
 def _conv_bn(c_in: int, c_out: int, k: int, stride: int = 1, activation: str = "relu",
-             norm: str = "batch") -> nn.Sequential:
+             norm: str = "batch", padding: str = "zeros") -> nn.Sequential:
     return nn.Sequential(
-        nn.Conv2d(c_in, c_out, k, stride=stride, padding=k // 2, bias=False),
+        nn.Conv2d(c_in, c_out, k, stride=stride, padding=k // 2, bias=False, padding_mode=padding),
         _norm(c_out, norm),
         ACTIVATIONS[activation](inplace=True),
     )
 
 
-def _upconv_bn(c_in: int, c_out: int, activation: str = "relu", norm: str = "batch") -> nn.Sequential:
+def _upconv_bn(c_in: int, c_out: int, activation: str = "relu", norm: str = "batch",
+               padding: str = "zeros") -> nn.Sequential:
     """x2 up-sampling: a 4x4 stride-2 transposed convolution (exactly doubles the size)."""
+    deconv = nn.ConvTranspose2d(c_in, c_out, 4, stride=2, padding=1, bias=False) if padding == "zeros" \
+        else BorderPaddedConvTranspose2d(c_in, c_out, padding)
     return nn.Sequential(
-        nn.ConvTranspose2d(c_in, c_out, 4, stride=2, padding=1, bias=False),
+        deconv,
         _norm(c_out, norm),
         ACTIVATIONS[activation](inplace=True),
     )
@@ -169,14 +191,25 @@ class DepthNet(nn.Module):
             pixels, so that a global exposure gain does not reach the network (not in the paper).
         norm: ``"batch"`` (sec. IV-A) or ``"group"``: group norm instead in the DispNetS encoder and the decoder
             (not in the paper; a ResNet encoder keeps its batch norms).
+        padding: ``"zeros"`` (DispNetS's) or ``"reflect"`` (monodepth2's): how every convolution of the encoder
+            (a ResNet's too), the decoder and the heads, and every up-convolution
+            (:class:`BorderPaddedConvTranspose2d`), fills the border of its input. Zeros mark the border, and a
+            small image's deep features are mostly border (a 64-row input's deepest map has 2 rows), so each
+            feature can tell its own row: the ground-plane prior comes free. Reflection shows the border as more
+            image (not in the paper). Inputs must then be at least ``2 ** (n_levels + 1)`` pixels in each
+            direction after the padding to a multiple of ``2 ** n_levels``, so the deepest map has 2 pixels.
     """
 
     def __init__(self, max_disp: float = 0.3, init_disp: float = 0.01, base_channels: int = 32,
                  n_levels: int = 6, init_std: float = 0.0, residual: bool | str = False,
                  coord_channel: bool = False, encoder: str = "dispnet", imagenet_input: bool = False,
-                 decoder_activation: str = "relu", input_norm: str = "fixed", norm: str = "batch"):
+                 decoder_activation: str = "relu", input_norm: str = "fixed", norm: str = "batch",
+                 padding: str = "zeros"):
         super().__init__()
         _check_norm(norm, "DepthNet")
+        if padding not in PADDINGS:
+            raise ValueError(f"DepthNet: padding must be one of {list(PADDINGS)}, got {padding!r}")
+        self.padding = padding
         if input_norm not in INPUT_NORMS:
             raise ValueError(f"DepthNet: input_norm must be one of {list(INPUT_NORMS)}, got {input_norm!r}")
         self.input_norm = input_norm
@@ -205,7 +238,8 @@ class DepthNet(nn.Module):
             self.enc = nn.ModuleList()
             c_prev = 4 if self.coord_channel else 3
             for c, k in zip(chans, kernels):
-                self.enc.append(nn.Sequential(_conv_bn(c_prev, c, k, stride=2, norm=norm), _conv_bn(c, c, k, norm=norm)))
+                self.enc.append(nn.Sequential(_conv_bn(c_prev, c, k, stride=2, norm=norm, padding=padding),
+                                              _conv_bn(c, c, k, norm=norm, padding=padding)))
                 c_prev = c
         else:
             self.encoder = ResNetEncoder(encoder)
@@ -224,11 +258,16 @@ class DepthNet(nn.Module):
             skip = chans[n_levels - 2 - j] if j < n_levels - 1 else 0
             res_index = n_levels - 1 - j  # output resolution 1/2^res_index
             with_disp = res_index < 3  # disparities of the coarser scale feed the finer ones
-            self.up.append(_upconv_bn(c_in, c, decoder_activation, norm=norm))
-            self.iconv.append(_conv_bn(c + skip + (2 if with_disp else 0), c, 3, activation=decoder_activation, norm=norm))
+            self.up.append(_upconv_bn(c_in, c, decoder_activation, norm=norm, padding=padding))
+            self.iconv.append(_conv_bn(c + skip + (2 if with_disp else 0), c, 3, activation=decoder_activation, norm=norm,
+                                       padding=padding))
             if res_index < 4:
-                self.pred.append(nn.Conv2d(c, 2, 3, padding=1))
+                self.pred.append(nn.Conv2d(c, 2, 3, padding=1, padding_mode=padding))
             c_in = c
+        if padding != "zeros" and encoder != "dispnet":
+            for m in self.encoder.modules():
+                if isinstance(m, nn.Conv2d) and any(p > 0 for p in m.padding):
+                    m.padding_mode = padding  # every padded convolution of the ResNet too (its max pool keeps -inf)
         _gaussian_init(self, init_std)
         bias = math.log(init_disp / (max_disp - init_disp))  # sigmoid(bias) * max_disp == init_disp
         for i, p in enumerate(self.pred):
@@ -240,6 +279,10 @@ class DepthNet(nn.Module):
         if self.input_norm == "image":
             img = standardise_images(img)
         x, H, W = _pad_to_multiple(img, 2 ** self.n_levels)
+        if self.padding != "zeros" and min(x.shape[-2:]) < 2 ** (self.n_levels + 1):
+            raise ValueError(f"DepthNet: padding={self.padding!r} with n_levels={self.n_levels} needs inputs of at least "
+                             f"{2 ** (self.n_levels + 1)} pixels in each direction (the deepest map 2 pixels), got "
+                             f"{H}x{W}")
         if self.encoder_name == "dispnet":
             if self.input_norm == "fixed":
                 x = x - 0.45  # centre the [0, 1] input
