@@ -185,3 +185,112 @@ def test_zoom_draw_only_when_enabled_and_reproducible():
         Augment(zoom=(0.8, 1.2))
     out = Augment().apply(make_item(gt=True), zoom_params(1.25, 0.5, 0.5))
     assert out["gt_depth"].shape == (1, 12, 20) and out["tgt"].shape == (3, H, W)
+
+
+# --- pitch: every camera turned about its x-axis -------------------------------------------------------------
+
+PH, PW = 64, 192
+PK = torch.tensor([[110.0, 0.0, 95.5], [0.0, 120.0, 31.5], [0.0, 0.0, 1.0]])
+
+
+def _blob(u: float, v: float, sigma: float = 1.5) -> torch.Tensor:
+    """A ``3 x PH x PW`` image, dark but for a Gaussian dot centred on pixel ``(u, v)``."""
+    vv, uu = torch.meshgrid(torch.arange(PH, dtype=torch.float32), torch.arange(PW, dtype=torch.float32), indexing="ij")
+    return torch.exp(-((uu - u) ** 2 + (vv - v) ** 2) / (2 * sigma ** 2)).expand(3, PH, PW).clone()
+
+
+def _centroid(img: torch.Tensor) -> tuple[float, float]:
+    w = img[0] * (img[0] > 0.05)
+    vv, uu = torch.meshgrid(torch.arange(PH, dtype=torch.float32), torch.arange(PW, dtype=torch.float32), indexing="ij")
+    return float((w * uu).sum() / w.sum()), float((w * vv).sum() / w.sum())
+
+
+def _project(X: torch.Tensor) -> tuple[float, float]:
+    p = PK.double() @ X
+    return float(p[0] / p[2]), float(p[1] / p[2])
+
+
+def pitch_params(deg: float) -> AugmentParams:
+    return AugmentParams(flip=False, color=False, gamma=1.0, brightness=1.0, channel_gains=(1.0, 1.0, 1.0),
+                         pitch=True, pitch_deg=deg)
+
+
+@pytest.mark.parametrize("deg", [2.5, -3.0])
+def test_pitch_moves_a_point_where_the_turned_camera_sees_it_and_keeps_the_pair_rectified(deg):
+    """A point X (metres, left camera frame) drawn as a dot in both views of a rectified pair (the right camera
+    0.54 m along +x) appears, after the turn, at ``K R X`` in the left view and at the same row in the right
+    one, with the disparity ``f b / z'`` of the turned camera's depth ``z' = (R X)_z``."""
+    import math
+
+    X, b = torch.tensor([3.0, 1.2, 12.0], dtype=torch.float64), 0.54
+    (ul, vl), (ur, vr) = _project(X), _project(X - torch.tensor([b, 0.0, 0.0], dtype=torch.float64))
+    item = {"tgt": _blob(ul, vl), "srcs": _blob(ul, vl)[None].repeat(2, 1, 1, 1), "right": _blob(ur, vr), "K": PK,
+            "baseline": torch.tensor(b), "focal": PK[0, 0].clone(),
+            "gt_depth": torch.zeros(1, PH, PW)}
+    item["gt_depth"][0, round(vl), round(ul)] = 12.0
+    out = Augment().apply(item, pitch_params(deg))
+    c, s = math.cos(math.radians(deg)), math.sin(math.radians(deg))
+    RX = torch.tensor([[1, 0, 0], [0, c, -s], [0, s, c]], dtype=torch.float64) @ X
+    (ul2, vl2) = _project(RX)
+    assert abs(vl2 - vl) > 3.0  # the turn does move the point
+    got_l, got_r = _centroid(out["tgt"]), _centroid(out["right"])
+    assert got_l == pytest.approx((ul2, vl2), abs=0.15)
+    assert got_r[1] == pytest.approx(got_l[1], abs=0.15)  # still rectified: the same row
+    assert got_l[0] - got_r[0] == pytest.approx(float(PK[0, 0]) * b / float(RX[2]), abs=0.2)
+    assert torch.equal(out["K"], item["K"]) and torch.equal(out["baseline"], item["baseline"])
+    depth = out["gt_depth"][out["gt_depth"] > 0]
+    assert depth.numel() >= 1 and depth.sub(float(RX[2])).abs().max() < 0.1  # z' of the turned camera
+    assert _centroid(out["srcs"][1]) == pytest.approx(got_l, abs=1e-4)  # every frame turned alike
+
+
+def test_pitch_scales_disparity_maps_inversely_and_zero_is_the_identity():
+    from vdepth.data.augment import pitch_source_rays
+
+    uv, ratio = pitch_source_rays(PK, PH, PW, 0.0)
+    vv, uu = torch.meshgrid(torch.arange(PH, dtype=torch.float64), torch.arange(PW, dtype=torch.float64), indexing="ij")
+    assert torch.allclose(uv, torch.stack([uu, vv], -1), atol=1e-9) and torch.allclose(ratio, torch.ones_like(ratio))
+    item = {"tgt": torch.rand(3, PH, PW), "srcs": torch.rand(2, 3, PH, PW), "right": torch.rand(3, PH, PW), "K": PK,
+            "hint_disp": torch.full((1, PH, PW), 0.05), "occluder_disp": torch.zeros(1, PH, PW),
+            "temporal_weight": torch.ones(1, PH, PW)}
+    assert all(torch.equal(v, item[k]) for k, v in Augment().apply(item, pitch_params(0.0)).items()
+               if isinstance(v, torch.Tensor))
+    out = Augment().apply(item, pitch_params(3.0))
+    _, ratio = pitch_source_rays(PK, PH, PW, 3.0)
+    inside = out["hint_disp"] > 0
+    assert inside.float().mean() > 0.85 and (~inside).any()  # the uncovered rows have no hint
+    assert torch.allclose(out["hint_disp"][inside], (0.05 / ratio.float())[inside[0]], rtol=1e-5)
+    assert out["occluder_disp"].abs().max() == 0 and torch.equal(out["temporal_weight"], item["temporal_weight"])
+
+
+def test_pitch_draw_only_when_enabled_in_range_and_reproducible():
+    plain, turned = Augment(), Augment(pitch_prob=0.5, pitch_max_deg=2.0)
+    g1, g2 = torch.Generator().manual_seed(3), torch.Generator().manual_seed(3)
+    a, b = plain.draw(g1), turned.draw(g2)
+    assert (a.flip, a.gamma) == (b.flip, b.gamma) and not a.pitch  # the first seven draws are shared
+    draws = [turned.draw(torch.Generator().manual_seed(k)) for k in range(400)]
+    share = sum(d.pitch for d in draws) / len(draws)
+    assert 0.4 < share < 0.6 and all(-2.0 <= d.pitch_deg <= 2.0 for d in draws)
+    assert max(abs(d.pitch_deg) for d in draws) > 1.8
+    assert turned.draw(torch.Generator().manual_seed(9)) == turned.draw(torch.Generator().manual_seed(9))
+    with pytest.raises(ValueError, match="pitch_prob"):
+        Augment(pitch_prob=1.5)
+    with pytest.raises(ValueError, match="pitch_max_deg"):
+        Augment(pitch_max_deg=45.0)
+
+
+def test_config_pitch_reaches_the_training_augmentation(tmp_path):
+    from tiny_kitti import make_tiny_kitti
+    from vdepth.train import build_datasets, load_config
+
+    root = make_tiny_kitti(tmp_path, n_frames=8, height=64, width=128)
+    base = [f"data.root={root}", "data.height=64", "data.width=128", "data.val_fraction=0.3"]
+    train, _ = build_datasets(load_config(None, base + ["data.pitch_prob=1.0", "data.pitch_max_deg=2.5",
+                                                        "loss.hint_weight=1.0"]))
+    ds = train.dataset if hasattr(train, "dataset") else train
+    assert (ds.augment.pitch_prob, ds.augment.pitch_max_deg) == (1.0, 2.5)
+    item = train[0]
+    assert item["tgt"].shape == (3, 64, 128) and item["hint_disp"].shape == (1, 64, 128)
+    with pytest.raises(ValueError, match="data.pitch_prob"):
+        load_config(None, base + ["data.pitch_prob=2"])
+    with pytest.raises(ValueError, match="data.pitch_max_deg"):
+        load_config(None, base + ["data.pitch_max_deg=40"])

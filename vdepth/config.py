@@ -69,6 +69,9 @@ class DataConfig:
     augment: bool = True             # sec. IV-A: flip swapping the cameras (p 0.5) and colour jitter (p 0.5)
     zoom_prob: float = 0.0           # with augment: probability of a random zoom-in crop, K rescaled (not in the paper; vdepth.data.augment)
     zoom_max: float = 1.3            # largest zoom factor (window 1/zoom_max of the image)
+    pitch_prob: float = 0.0          # with augment: probability of turning every camera of the snippet about its x-axis, the images
+                                     # resampled through K R K^-1 (the horizon moves, nothing zooms; not in the paper; vdepth.data.augment)
+    pitch_max_deg: float = 3.0       # the turn's largest angle, degrees (U[-max, max])
     occluder_prob: float = 0.0       # with augment: probability of a plate on the road pasted into both views (not in the paper; vdepth.data.occluder); 0 without loss.use_stereo
     occluders_max: int = 1           # plates drawn per item, each with occluder_prob (nearer ones pasted over farther ones)
     occluder_plain_prob: float = 0.0  # fraction of the occluders that are plain (untextured, like a van's side; vdepth.data.occluder)
@@ -107,6 +110,9 @@ class DataConfig:
                              f"dataset={self.dataset!r}, train_split={self.train_split!r}")
         if not 0.0 <= self.val_fraction < 1.0:
             raise ValueError(f"data.val_fraction: expected a fraction in [0, 1), got {self.val_fraction}")
+        if not 0.0 <= self.pitch_prob <= 1.0 or not 0.0 <= self.pitch_max_deg < 30.0:
+            raise ValueError(f"data.pitch_prob, data.pitch_max_deg: expected a probability and degrees in [0, 30), got "
+                             f"{self.pitch_prob}, {self.pitch_max_deg}")
         if not 0.0 <= self.zoom_prob <= 1.0 or self.zoom_max < 1.0:
             raise ValueError(f"data.zoom_prob, data.zoom_max: expected a probability and a factor >= 1, got "
                              f"{self.zoom_prob}, {self.zoom_max}")

@@ -26,12 +26,23 @@ after the flip and the zoom, a plain one (a van's side) with probability ``occlu
 item gains ``temporal_weight`` (0 on the plate) and ``occluder_disp`` (its disparity, 0 elsewhere)
 whenever ``occluder_prob > 0``, so every item of a batch has them.
 
+Pitch (probability ``pitch_prob``, 0 by default; not in the paper): every camera of the snippet turned about
+its own x-axis by one angle ``theta ~ U[-pitch_max_deg, pitch_max_deg]``, after the occluders: each image
+resampled through the homography ``K R K^-1`` of that rotation (exact for any depth; the rows it uncovers
+repeat the border). The baseline lies on the axis of the turn, so the pair stays rectified with the same
+baseline and ``K``; the snippet stays a rigid scene seen by turned cameras. The horizon moves by about
+``f_y tan(theta)`` pixels with nothing zoomed, so the image row alone no longer says the depth. Depths
+become the turned camera's (``z' = z / (R^T K^-1 p')_z``): ``gt_depth`` is resampled (nearest) and scaled so,
+``hint_disp`` and ``occluder_disp`` by the inverse, ``temporal_weight`` resampled.
+
 Every call consumes exactly seven uniform numbers from the generator (four more when
-``zoom_prob > 0``, then eleven more per plate of ``occluders_max`` when ``occluder_prob > 0``), so a
-seed fixes the whole sequence of draws whatever the coins show. Taught in ``00_data_tour``.
+``zoom_prob > 0``, then eleven more per plate of ``occluders_max`` when ``occluder_prob > 0``, then two
+more when ``pitch_prob > 0``), so a seed fixes the whole sequence of draws whatever the coins show.
+Taught in ``00_data_tour``.
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -41,7 +52,7 @@ import torch.nn.functional as F
 from ..geometry import check_shape
 from .occluder import N_OCCLUDER_DRAWS, OccluderParams, paste_occluders
 
-__all__ = ["Augment", "AugmentParams", "zoom_window"]
+__all__ = ["Augment", "AugmentParams", "zoom_window", "pitch_source_rays"]
 
 _IMAGE_KEYS = ("tgt", "srcs", "right", "srcs_right")
 
@@ -60,6 +71,8 @@ class AugmentParams:
     zoom_x: float = 0.0                # window position in [0, 1] (left .. right of the free range)
     zoom_y: float = 0.0                # (top .. bottom)
     occluders: tuple[OccluderParams, ...] = ()  # the plates to paste (none this time: empty)
+    pitch: bool = False
+    pitch_deg: float = 0.0             # the cameras' turn about their x-axis, degrees
 
 
 def _uniform(u: torch.Tensor, lo_hi: tuple[float, float]) -> float:
@@ -108,9 +121,10 @@ class Augment:
     def __init__(self, flip_prob: float = 0.5, color_prob: float = 0.5, gamma=(0.8, 1.2),
                  brightness=(0.5, 2.0), color=(0.8, 1.2), zoom_prob: float = 0.0, zoom=(1.0, 1.3),
                  occluder_prob: float = 0.0, camera_height_m: float = 1.65, occluder_plain_prob: float = 0.0,
-                 occluders_max: int = 1):
+                 occluders_max: int = 1, pitch_prob: float = 0.0, pitch_max_deg: float = 3.0):
         for name, p in (("flip_prob", flip_prob), ("color_prob", color_prob), ("zoom_prob", zoom_prob),
-                        ("occluder_prob", occluder_prob), ("occluder_plain_prob", occluder_plain_prob)):
+                        ("occluder_prob", occluder_prob), ("occluder_plain_prob", occluder_plain_prob),
+                        ("pitch_prob", pitch_prob)):
             if not 0.0 <= float(p) <= 1.0:
                 raise ValueError(f"Augment {name}: expected a probability in [0, 1], got {p!r}")
         self.flip_prob = float(flip_prob)
@@ -130,6 +144,9 @@ class Augment:
         if not float(camera_height_m) > 0:
             raise ValueError(f"Augment camera_height_m: expected metres > 0, got {camera_height_m!r}")
         self.camera_height_m = float(camera_height_m)
+        if not 0.0 <= float(pitch_max_deg) < 30.0:
+            raise ValueError(f"Augment pitch_max_deg: expected degrees in [0, 30), got {pitch_max_deg!r}")
+        self.pitch_prob, self.pitch_max_deg = float(pitch_prob), float(pitch_max_deg)
 
     @property
     def needs_right_sources(self) -> bool:
@@ -140,16 +157,18 @@ class Augment:
         return (f"Augment(flip_prob={self.flip_prob}, color_prob={self.color_prob}, gamma={self.gamma}, "
                 f"brightness={self.brightness}, color={self.color}, zoom_prob={self.zoom_prob}, zoom={self.zoom}, "
                 f"occluder_prob={self.occluder_prob}, camera_height_m={self.camera_height_m}, "
-                f"occluder_plain_prob={self.occluder_plain_prob}, occluders_max={self.occluders_max})")
+                f"occluder_plain_prob={self.occluder_plain_prob}, occluders_max={self.occluders_max}, "
+                f"pitch_prob={self.pitch_prob}, pitch_max_deg={self.pitch_max_deg})")
 
     def draw(self, generator: torch.Generator | None = None) -> AugmentParams:
         """Draw one set of parameters: seven uniforms, in the order flip, colour, gamma, brightness, r, g,
         b, then four more (zoom, scale, x, y) when ``zoom_prob > 0``, then eleven per plate of
         ``occluders_max`` (a coin and :class:`~vdepth.data.occluder.OccluderParams`) when
-        ``occluder_prob > 0``."""
+        ``occluder_prob > 0``, then two (a coin and the angle) when ``pitch_prob > 0``."""
         n_zoom = 4 if self.zoom_prob > 0 else 0
         n_occ = (1 + N_OCCLUDER_DRAWS) * self.occluders_max if self.occluder_prob > 0 else 0
-        u = torch.rand(7 + n_zoom + n_occ, generator=generator, dtype=torch.float64)
+        n_pitch = 2 if self.pitch_prob > 0 else 0
+        u = torch.rand(7 + n_zoom + n_occ + n_pitch, generator=generator, dtype=torch.float64)
         extra = {}
         if n_zoom:
             extra = dict(zoom=bool(u[7] < self.zoom_prob), zoom_scale=_uniform(u[8], self.zoom),
@@ -160,6 +179,11 @@ class Augment:
             if u[at] < self.occluder_prob:
                 plates.append(OccluderParams.from_uniforms(u[at + 1:at + 1 + N_OCCLUDER_DRAWS].tolist()))
         extra["occluders"] = tuple(plates)
+        if n_pitch:
+            at = 7 + n_zoom + n_occ
+            extra.update(pitch=bool(u[at] < self.pitch_prob),
+                         pitch_deg=_uniform(u[at + 1], (-self.pitch_max_deg, self.pitch_max_deg))
+                         if self.pitch_max_deg > 0 else 0.0)
         return AugmentParams(
             flip=bool(u[0] < self.flip_prob),
             color=bool(u[1] < self.color_prob),
@@ -174,8 +198,8 @@ class Augment:
 
     def apply(self, item: dict, params: AugmentParams) -> dict:
         """Apply ``params`` to ``item``: flip + swap cameras (and mirror cx), zoom (and rescale K), paste
-        the occluder (and add ``temporal_weight`` and ``occluder_disp`` when ``occluder_prob > 0``), then
-        recolour all frames."""
+        the occluder (and add ``temporal_weight`` and ``occluder_disp`` when ``occluder_prob > 0``), turn
+        the cameras (pitch), then recolour all frames."""
         for key in ("tgt", "srcs", "right", "K"):
             if key not in item:
                 raise KeyError(f"Augment: item lacks {key!r} (expected a SnippetDataset item)")
@@ -193,6 +217,8 @@ class Augment:
             out = _zoom(out, params)
         if params.occluders or self.occluder_prob > 0:  # the keys even without a plate: every item of a batch has them
             out = paste_occluders(out, params.occluders, self.camera_height_m, self.occluder_plain_prob)
+        if params.pitch and params.pitch_deg != 0.0:  # after the plates: they stand on the level camera's road
+            out = _pitch(out, params.pitch_deg)
         if params.color:
             for key in ("tgt", "srcs", "right"):
                 out[key] = _recolour(out[key], params)
@@ -263,4 +289,62 @@ def _zoom(item: dict, params: AugmentParams) -> dict:
     out["K"] = K
     if "focal" in item:
         out["focal"] = K[0, 0].clone().to(item["focal"].dtype).reshape(item["focal"].shape)
+    return out
+
+
+def _rotation_x(theta_rad: float) -> torch.Tensor:
+    c, s = math.cos(theta_rad), math.sin(theta_rad)
+    return torch.tensor([[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]], dtype=torch.float64)
+
+
+def _scaled_K(K: torch.Tensor, image_hw: tuple[int, int], map_hw: tuple[int, int]) -> torch.Tensor:
+    """``K`` of an ``image_hw`` image for a map of ``map_hw`` covering the same view (pixel centres at integers)."""
+    sy, sx = map_hw[0] / image_hw[0], map_hw[1] / image_hw[1]
+    Kg = K.to(torch.float64).clone()
+    Kg[0, 0], Kg[1, 1] = Kg[0, 0] * sx, Kg[1, 1] * sy
+    Kg[0, 2], Kg[1, 2] = (Kg[0, 2] + 0.5) * sx - 0.5, (Kg[1, 2] + 0.5) * sy - 0.5
+    return Kg
+
+
+def pitch_source_rays(K: torch.Tensor, height: int, width: int, pitch_deg: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """For a camera turned by ``pitch_deg`` about its x-axis: ``(uv, ratio)``, where ``uv`` (``H x W x 2``,
+    pixels) is where each pixel ``p'`` of the turned image looks in the original one, ``K R^T K^-1 p'``, and
+    ``ratio`` (``H x W``) is ``z' / z``, the turned camera's depth of that point over the original's:
+    ``1 / (R^T K^-1 p')_z``."""
+    K = K.to(torch.float64)
+    v, u = torch.meshgrid(torch.arange(height, dtype=torch.float64), torch.arange(width, dtype=torch.float64),
+                          indexing="ij")
+    pix = torch.stack([u, v, torch.ones_like(u)], dim=-1)                      # p', H x W x 3
+    rays = pix @ torch.linalg.inv(K).T @ _rotation_x(math.radians(pitch_deg))  # (R^T K^-1 p')^T = p'^T K^-T R
+    src = rays @ K.T
+    return src[..., :2] / src[..., 2:], 1.0 / rays[..., 2]
+
+
+def _resample(t: torch.Tensor, uv: torch.Tensor, mode: str, padding: str) -> torch.Tensor:
+    """``t`` (``... x H x W``) read at the pixel positions ``uv`` (``H x W x 2``, the same size)."""
+    H, W = t.shape[-2:]
+    grid = torch.stack([(2 * uv[..., 0] + 1) / W - 1, (2 * uv[..., 1] + 1) / H - 1], dim=-1)
+    flat = t.reshape(-1, 1, H, W)  # every channel and frame alike
+    grid = grid.to(t.dtype)[None].expand(flat.shape[0], H, W, 2)
+    return F.grid_sample(flat, grid, mode=mode, padding_mode=padding, align_corners=False).reshape(t.shape)
+
+
+def _pitch(item: dict, pitch_deg: float) -> dict:
+    """Every camera of ``item`` turned by ``pitch_deg`` about its x-axis (see the module docstring)."""
+    H, W = item["tgt"].shape[-2:]
+    uv, ratio = pitch_source_rays(item["K"], H, W, pitch_deg)
+    out = dict(item)
+    for key in ("tgt", "srcs", "right"):
+        out[key] = _resample(item[key], uv, "bilinear", "border")
+    for key, power in (("hint_disp", -1.0), ("occluder_disp", -1.0)):  # disparities: 1 / depth
+        if key in item:
+            out[key] = _resample(item[key], uv, "nearest", "zeros") * (ratio ** power).to(item[key].dtype)
+    if "temporal_weight" in item:
+        out["temporal_weight"] = _resample(item["temporal_weight"], uv, "nearest", "border")
+    if "gt_depth" in item:  # at its own resolution: the same rays
+        gt = item["gt_depth"]
+        gh, gw = gt.shape[-2:]
+        guv, gratio = pitch_source_rays(_scaled_K(item["K"], (H, W), (gh, gw)), gh, gw, pitch_deg) \
+            if (gh, gw) != (H, W) else (uv, ratio)
+        out["gt_depth"] = _resample(gt, guv, "nearest", "zeros") * gratio.to(gt.dtype)
     return out

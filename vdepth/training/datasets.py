@@ -223,7 +223,8 @@ def build_datasets(cfg: Config, train_gt: bool = False) -> tuple[Dataset, Datase
     if d.augment:  # occluders only where eq. 2-3 can supervise them
         augment = Augment(zoom_prob=d.zoom_prob, zoom=(1.0, d.zoom_max), camera_height_m=d.camera_height_m,
                           occluder_prob=d.occluder_prob if cfg.loss.use_stereo else 0.0,
-                          occluder_plain_prob=d.occluder_plain_prob, occluders_max=d.occluders_max)
+                          occluder_plain_prob=d.occluder_plain_prob, occluders_max=d.occluders_max,
+                          pitch_prob=d.pitch_prob, pitch_max_deg=d.pitch_max_deg)
     stereo_hints = cfg.loss.use_stereo and cfg.loss.hint_weight > 0  # vdepth.data.hints, on the training pairs only
     if d.dataset == "cityscapes":  # pretraining on Cityscapes' sequences (vdepth.data.cityscapes)
         from ..data.cityscapes import cityscapes_datasets
