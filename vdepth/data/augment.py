@@ -49,7 +49,8 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from ..geometry import check_shape
+from ..geometry import check_shape, pixel_grid, rot_x, scale_intrinsics
+from ..warp import sample_pixels
 from .occluder import N_OCCLUDER_DRAWS, OccluderParams, paste_occluders
 
 __all__ = ["Augment", "AugmentParams", "zoom_window", "pitch_source_rays"]
@@ -292,41 +293,27 @@ def _zoom(item: dict, params: AugmentParams) -> dict:
     return out
 
 
-def _rotation_x(theta_rad: float) -> torch.Tensor:
-    c, s = math.cos(theta_rad), math.sin(theta_rad)
-    return torch.tensor([[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]], dtype=torch.float64)
-
-
-def _scaled_K(K: torch.Tensor, image_hw: tuple[int, int], map_hw: tuple[int, int]) -> torch.Tensor:
-    """``K`` of an ``image_hw`` image for a map of ``map_hw`` covering the same view (pixel centres at integers)."""
-    sy, sx = map_hw[0] / image_hw[0], map_hw[1] / image_hw[1]
-    Kg = K.to(torch.float64).clone()
-    Kg[0, 0], Kg[1, 1] = Kg[0, 0] * sx, Kg[1, 1] * sy
-    Kg[0, 2], Kg[1, 2] = (Kg[0, 2] + 0.5) * sx - 0.5, (Kg[1, 2] + 0.5) * sy - 0.5
-    return Kg
-
-
 def pitch_source_rays(K: torch.Tensor, height: int, width: int, pitch_deg: float) -> tuple[torch.Tensor, torch.Tensor]:
     """For a camera turned by ``pitch_deg`` about its x-axis: ``(uv, ratio)``, where ``uv`` (``H x W x 2``,
     pixels) is where each pixel ``p'`` of the turned image looks in the original one, ``K R^T K^-1 p'``, and
     ``ratio`` (``H x W``) is ``z' / z``, the turned camera's depth of that point over the original's:
     ``1 / (R^T K^-1 p')_z``."""
     K = K.to(torch.float64)
-    v, u = torch.meshgrid(torch.arange(height, dtype=torch.float64), torch.arange(width, dtype=torch.float64),
-                          indexing="ij")
-    pix = torch.stack([u, v, torch.ones_like(u)], dim=-1)                      # p', H x W x 3
-    rays = pix @ torch.linalg.inv(K).T @ _rotation_x(math.radians(pitch_deg))  # (R^T K^-1 p')^T = p'^T K^-T R
-    src = rays @ K.T
-    return src[..., :2] / src[..., 2:], 1.0 / rays[..., 2]
+    R = torch.from_numpy(rot_x(math.radians(pitch_deg)))
+    pix = pixel_grid(1, height, width, dtype=torch.float64)[0].reshape(3, -1)  # p'
+    rays = R.T @ torch.linalg.inv(K) @ pix                                       # R^T K^-1 p'
+    src = K @ rays
+    uv = (src[:2] / src[2:]).reshape(2, height, width).permute(1, 2, 0)
+    return uv, (1.0 / rays[2]).reshape(height, width)
 
 
-def _resample(t: torch.Tensor, uv: torch.Tensor, mode: str, padding: str) -> torch.Tensor:
-    """``t`` (``... x H x W``) read at the pixel positions ``uv`` (``H x W x 2``, the same size)."""
+def _nearest(t: torch.Tensor, uv: torch.Tensor, padding: str) -> torch.Tensor:
+    """A map ``t`` (``... x H x W``) read at the pixel positions ``uv`` (``H x W x 2``), nearest pixel."""
     H, W = t.shape[-2:]
     grid = torch.stack([(2 * uv[..., 0] + 1) / W - 1, (2 * uv[..., 1] + 1) / H - 1], dim=-1)
-    flat = t.reshape(-1, 1, H, W)  # every channel and frame alike
+    flat = t.reshape(-1, 1, H, W)
     grid = grid.to(t.dtype)[None].expand(flat.shape[0], H, W, 2)
-    return F.grid_sample(flat, grid, mode=mode, padding_mode=padding, align_corners=False).reshape(t.shape)
+    return F.grid_sample(flat, grid, mode="nearest", padding_mode=padding, align_corners=False).reshape(t.shape)
 
 
 def _pitch(item: dict, pitch_deg: float) -> dict:
@@ -334,17 +321,19 @@ def _pitch(item: dict, pitch_deg: float) -> dict:
     H, W = item["tgt"].shape[-2:]
     uv, ratio = pitch_source_rays(item["K"], H, W, pitch_deg)
     out = dict(item)
-    for key in ("tgt", "srcs", "right"):
-        out[key] = _resample(item[key], uv, "bilinear", "border")
-    for key, power in (("hint_disp", -1.0), ("occluder_disp", -1.0)):  # disparities: 1 / depth
+    for key in ("tgt", "srcs", "right"):  # bilinear, the uncovered rows repeating the border
+        frames = item[key].reshape(-1, *item[key].shape[-3:])
+        at = uv.permute(2, 0, 1)[None].expand(frames.shape[0], 2, H, W)
+        out[key] = sample_pixels(frames, at, padding_mode="border")[0].reshape(item[key].shape)
+    for key in ("hint_disp", "occluder_disp"):  # disparities: 1 / depth
         if key in item:
-            out[key] = _resample(item[key], uv, "nearest", "zeros") * (ratio ** power).to(item[key].dtype)
+            out[key] = _nearest(item[key], uv, "zeros") / ratio.to(item[key].dtype)
     if "temporal_weight" in item:
-        out["temporal_weight"] = _resample(item["temporal_weight"], uv, "nearest", "border")
+        out["temporal_weight"] = _nearest(item["temporal_weight"], uv, "border")
     if "gt_depth" in item:  # at its own resolution: the same rays
         gt = item["gt_depth"]
         gh, gw = gt.shape[-2:]
-        guv, gratio = pitch_source_rays(_scaled_K(item["K"], (H, W), (gh, gw)), gh, gw, pitch_deg) \
+        guv, gratio = pitch_source_rays(scale_intrinsics(item["K"], gw / W, gh / H), gh, gw, pitch_deg) \
             if (gh, gw) != (H, W) else (uv, ratio)
-        out["gt_depth"] = _resample(gt, guv, "nearest", "zeros") * gratio.to(gt.dtype)
+        out["gt_depth"] = _nearest(gt, guv, "zeros") * gratio.to(gt.dtype)
     return out
