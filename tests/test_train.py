@@ -22,7 +22,7 @@ from vdepth import train
 from vdepth.losses import LossConfig
 from vdepth.nets import DepthNet
 from vdepth.training.datasets import snippet_info
-from vdepth.training.ema import build_ema, ema_avg_fn
+from vdepth.training.ema import average_decay_after, build_ema, ema_avg_fn
 
 REPO = Path(__file__).resolve().parents[1]
 H, W = 64, 128
@@ -342,6 +342,47 @@ def test_weight_average_warm_up():
     with pytest.raises(ValueError, match="ema_decay"):
         train.load_config(None, ["optim.ema_decay=1.0"])
 
+
+
+def test_uniform_average_is_the_mean_of_the_steps_from_its_start():
+    """optim.uniform_average_from = S: the average copies the trained weights up to update S, then is the
+    equal-weight mean of updates S..N, in the batched update (build_ema) and the per-tensor reference alike."""
+    net = torch.nn.Linear(3, 2)
+    ema = build_ema(net, 0.99, uniform_from=3)
+    avg, reference = ema_avg_fn(0.99, uniform_from=3), torch.tensor([0.0])
+    for n in range(7):  # update n + 1 sets every weight to n + 1
+        with torch.no_grad():
+            for p in net.parameters():
+                p.fill_(n + 1.0)
+        ema.update_parameters(net)
+        reference = torch.tensor([n + 1.0]) if n == 0 else avg(reference, torch.tensor([n + 1.0]), torch.tensor(n))
+        if n + 1 <= 3:  # following the trained weights
+            assert all(torch.all(p == n + 1.0) for p in ema.module.parameters())
+    assert all(torch.allclose(p, torch.full_like(p, 5.0)) for p in ema.module.parameters())  # mean of 3..7
+    assert float(reference) == pytest.approx(5.0)
+    assert average_decay_after(0.99, 10_000) == pytest.approx(0.99)  # 0: the moving average, unchanged
+    assert average_decay_after(0.99, 10_000, uniform_from=1) == pytest.approx(10_000 / 10_001)  # no cap at 0.99
+    with pytest.raises(ValueError, match=r"optim\.uniform_average_from: expected an integer >= 0, got -1"):
+        train.load_config(None, ["optim.ema_decay=0.9", "optim.uniform_average_from=-1"])
+    with pytest.raises(ValueError, match=r"optim\.uniform_average_from: 5 needs the average of the weights on "
+                                         r"\(optim\.ema_decay > 0\), got optim\.ema_decay=0\.0"):
+        train.load_config(None, ["optim.uniform_average_from=5"])
+
+
+def test_uniform_average_resumes_bit_for_bit(tmp_path, tiny_world):
+    """A run stopped before and resumed after the uniform average's start ends with the straight run's
+    average (its count restored from the checkpoint), and that average is not the moving one's."""
+    common = {"optim.epochs": 3, "optim.ema_decay": 0.9, "optim.uniform_average_from": 3}
+    straight = train.fit(world_config(tmp_path / "a", tiny_world, **common))
+    train.fit(world_config(tmp_path / "b", tiny_world, **common, **{"optim.max_steps": 2}))
+    resumed = train.fit(world_config(tmp_path / "b", tiny_world, **common), resume="last")
+    moving = train.fit(world_config(tmp_path / "m", tiny_world, **{"optim.epochs": 3, "optim.ema_decay": 0.9}))
+    a, b, m = (torch.load(r["checkpoints"]["last"], weights_only=True) for r in (straight, resumed, moving))
+    assert a["ema_n_averaged"] == b["ema_n_averaged"] == 6
+    for key in ("depth_net_ema", "pose_net_ema", "depth_net"):
+        assert all(torch.equal(a[key][k], b[key][k]) for k in a[key]), key
+    assert all(torch.equal(a["depth_net"][k], m["depth_net"][k]) for k in a["depth_net"])  # the same training ...
+    assert not all(torch.equal(a["depth_net_ema"][k], m["depth_net_ema"][k]) for k in a["depth_net_ema"])  # ... averaged otherwise
 
 
 def test_the_batched_weight_average_is_the_per_tensor_one():

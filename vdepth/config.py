@@ -192,17 +192,22 @@ class OptimConfig:
     grad_clip: float | None = None   # clip the global gradient norm to this (None = no clipping)
     max_nonfinite: int = 5           # this many non-finite steps in a row stop the run (each one is skipped and counted)
     ema_decay: float = 0.0           # > 0: validate, sample and evaluate an exponential moving average of the weights (not in the paper); 0 = off
+    uniform_average_from: int = 0    # with ema_decay: from this training step on, the average weighs every step's weights equally (stochastic
+                                     # weight averaging, Izmailov et al. 2018; before it, it follows the trained weights); 0 = the moving average
     recompute_bn: bool = False       # after the last step, measure the evaluated networks' batch-norm statistics again on one pass of
                                      # the training snippets, not augmented (vdepth.training.bn_stats; not in the paper)
 
     def __post_init__(self):
         _check("optim", batch_size=(self.batch_size, 1), micro_batches=(self.micro_batches, 1), epochs=(self.epochs, 0),
                lr_decay_every_epochs=(self.lr_decay_every_epochs, 1), max_nonfinite=(self.max_nonfinite, 1),
-               max_steps=(self.max_steps, 0))
+               max_steps=(self.max_steps, 0), uniform_average_from=(self.uniform_average_from, 0))
         if not self.lr > 0:
             raise ValueError(f"optim.lr: expected > 0, got {self.lr}")
         if not 0.0 <= self.ema_decay < 1.0:
             raise ValueError(f"optim.ema_decay: expected a decay in [0, 1), got {self.ema_decay}")
+        if self.uniform_average_from > 0 and self.ema_decay <= 0:
+            raise ValueError(f"optim.uniform_average_from: {self.uniform_average_from} needs the average of the weights on "
+                             f"(optim.ema_decay > 0), got optim.ema_decay={self.ema_decay}")
 
 
 @dataclass

@@ -361,7 +361,8 @@ def _build_training(cfg: Config, device: torch.device, world: int, init: bool):
     scheduler = torch.optim.lr_scheduler.StepLR(optimizer, step_size=max(1, opt.lr_decay_every_epochs),
                                                 gamma=opt.lr_decay_factor)
     state = TrainingState(depth_net, pose_net, optimizer, scheduler,
-                          build_ema(depth_net, opt.ema_decay), build_ema(pose_net, opt.ema_decay))
+                          build_ema(depth_net, opt.ema_decay, opt.uniform_average_from),
+                          build_ema(pose_net, opt.ema_decay, opt.uniform_average_from))
     return state, module, params, init_record
 
 
