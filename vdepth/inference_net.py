@@ -30,6 +30,8 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
+from .nets import pad_up_crop
+
 __all__ = ["fold_batch_norm", "SubpixelConvTranspose2d", "ChannelSplitConv2d", "inference_copy"]
 
 # output phase a (row or column parity) -> the two kernel taps it uses, for input offsets (a - 1, a)
@@ -140,14 +142,15 @@ class ChannelSplitConv2d(nn.Module):
 
 class _BorderPadded(nn.Module):
     """``up`` (a x2 up-convolution) of the input padded by one pixel per side with ``mode``, two output pixels
-    per side cropped away: :class:`vdepth.nets.BorderPaddedConvTranspose2d` around a rewritten convolution."""
+    per side cropped away (:func:`vdepth.nets.pad_up_crop`), as :class:`vdepth.nets.BorderPaddedConvTranspose2d`
+    does around a plain one."""
 
     def __init__(self, up: nn.Module, mode: str):
         super().__init__()
         self.up, self.mode = up, mode
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return self.up(F.pad(x, (1, 1, 1, 1), mode=self.mode))[..., 2:-2, 2:-2]
+        return pad_up_crop(self.up, x, self.mode)
 
 
 def inference_copy(net: nn.Module, channel_multiple: int = 16) -> nn.Module:

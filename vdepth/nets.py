@@ -34,7 +34,7 @@ from .geometry import check_shape
 from .resnet import IMAGENET_MEAN, IMAGENET_STD, RESNET_ENCODERS, ResNetEncoder
 
 __all__ = ["DepthOutput", "PoseMaskOutput", "DepthNet", "PoseMaskNet", "disparity_to_depth_m", "standardise_images",
-           "INPUT_NORMS", "NORMS", "PADDINGS", "BorderPaddedConvTranspose2d"]
+           "INPUT_NORMS", "NORMS", "PADDINGS", "BorderPaddedConvTranspose2d", "pad_up_crop"]
 
 
 @dataclass
@@ -103,6 +103,13 @@ def _check_norm(norm: str, net: str) -> None:
 PADDINGS = ("zeros", "reflect")  # DepthNet(padding=...)
 
 
+def pad_up_crop(up, x: torch.Tensor, border_mode: str) -> torch.Tensor:
+    """``up`` (a 4x4, stride-2, padding-1 up-convolution) of ``x`` padded by one pixel per side with
+    ``border_mode`` (``F.pad``'s), the two extra output pixels per side cropped away: the same size as
+    ``up(x)``, with every output pixel given the same number of input taps."""
+    return up(F.pad(x, (1, 1, 1, 1), mode=border_mode))[..., 2:-2, 2:-2]
+
+
 class BorderPaddedConvTranspose2d(nn.ConvTranspose2d):
     """The decoder's 4x4, stride-2, padding-1 up-convolution with its border filled by ``border_mode``
     (``F.pad``'s ``"reflect"``) instead of zeros: the input padded by one pixel per side, the same
@@ -115,8 +122,7 @@ class BorderPaddedConvTranspose2d(nn.ConvTranspose2d):
         self.border_mode = border_mode
 
     def forward(self, x: torch.Tensor, output_size=None) -> torch.Tensor:
-        y = super().forward(F.pad(x, (1, 1, 1, 1), mode=self.border_mode))
-        return y[..., 2:-2, 2:-2]
+        return pad_up_crop(super().forward, x, self.border_mode)
 
 
 def _conv_bn(c_in: int, c_out: int, k: int, stride: int = 1, activation: str = "relu",
